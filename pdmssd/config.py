@@ -1,0 +1,405 @@
+"""YAML configs with OpenPCDet's look (UPPER_CASE keys, ``_BASE_CONFIG_``, ``--set``), without its traps.
+
+* ``_BASE_CONFIG_`` may appear in any mapping. Its path is resolved relative to the file that contains it
+  (then, for OpenPCDet-style repo-relative paths, relative to that file's ancestor folders), never to the
+  working directory. The including mapping overrides the base: mappings merge recursively, lists replace.
+* Every configurable class declares the keys it accepts once, with default and meaning, in ``CONFIG_KEYS``
+  (a dict of :class:`Key`). :func:`resolve_keys` fills defaults and rejects unknown or misspelled keys,
+  naming the key, a close match and the allowed keys.
+* :func:`load_config` resolves the whole tree through the registries, applies ``--set`` pairs with type
+  checking against the resolved values, and validates again; :func:`save_config` writes the result.
+"""
+import copy
+import difflib
+import os
+import tempfile
+
+import yaml
+from easydict import EasyDict
+
+BASE_KEY = '_BASE_CONFIG_'
+
+
+class ConfigError(ValueError):
+    """A config file, key or value is wrong; the message names it."""
+
+
+class _Required:
+    def __repr__(self):
+        return 'REQUIRED'
+
+
+REQUIRED = _Required()
+
+
+class Key:
+    """Declaration of one config key.
+
+    Args:
+        default: value used when the key is absent; ``REQUIRED`` makes it mandatory.
+        doc: what the key means (shown in errors and in the generated reference).
+        choices: allowed values, if the key is an enumeration.
+        schema: dict of ``Key`` for a nested mapping (missing -> filled from the schema's defaults).
+        each: dict of ``Key`` that every element of a list of mappings is checked against.
+        module: registry name (e.g. ``'BACKBONES'``): the value is a sub-module config checked against the
+            ``CONFIG_KEYS`` of the class it names (``None`` allowed when the default is ``None``).
+        each_module: registry name for a list of sub-module configs.
+        types: explicit allowed Python types; otherwise inferred from ``default``.
+    """
+
+    def __init__(self, default=None, doc='', choices=None, schema=None, each=None, module=None,
+                 each_module=None, types=None):
+        self.default = default
+        self.doc = doc
+        self.choices = list(choices) if choices is not None else None
+        self.schema = schema
+        self.each = each
+        self.module = module
+        self.each_module = each_module
+        self.types = types
+
+    def __repr__(self):
+        return f'Key({self.default!r}, {self.doc!r})'
+
+
+def _did_you_mean(name, options):
+    close = difflib.get_close_matches(str(name), [str(o) for o in options], n=2, cutoff=0.5)
+    return f" (did you mean {' or '.join(repr(c) for c in close)}?)" if close else ''
+
+
+def _type_name(v):
+    return type(v).__name__
+
+
+def _allowed_types(key):
+    if key.types is not None:
+        return tuple(key.types)
+    d = key.default
+    if d is None or d is REQUIRED:
+        return None
+    if isinstance(d, bool):
+        return (bool,)
+    if isinstance(d, int):
+        return (int,)
+    if isinstance(d, float):
+        return (int, float)
+    if isinstance(d, str):
+        return (str,)
+    if isinstance(d, (list, tuple)):
+        return (list, tuple)
+    if isinstance(d, dict):
+        return (dict,)
+    return None
+
+
+def _check_value(value, key, where):
+    if value is None and key.default is None and key.schema is None:
+        return None
+    if key.module is not None:
+        return resolve_module(value, key.module, where)
+    if key.each_module is not None:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f'{where}: expected a list of module configs, got {_type_name(value)}')
+        return [resolve_module(v, key.each_module, f'{where}[{i}]') for i, v in enumerate(value)]
+    if key.schema is not None:
+        return resolve_keys({} if value is None else value, key.schema, where)
+    if key.each is not None:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f'{where}: expected a list of mappings, got {_type_name(value)}')
+        return [resolve_keys(v, key.each, f'{where}[{i}]') for i, v in enumerate(value)]
+    types = _allowed_types(key)
+    if types is not None and value is not None:
+        bad_bool = isinstance(value, bool) and bool not in types
+        if bad_bool or not isinstance(value, types):
+            raise ConfigError(f'{where}: expected {"/".join(t.__name__ for t in types)}, got '
+                              f'{_type_name(value)} {value!r} ({key.doc})')
+    if key.choices is not None and value not in key.choices:
+        raise ConfigError(f'{where}: {value!r} is not one of {key.choices}{_did_you_mean(value, key.choices)}')
+    return value
+
+
+def resolve_keys(cfg, keys, where='config', allow=('NAME',)):
+    """Check ``cfg`` against the declared ``keys`` and return an EasyDict with every default filled in.
+
+    Args:
+        cfg: mapping (or None, read as empty).
+        keys: dict name -> :class:`Key`.
+        where: dotted path of ``cfg`` used in error messages.
+        allow: extra keys passed through unchecked (the registry's name key).
+    Raises:
+        ConfigError: unknown key (with a close match and the allowed keys), missing required key,
+            wrong type or value outside ``choices``.
+    """
+    cfg = {} if cfg is None else cfg
+    if not isinstance(cfg, dict):
+        raise ConfigError(f'{where}: expected a mapping, got {_type_name(cfg)} {cfg!r}')
+    for k in cfg:
+        if k not in keys and k not in allow:
+            raise ConfigError(f'{where}: unknown key {k!r}{_did_you_mean(k, keys)}; '
+                              f'allowed keys: {sorted(keys)}')
+    out = EasyDict()
+    for k in allow:
+        if k in cfg:
+            out[k] = cfg[k]
+    for k, key in keys.items():
+        if k in cfg:
+            value = cfg[k]
+        elif key.default is REQUIRED:
+            raise ConfigError(f'{where}.{k} is required: {key.doc}')
+        else:
+            value = copy.deepcopy(key.default)
+        out[k] = _check_value(value, key, f'{where}.{k}')
+    return out
+
+
+def resolve_module(cfg, registry, where):
+    """Resolve a sub-module config against the ``CONFIG_KEYS`` of the class its name key selects."""
+    from pdmssd.registry import REGISTRIES
+    reg = REGISTRIES[registry] if isinstance(registry, str) else registry
+    if not isinstance(cfg, dict) or reg.name_key not in cfg:
+        raise ConfigError(f'{where}: expected a mapping with a {reg.name_key!r} key selecting one of '
+                          f'{reg.name} {reg.keys()}, got {cfg!r}')
+    try:
+        cls = reg.get(cfg[reg.name_key])
+    except KeyError as err:
+        raise ConfigError(f'{where}.{reg.name_key}: {err.args[0]}') from None
+    keys = getattr(cls, 'CONFIG_KEYS', None)
+    if keys is None:
+        raise ConfigError(f'{where}: {cls.__name__} declares no CONFIG_KEYS')
+    return resolve_keys(cfg, keys, where, allow=(reg.name_key,))
+
+
+# ----------------------------------------------------------------------------------------- root sections
+_SECTIONS = {
+    'CLASS_NAMES': Key(REQUIRED, 'names of the detected classes; class id = position in this list + 1',
+                       types=(list,)),
+    'DATA_CONFIG': Key(REQUIRED, 'dataset, augmentation and data processing', module='DATASETS'),
+    'MODEL': Key(REQUIRED, 'the detector', module='DETECTORS'),
+}
+
+
+def register_section(name, keys, doc=''):
+    """Declare a root section (e.g. ``OPTIMIZATION``) with its keys."""
+    _SECTIONS[name] = Key(schema=keys, doc=doc)
+
+
+def root_sections():
+    """The declared root sections (imports the packages that declare modules and sections)."""
+    _import_declaring_packages()
+    return dict(_SECTIONS)
+
+
+def _import_declaring_packages():
+    import importlib
+    for mod in ('pdmssd.models', 'pdmssd.datasets', 'pdmssd.train'):
+        importlib.import_module(mod)
+
+
+def resolve_config(cfg):
+    """Resolve a whole config tree: every section, module and default. Returns an EasyDict."""
+    return resolve_keys(cfg, root_sections(), where='cfg', allow=())
+
+
+# ----------------------------------------------------------------------------------------- YAML files
+def _deep_merge(base, over):
+    if isinstance(base, dict) and isinstance(over, dict):
+        out = dict(base)
+        for k, v in over.items():
+            out[k] = _deep_merge(base[k], v) if k in base else v
+        return out
+    return over
+
+
+def _find_base(rel, base_dir):
+    if os.path.isabs(rel):
+        return rel if os.path.isfile(rel) else None, [rel]
+    tried = []
+    d = base_dir
+    while True:
+        cand = os.path.normpath(os.path.join(d, rel))
+        tried.append(cand)
+        if os.path.isfile(cand):
+            return cand, tried
+        parent = os.path.dirname(d)
+        if parent == d:
+            return None, tried
+        d = parent
+
+
+def _expand_bases(node, path, chain):
+    if isinstance(node, list):
+        return [_expand_bases(v, path, chain) for v in node]
+    if not isinstance(node, dict):
+        return node
+    node = {k: _expand_bases(v, path, chain) for k, v in node.items()}
+    if BASE_KEY not in node:
+        return node
+    bases = node.pop(BASE_KEY)
+    merged = {}
+    for rel in (bases if isinstance(bases, list) else [bases]):
+        found, tried = _find_base(str(rel), os.path.dirname(path))
+        if found is None:
+            raise ConfigError(f'{path}: {BASE_KEY} {rel!r} not found; tried {tried}')
+        if found in chain:
+            raise ConfigError(f'{path}: {BASE_KEY} cycle: {" -> ".join(chain + (found,))}')
+        merged = _deep_merge(merged, load_yaml(found, chain + (found,)))
+    return _deep_merge(merged, node)
+
+
+def load_yaml(path, _chain=None):
+    """Read one YAML file and expand its ``_BASE_CONFIG_`` entries. Returns plain dicts."""
+    path = os.path.abspath(path)
+    if not os.path.isfile(path):
+        raise ConfigError(f'config file not found: {path}')
+    with open(path) as f:
+        try:
+            data = yaml.safe_load(f)
+        except yaml.YAMLError as err:
+            raise ConfigError(f'{path}: invalid YAML: {err}') from None
+    data = {} if data is None else data
+    if not isinstance(data, dict):
+        raise ConfigError(f'{path}: the top level must be a mapping, got {_type_name(data)}')
+    return _expand_bases(data, path, _chain or (path,))
+
+
+# ----------------------------------------------------------------------------------------- --set
+def _parse_text(text):
+    if not isinstance(text, str):
+        return text
+    try:
+        value = yaml.safe_load(text)
+    except yaml.YAMLError:
+        return text
+    if isinstance(value, str):       # YAML 1.1 reads '1e-3' as a string
+        try:
+            return float(text)
+        except ValueError:
+            return value
+    return value
+
+
+def _coerce(new, old, path, raw):
+    def bad(expect):
+        return ConfigError(f'--set {path}: expected {expect} (current value {old!r}), got {raw!r}')
+    if old is None:
+        return new
+    if isinstance(old, bool):
+        if not isinstance(new, bool):
+            raise bad('true/false')
+        return new
+    if isinstance(old, int):
+        if isinstance(new, bool) or not isinstance(new, (int, float)) or int(new) != new:
+            raise bad('an integer')
+        return int(new)
+    if isinstance(old, float):
+        if isinstance(new, bool) or not isinstance(new, (int, float)):
+            raise bad('a number')
+        return float(new)
+    if isinstance(old, str):
+        return raw if isinstance(raw, str) else str(new)
+    if isinstance(old, (list, tuple)):
+        if not isinstance(new, list):
+            raise bad('a list such as [1, 2]')
+        nums = old and all(isinstance(o, (int, float)) and not isinstance(o, bool) for o in old)
+        if nums and not all(isinstance(n, (int, float)) and not isinstance(n, bool) for n in new):
+            raise bad('a list of numbers')
+        return new
+    if isinstance(old, dict):
+        if not isinstance(new, dict):
+            raise bad('a mapping such as {A: 1}')
+        return new
+    return new
+
+
+def _pairs(set_list):
+    items = list(set_list or [])
+    pairs = []
+    i = 0
+    while i < len(items):
+        if '=' in items[i] and not items[i].startswith('='):
+            path, _, value = items[i].partition('=')
+            pairs.append((path, value))
+            i += 1
+        elif i + 1 < len(items):
+            pairs.append((items[i], items[i + 1]))
+            i += 2
+        else:
+            raise ConfigError(f'--set {items[i]}: missing value (use --set A.B.C VALUE)')
+    return pairs
+
+
+def apply_set_list(cfg, set_list):
+    """Apply ``['A.B.C', 'value', ...]`` (or ``'A.B.C=value'``) to ``cfg`` in place, type-checked."""
+    for path, raw in _pairs(set_list):
+        keys = path.split('.')
+        node, seen = cfg, []
+        for k in keys:
+            if isinstance(node, list):
+                if not k.lstrip('-').isdigit() or not -len(node) <= int(k) < len(node):
+                    raise ConfigError(f'--set {path}: {".".join(seen)} is a list of {len(node)}; '
+                                      f'{k!r} is not a valid index')
+                k = int(k)
+            elif not isinstance(node, dict) or k not in node:
+                where = '.'.join(seen) or 'the root'
+                options = list(node) if isinstance(node, dict) else []
+                raise ConfigError(f'--set {path}: unknown key {k!r} under {where}'
+                                  f'{_did_you_mean(k, options)}; keys there: {sorted(map(str, options))}')
+            parent, last = node, k
+            node = node[k]
+            seen.append(str(k))
+        parent[last] = _coerce(_parse_text(raw), node, path, raw)
+    return cfg
+
+
+def load_config(path, set_list=None, resolve=True):
+    """Load ``path`` (bases merged), fill every declared default, apply ``--set`` pairs, validate.
+
+    Returns an EasyDict. With ``resolve=False`` only the YAML (with bases) and ``--set`` are applied.
+    """
+    cfg = load_yaml(path)
+    if resolve:
+        cfg = resolve_config(cfg)
+    else:
+        cfg = EasyDict(cfg)
+    if set_list:
+        apply_set_list(cfg, set_list)
+        cfg = resolve_config(cfg) if resolve else cfg
+    return cfg
+
+
+def to_plain(obj):
+    """EasyDict/tuple tree -> plain dict/list tree (for YAML/JSON dumps and checkpoints)."""
+    if isinstance(obj, dict):
+        return {str(k): to_plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_plain(v) for v in obj]
+    if hasattr(obj, 'item') and callable(obj.item) and getattr(obj, 'ndim', 1) == 0:
+        return obj.item()
+    return obj
+
+
+def save_config(cfg, path):
+    """Write the resolved config as YAML, atomically (a crash leaves no half-written file)."""
+    path = os.path.abspath(path)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), suffix='.tmp')
+    with os.fdopen(fd, 'w') as f:
+        yaml.safe_dump(to_plain(cfg), f, sort_keys=False, default_flow_style=None)
+    os.replace(tmp, path)
+    return path
+
+
+def keys_reference(keys, prefix=''):
+    """Markdown lines documenting a ``CONFIG_KEYS`` dict (nested schemas indented by their path)."""
+    lines = []
+    for name, key in keys.items():
+        full = f'{prefix}{name}'
+        default = 'REQUIRED' if key.default is REQUIRED else repr(key.default)
+        if key.module or key.each_module:
+            default = f'config of a {key.module or key.each_module} entry'
+        extra = f' Choices: {key.choices}.' if key.choices else ''
+        lines.append(f'| `{full}` | `{default}` | {key.doc}{extra} |')
+        for sub in (key.schema, key.each):
+            if sub:
+                lines += keys_reference(sub, prefix=full + ('[].' if sub is key.each else '.'))
+    return lines

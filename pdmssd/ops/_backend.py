@@ -1,0 +1,134 @@
+"""Backend selection for pdmssd.ops: compiled extension ('ext') or pure torch ('torch').
+
+The extension ``pdmssd.ops._ext`` is optional. Import never fails because of it: when it is missing
+(or ``PDMSSD_OPS_BACKEND=torch``) every op runs its pure-torch implementation, which returns the same
+indices / values. Exactly one log line on the 'pdmssd' logger names the backend chosen at import.
+"""
+import contextlib
+import logging
+import os
+import warnings
+
+logger = logging.getLogger('pdmssd')
+
+_VALID = ('auto', 'ext', 'torch')
+
+
+class _State:
+    ext = None            # the loaded extension module, or None
+    ext_error = None      # why it could not be loaded
+    backend = 'torch'     # what CPU tensors use now
+    warned = set()        # one-time warnings already given
+    arch_ok = {}          # device -> compiled arch list usable on it
+
+
+state = _State()
+
+
+def _load():
+    requested = os.environ.get('PDMSSD_OPS_BACKEND', 'auto').strip().lower() or 'auto'
+    if requested not in _VALID:
+        raise ValueError(f"PDMSSD_OPS_BACKEND={requested!r} is not one of {_VALID}")
+    try:
+        from pdmssd.ops import _ext  # noqa: F401  (compiled by setup.py)
+        state.ext = _ext
+    except ImportError as err:  # missing .so, or an ABI mismatch after a torch upgrade
+        state.ext_error = f'{type(err).__name__}: {err}'
+    if requested == 'torch':
+        state.backend = 'torch'
+        logger.info('pdmssd.ops backend: torch (forced by PDMSSD_OPS_BACKEND=torch)')
+    elif state.ext is not None:
+        state.backend = 'ext'
+        cuda = 'CUDA kernels for ' + state.ext.cuda_arch_list() if state.ext.has_cuda() else 'no CUDA kernels'
+        logger.info('pdmssd.ops backend: ext (compiled C++ CPU kernels, %s)', cuda)
+    elif requested == 'ext':
+        raise ImportError('PDMSSD_OPS_BACKEND=ext but the compiled extension pdmssd.ops._ext could not be '
+                          f'loaded ({state.ext_error}); rebuild with `pip install -e .`')
+    else:
+        state.backend = 'torch'
+        logger.warning('pdmssd.ops backend: torch (compiled extension not available: %s; '
+                       'run `pip install -e .` to build it)', state.ext_error)
+
+
+_load()
+
+
+def available_backends():
+    """Backends usable in this process: ['torch'] or ['ext', 'torch']."""
+    return (['ext'] if state.ext is not None else []) + ['torch']
+
+
+def set_backend(name):
+    """Switch the CPU backend at run time ('ext' or 'torch'); returns the previous one.
+
+    Meant for tests and benchmarks that compare backends in one process."""
+    if name not in ('ext', 'torch'):
+        raise ValueError(f"backend must be 'ext' or 'torch', got {name!r}")
+    if name == 'ext' and state.ext is None:
+        raise RuntimeError(f'the compiled extension is not available ({state.ext_error})')
+    previous, state.backend = state.backend, name
+    return previous
+
+
+@contextlib.contextmanager
+def use_backend(name):
+    """Context manager form of :func:`set_backend`."""
+    previous = set_backend(name)
+    try:
+        yield
+    finally:
+        state.backend = previous
+
+
+def _warn_once(key, message):
+    if key not in state.warned:
+        state.warned.add(key)
+        warnings.warn(message, RuntimeWarning, stacklevel=4)
+        logger.warning(message)
+
+
+def _cuda_arch_ok(device):
+    """True if the extension holds SASS or PTX usable on this GPU (else 'no kernel image' at launch)."""
+    import torch
+    major, minor = torch.cuda.get_device_capability(device)
+    cap = major * 10 + minor
+    archs = state.ext.cuda_arch_list()  # e.g. 'sm_80;sm_90;compute_90'
+    for tok in filter(None, archs.split(';')):
+        kind, _, num = tok.partition('_')
+        num = int(num)
+        # SASS runs on the same major with minor >= its own; PTX is JIT-compiled for any newer GPU.
+        if (kind == 'sm' and num // 10 == major and num <= cap) or (kind == 'compute' and num <= cap):
+            return True
+    return False
+
+
+def use_ext(op, tensor):
+    """Decide whether ``op`` on ``tensor`` runs in the compiled extension (True) or pure torch (False)."""
+    if state.backend != 'ext':
+        if tensor.device.type == 'cuda' and state.ext is None:
+            _warn_once('noext-cuda', f'pdmssd.ops: compiled extension not available ({state.ext_error}); CUDA '
+                                     'tensors use the pure-torch ops on the GPU (slower)')
+        return False
+    if tensor.device.type == 'cpu':
+        return True
+    if tensor.device.type == 'cuda':
+        ext = state.ext
+        if not ext.has_cuda():
+            _warn_once('nocuda', 'pdmssd.ops: the extension was built without CUDA kernels; CUDA tensors use '
+                                 'the pure-torch ops on the GPU (slower). Rebuild with FORCE_CUDA=1 and '
+                                 'TORCH_CUDA_ARCH_LIST set for your GPU.')
+            return False
+        if op not in ext.cuda_ops():
+            _warn_once('nocuda:' + op, f'pdmssd.ops.{op}: no CUDA kernel, using the pure-torch op on the GPU')
+            return False
+        dev = str(tensor.device)
+        if dev not in state.arch_ok:
+            state.arch_ok[dev] = _cuda_arch_ok(tensor.device)
+            if not state.arch_ok[dev]:
+                import torch
+                cap = '.'.join(map(str, torch.cuda.get_device_capability(tensor.device)))
+                _warn_once('arch:' + dev, f'pdmssd.ops: the extension was compiled for {ext.cuda_arch_list()} but '
+                                          f'this GPU is sm {cap} ("no kernel image is available"); using the '
+                                          f'pure-torch ops. Rebuild with TORCH_CUDA_ARCH_LIST="{cap}" pip install -e .')
+        return state.arch_ok[dev]
+    return False
