@@ -5,6 +5,7 @@ The extension ``pdmssd.ops._ext`` is optional. Import never fails because of it:
 indices / values. Exactly one log line on the 'pdmssd' logger names the backend chosen at import.
 """
 import contextlib
+import importlib
 import logging
 import os
 import warnings
@@ -30,8 +31,7 @@ def _load():
     if requested not in _VALID:
         raise ValueError(f"PDMSSD_OPS_BACKEND={requested!r} is not one of {_VALID}")
     try:
-        from pdmssd.ops import _ext  # noqa: F401  (compiled by setup.py)
-        state.ext = _ext
+        state.ext = importlib.import_module('pdmssd.ops._ext')  # compiled by setup.py
     except ImportError as err:  # missing .so, or an ABI mismatch after a torch upgrade
         state.ext_error = f'{type(err).__name__}: {err}'
     if requested == 'torch':

@@ -152,7 +152,8 @@ def annos_to_lines(annos, with_score=None, decimals=None):
         decimals: digits after the point for the float fields; default 2 (the GT style) for
             15-column output and 4 for 16-column output (results files; the score always gets 4).
     DontCare rows whose sentinel values are integral are written the way the KITTI files spell
-    them (``DontCare -1 -1 -10 x1 y1 x2 y2 -1 -1 -1 -1000 -1000 -1000 -10``).
+    them (``DontCare -1 -1 -10 x1 y1 x2 y2 -1 -1 -1 -1000 -1000 -1000 -10``); a truncation of
+    exactly -1 (result files) is written as ``-1`` too.
     """
     k = check_annos(annos, where='write_label')
     score = np.asarray(annos['score'], dtype=np.float64).reshape(-1) if 'score' in annos else None
@@ -186,7 +187,9 @@ def annos_to_lines(annos, with_score=None, decimals=None):
             return fmt % x
 
         h, w, l = dims[i, 1], dims[i, 2], dims[i, 0]
-        parts = [name, f(trunc[i], True), '%d' % int(round(occ[i])), f(alpha[i], True)]
+        # truncated -1 is a sentinel (DontCare rows, result files) and is written as "-1"
+        parts = [name, '-1' if trunc[i] == -1 else f(trunc[i], True), '%d' % int(round(occ[i])),
+                 f(alpha[i], True)]
         parts += [f(x) for x in bbox[i]]
         parts += [f(h, True), f(w, True), f(l, True)]
         parts += [f(x, True) for x in loc[i]]

@@ -1,0 +1,1 @@
+"""Box coder, target assignment, losses and post-processing shared by the point heads."""

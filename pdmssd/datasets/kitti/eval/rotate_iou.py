@@ -52,6 +52,8 @@ def _clip_area(subj, clip, buf_a, buf_b):
         ez = clip[(e + 1) % 4, 1] - z0
         m = 0
         for k in range(n):
+            if m > dst.shape[0] - 2:
+                break  # cannot happen for convex input; guards the buffer against rounding noise
             px = src[k, 0]
             pz = src[k, 1]
             qx = src[(k + 1) % n, 0]
@@ -111,8 +113,9 @@ def _rot_inter_matrix(boxes, qboxes):
     out = np.zeros((n, k), dtype=np.float64)
     ca = np.empty((4, 2))
     cb = np.empty((4, 2))
-    buf_a = np.empty((32, 2))  # worst case with rounding: 4 -> 6 -> 9 -> 14 -> 21 vertices
-    buf_b = np.empty((32, 2))  # worst case with rounding: 4 -> 6 -> 9 -> 14 -> 21 vertices
+    # clipping adds at most one vertex per edge (4 -> 8); 32 leaves room for rounding noise
+    buf_a = np.empty((32, 2))
+    buf_b = np.empty((32, 2))
     for i in range(n):
         for j in range(k):
             out[i, j] = _rot_inter(boxes[i], qboxes[j], ca, cb, buf_a, buf_b)
@@ -138,8 +141,8 @@ def _iou3d_matrix(boxes, qboxes):
     out = np.zeros((n, k), dtype=np.float64)
     ca = np.empty((4, 2))
     cb = np.empty((4, 2))
-    buf_a = np.empty((32, 2))  # worst case with rounding: 4 -> 6 -> 9 -> 14 -> 21 vertices
-    buf_b = np.empty((32, 2))  # worst case with rounding: 4 -> 6 -> 9 -> 14 -> 21 vertices
+    buf_a = np.empty((32, 2))
+    buf_b = np.empty((32, 2))
     a = np.empty(5)
     b = np.empty(5)
     for i in range(n):

@@ -1,0 +1,30 @@
+// pdmssd.ops._ext: declarations shared by the CPU (.cpp) and CUDA (.cu) kernels.
+// Python-side wrappers (pdmssd/ops/*.py) validate shapes, dtypes and devices and handle empty inputs,
+// so the kernels below receive contiguous, non-empty tensors.
+#pragma once
+#include <torch/extension.h>
+#include <tuple>
+
+#define PDMSSD_CHECK_INPUT(x) TORCH_CHECK((x).is_contiguous(), #x " must be contiguous")
+
+// ---- CPU ----
+at::Tensor fps_cpu(const at::Tensor& xyz, int64_t npoint);
+std::tuple<at::Tensor, at::Tensor> ball_query_cpu(double r2, int64_t nsample, const at::Tensor& xyz,
+                                                  const at::Tensor& new_xyz);
+at::Tensor gather_forward_cpu(const at::Tensor& features, const at::Tensor& idx);
+at::Tensor gather_backward_cpu(const at::Tensor& grad_out, const at::Tensor& idx, int64_t n);
+at::Tensor topk_indices_cpu(const at::Tensor& scores, int64_t k);
+at::Tensor points_in_boxes_cpu(const at::Tensor& points, const at::Tensor& params);
+at::Tensor boxes_iou_cpu(const at::Tensor& ca, const at::Tensor& cb, const at::Tensor& za, const at::Tensor& zb,
+                         bool three_d);
+at::Tensor nms_bev_cpu(const at::Tensor& corners, double thresh);
+
+#ifdef PDMSSD_WITH_CUDA
+// ---- CUDA ----
+at::Tensor fps_cuda(const at::Tensor& xyz, int64_t npoint);
+std::tuple<at::Tensor, at::Tensor> ball_query_cuda(double r2, int64_t nsample, const at::Tensor& xyz,
+                                                   const at::Tensor& new_xyz);
+at::Tensor gather_forward_cuda(const at::Tensor& features, const at::Tensor& idx);
+at::Tensor gather_backward_cuda(const at::Tensor& grad_out, const at::Tensor& idx, int64_t n);
+at::Tensor points_in_boxes_cuda(const at::Tensor& points, const at::Tensor& params);
+#endif

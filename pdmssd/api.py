@@ -1,0 +1,299 @@
+"""Predict API: run a trained (or freshly initialised) detector on raw point clouds, no dataset infos needed.
+
+    from pdmssd.api import Detector
+    det = Detector('cfgs/kitti_models/pdm_ssd.yaml', ckpt='output/.../checkpoint_epoch_80.pth', device='cpu')
+    out = det.predict(points)            # (N, 3+C) numpy array, or a .bin / .npy / .pcd path
+    out['boxes'], out['scores'], out['labels'], out['names']
+
+Test-time processing is the dataset's own (``DATA_CONFIG``): point feature selection, the point-cloud-range
+mask and the deterministic sampling to the configured point count, run through DATA's
+``DatasetTemplate.prepare_data`` with the per-frame test RNG (``TEST_SEED`` + crc32 of the frame id), so a
+frame gives the same boxes here, in ``tools/test.py`` and on every call.
+"""
+import logging
+import os
+import warnings
+
+import numpy as np
+import torch
+
+from pdmssd.config import ConfigError, load_config, resolve_config
+from pdmssd.utils.point_io import read_points
+
+__all__ = ['Detector', 'empty_prediction', 'prediction_to_kitti_annos', 'lidar_only_calibration']
+
+logger = logging.getLogger('pdmssd.api')
+
+
+def empty_prediction(frame_id='000000', num_points=0):
+    """A prediction dict with K = 0 (same keys and dtypes as :meth:`Detector.predict`)."""
+    return {'boxes': np.zeros((0, 7), np.float32), 'scores': np.zeros(0, np.float32),
+            'labels': np.zeros(0, np.int64), 'names': np.zeros(0, dtype='<U16'), 'frame_id': str(frame_id),
+            'num_points': int(num_points)}
+
+
+class _InferenceFrames:
+    """DATA's test-time pipeline for in-memory frames: a ``DatasetTemplate`` without infos or files.
+
+    The dataset class named by ``DATA_CONFIG.DATASET`` is asked for its ``CONFIG_KEYS`` so that its
+    whole ``DATA_CONFIG`` validates, but only the template's ``prepare_data`` (encode -> process) runs.
+    """
+
+    def __init__(self, data_cfg, class_names):
+        from pdmssd.datasets.dataset_template import DatasetTemplate
+        from pdmssd.registry import DATASETS
+        keys = DATASETS.get(data_cfg['DATASET']).CONFIG_KEYS
+
+        class Frames(DatasetTemplate):
+            CONFIG_KEYS = keys
+
+        cfg = dict(data_cfg)
+        # A frame with no point in range must reach us as an error (then: 0 predictions), not as a dummy point.
+        cfg['EMPTY_FRAME_POLICY'] = 'error'
+        self.template = Frames(cfg, class_names, training=False, root_path=os.getcwd())
+
+    def prepare(self, points, frame_id, gt_boxes=None, gt_names=None):
+        """Returns the processed per-frame dict, or None when no point is left in range."""
+        t = self.template
+        data = {'frame_id': str(frame_id), 'points': points}
+        if gt_boxes is not None:
+            data['gt_boxes'] = np.asarray(gt_boxes, np.float32).reshape(-1, 7)
+            data['gt_names'] = np.asarray(gt_names).astype(str)
+        try:
+            return t.prepare_data(data, t.frame_rng(frame_id))
+        except ValueError as err:
+            if 'no point left' in str(err):
+                return None
+            raise
+
+
+class Detector:
+    """A detector ready for inference.
+
+    Args:
+        cfg_file: model YAML (``cfgs/kitti_models/*.yaml``). None: use the config stored in ``ckpt``.
+        ckpt: checkpoint written by ``tools/train.py`` (``model_state``; a bare state dict works too).
+            None: random initial weights (for tests / smoke runs), with a warning.
+        device: ``'cpu'``, ``'cuda'`` or ``'cuda:N'``.
+        set_list: ``--set`` style overrides, e.g. ``['MODEL.POST_PROCESSING.SCORE_THRESH', '0.3']``.
+        score_thresh: extra score threshold applied after the model's post-processing (None: keep all).
+
+    Attributes: ``cfg``, ``model`` (eval mode), ``class_names``, ``point_cloud_range`` (6,) float32,
+    ``num_point_features``, ``src_num_features`` (columns an input array should have).
+    """
+
+    def __init__(self, cfg_file=None, ckpt=None, device='cpu', set_list=None, score_thresh=None):
+        from pdmssd.models import build_detector
+        from pdmssd.train.checkpoint import load_checkpoint_file, load_model_state
+        self.device = self._check_device(device)
+        state = ckpt_cfg = None
+        if ckpt is not None:
+            blob = load_checkpoint_file(os.fspath(ckpt))
+            state = blob.get('model_state', blob) if isinstance(blob, dict) else None
+            if not isinstance(state, dict):
+                raise ValueError(f'{ckpt}: not a pdmssd checkpoint (no model_state dict)')
+            ckpt_cfg = blob.get('cfg') if isinstance(blob, dict) else None
+        if cfg_file is not None:
+            self.cfg = load_config(os.fspath(cfg_file), set_list)
+        elif ckpt_cfg is not None:
+            self.cfg = resolve_config(ckpt_cfg)
+            if set_list:
+                from pdmssd.config import apply_set_list
+                self.cfg = resolve_config(apply_set_list(self.cfg, set_list))
+        else:
+            raise ConfigError('Detector: give cfg_file, or a checkpoint that stores its config (cfg)')
+        self.class_names = list(self.cfg.CLASS_NAMES)
+        self.frames = _InferenceFrames(self.cfg.DATA_CONFIG, self.class_names)
+        tpl = self.frames.template
+        self.point_cloud_range = tpl.point_cloud_range
+        self.num_point_features = tpl.num_point_features
+        self.src_num_features = tpl.point_feature_encoder.src_num_features
+        self.src_feature_list = list(tpl.point_feature_encoder.src_feature_list)
+        self.model = build_detector(self.cfg.MODEL, num_class=len(self.class_names), dataset=None,
+                                    num_point_features=self.num_point_features,
+                                    point_cloud_range=self.point_cloud_range, class_names=self.class_names)
+        if state is not None:
+            load_model_state(self.model, state, strict_shapes=True, source=os.fspath(ckpt))
+        else:
+            warnings.warn('Detector: no checkpoint given, the model has random initial weights', stacklevel=2)
+        self.checkpoint = None if ckpt is None else os.fspath(ckpt)
+        self.model.to(self.device).eval()
+        self.score_thresh = score_thresh
+
+    @staticmethod
+    def _check_device(device):
+        dev = torch.device(device)
+        if dev.type == 'cuda' and not torch.cuda.is_available():
+            raise RuntimeError(f"Detector: device {device!r} requested but torch has no CUDA here "
+                               f"(torch {torch.__version__}); use device='cpu'")
+        return dev
+
+    # ------------------------------------------------------------------------------------------- input
+    def load_points(self, source):
+        """A file path or an (N, 3+C) array -> (N, src_num_features) float32 (columns adapted, see below).
+
+        Fewer columns than the dataset's ``src_feature_list`` (e.g. an x, y, z-only .pcd): the missing
+        features are filled with 0 and a warning says so. More columns: the extra ones are dropped, with a
+        warning. Rows with NaN/inf are dropped (warning).
+        """
+        if isinstance(source, (str, os.PathLike)):
+            name = os.fspath(source)
+            pts = read_points(name, num_features=self.src_num_features)
+        else:
+            name = 'points'
+            pts = source.detach().cpu().numpy() if hasattr(source, 'detach') else np.asarray(source)
+        if pts.ndim != 2 or pts.shape[1] < 3:
+            raise ValueError(f'{name}: expected points of shape (N, 3+C), got {pts.shape}')
+        if not np.issubdtype(pts.dtype, np.number):
+            raise ValueError(f'{name}: expected a numeric array, got dtype {pts.dtype}')
+        pts = np.asarray(pts, dtype=np.float32)
+        want = self.src_num_features
+        if pts.shape[1] < want:
+            warnings.warn(f'{name}: {pts.shape[1]} columns, the model reads {want} ({self.src_feature_list}); '
+                          f'filling {self.src_feature_list[pts.shape[1]:]} with 0', stacklevel=2)
+            pts = np.concatenate([pts, np.zeros((len(pts), want - pts.shape[1]), np.float32)], axis=1)
+        elif pts.shape[1] > want:
+            warnings.warn(f'{name}: {pts.shape[1]} columns, the model reads the first {want} '
+                          f'({self.src_feature_list}); dropping the rest', stacklevel=2)
+            pts = pts[:, :want]
+        finite = np.isfinite(pts).all(axis=1)
+        if not finite.all():
+            warnings.warn(f'{name}: dropped {int((~finite).sum())} of {len(pts)} points with NaN/inf', stacklevel=2)
+            pts = pts[finite]
+        return np.ascontiguousarray(pts)
+
+    # ------------------------------------------------------------------------------------------- predict
+    def predict(self, points, frame_id=None, gt_boxes=None, gt_names=None, return_batch_dict=False):
+        """Detect objects in one point cloud.
+
+        Args:
+            points: (N, 3+C) array (LiDAR frame, x forward) or a ``.bin``/``.npy``/``.pcd`` path.
+            frame_id: name of the frame (seeds the test-time sampling; default: file stem or ``'000000'``).
+            gt_boxes, gt_names: optional (M, 7) LiDAR GT boxes and names, only carried into the batch_dict
+                (for pictures: the PDM-SSD GT heatmap); they do not change the predictions.
+            return_batch_dict: also return the model's batch_dict (tensors, e.g. the PDM neck's maps).
+        Returns:
+            dict of numpy arrays ``boxes`` (K, 7) LiDAR x, y, z, dx, dy, dz, heading; ``scores`` (K,);
+            ``labels`` (K,) int64, 1-based into ``class_names``; ``names`` (K,) str; plus ``frame_id`` and
+            ``num_points`` (points in range). Sorted by descending score. ``(pred, batch_dict)`` with
+            ``return_batch_dict`` (batch_dict None when no point is in range).
+        """
+        if frame_id is None:
+            frame_id = (os.path.splitext(os.path.basename(os.fspath(points)))[0]
+                        if isinstance(points, (str, os.PathLike)) else '000000')
+        out = self._run([(points, frame_id, gt_boxes, gt_names)], return_batch_dict)
+        return out[0] if return_batch_dict else out[0][0]
+
+    def predict_batch(self, items, frame_ids=None, batch_size=4):
+        """Predict a list of point clouds (arrays or paths), ``batch_size`` frames per forward pass.
+
+        Returns a list of prediction dicts (see :meth:`predict`), in input order.
+        """
+        items = list(items)
+        if frame_ids is None:
+            frame_ids = [os.path.splitext(os.path.basename(os.fspath(p)))[0] if isinstance(p, (str, os.PathLike))
+                         else f'{i:06d}' for i, p in enumerate(items)]
+        if len(frame_ids) != len(items):
+            raise ValueError(f'predict_batch: {len(items)} point clouds but {len(frame_ids)} frame ids')
+        results = []
+        for s in range(0, len(items), max(1, int(batch_size))):
+            chunk = [(p, f, None, None) for p, f in zip(items[s:s + batch_size], frame_ids[s:s + batch_size])]
+            results += [r for r, _ in self._run(chunk, False)]
+        return results
+
+    @torch.no_grad()
+    def _run(self, frames, keep_batch):
+        from pdmssd.models import load_data_to_device
+        prepared, counts = [], []
+        for points, frame_id, gt_boxes, gt_names in frames:
+            pts = self.load_points(points)
+            data = self.frames.prepare(pts, frame_id, gt_boxes, gt_names)
+            if data is None:
+                warnings.warn(f'frame {frame_id}: no point inside the point cloud range '
+                              f'{self.point_cloud_range.tolist()} ({len(pts)} points given): 0 predictions',
+                              stacklevel=4)
+            prepared.append(data)
+            counts.append(0 if data is None else self._points_in_range(pts))
+        live = [i for i, d in enumerate(prepared) if d is not None]
+        results = [(empty_prediction(f[1]), None) for f in frames]
+        if not live:
+            return results
+        batch = self.frames.template.collate_batch([prepared[i] for i in live])
+        load_data_to_device(batch, self.device)
+        pred_dicts, _ = self.model(batch)
+        for j, i in enumerate(live):
+            res = self._to_numpy_prediction(pred_dicts[j], frames[i][1], counts[i])
+            results[i] = (res, batch if keep_batch else None)
+        return results
+
+    def _points_in_range(self, pts):
+        r = self.point_cloud_range
+        return int(((pts[:, 0] >= r[0]) & (pts[:, 0] <= r[3]) & (pts[:, 1] >= r[1]) & (pts[:, 1] <= r[4])).sum())
+
+    def _to_numpy_prediction(self, pd, frame_id, num_points):
+        boxes = pd['pred_boxes'].detach().cpu().numpy().reshape(-1, 7).astype(np.float32)
+        scores = pd['pred_scores'].detach().cpu().numpy().reshape(-1).astype(np.float32)
+        labels = pd['pred_labels'].detach().cpu().numpy().reshape(-1).astype(np.int64)
+        keep = np.ones(len(scores), bool) if self.score_thresh is None else scores >= self.score_thresh
+        order = np.argsort(-scores[keep], kind='stable')
+        boxes, scores, labels = boxes[keep][order], scores[keep][order], labels[keep][order]
+        if len(labels) and (labels.min() < 1 or labels.max() > len(self.class_names)):
+            raise RuntimeError(f'frame {frame_id}: model returned labels outside 1..{len(self.class_names)}: '
+                               f'{np.unique(labels).tolist()}')
+        names = np.array(self.class_names)[labels - 1] if len(labels) else np.zeros(0, dtype='<U16')
+        return {'boxes': boxes, 'scores': scores, 'labels': labels, 'names': names.astype(str),
+                'frame_id': str(frame_id), 'num_points': int(num_points)}
+
+    # ------------------------------------------------------------------------------------------- PDM maps
+    def pdm_maps(self, batch_dict, index=0):
+        """The PDM-SSD figure grids of frame ``index`` from a batch_dict returned with ``return_batch_dict``.
+
+        Adds the sparse GT heatmap (computed by the neck's own target code) when the batch carries GT boxes.
+        Returns None for models without a neck output (IA-SSD; PDM-SSD in auxiliary mode at inference).
+        """
+        from pdmssd.vis.pdm_figure import PDM_BATCH_KEYS, pdm_maps_from_batch
+        if batch_dict is None:
+            return None
+        neck = getattr(self.model, 'neck', None)
+        if neck is not None and hasattr(neck, 'heatmap_targets') and 'gt_boxes' in batch_dict \
+                and PDM_BATCH_KEYS['coverage'] in batch_dict:
+            with torch.no_grad():
+                batch_dict[PDM_BATCH_KEYS['gt_heatmap']] = neck.heatmap_targets(batch_dict)
+        return pdm_maps_from_batch(batch_dict, index)
+
+
+# ----------------------------------------------------------------------------------------- KITTI output
+def lidar_only_calibration():
+    """Calibration for frames without one: rect camera = LiDAR axes swapped (x_cam = -y, y_cam = -z,
+    z_cam = x), identity R0, and a P2 with KITTI-like intrinsics (only used for the 2D box columns)."""
+    from pdmssd.datasets.kitti.calibration import Calibration
+    v2c = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0]], dtype=np.float64)
+    p2 = np.array([[721.5, 0, 609.6, 0], [0, 721.5, 172.9, 0], [0, 0, 1, 0]], dtype=np.float64)
+    return Calibration(p2, np.eye(3), v2c, source='<lidar-only>')
+
+
+def prediction_to_kitti_annos(pred, calib=None, image_shape=None):
+    """Prediction dict -> KITTI label annos (``kitti_label.write_label`` input, with scores).
+
+    With ``calib`` (a KITTI frame): boxes go to the rectified camera frame, the 2D ``bbox`` is the projected
+    box clipped to ``image_shape`` (H, W). Without (``LiDAR-only form``): :func:`lidar_only_calibration`
+    defines the camera frame, and ``bbox`` is written as ``0 0 50 50`` (the KITTI metric drops boxes lower
+    than 25 px, so a fixed tall box keeps every detection in a LiDAR-only evaluation); truncation and
+    occlusion are 0.
+    """
+    from pdmssd.utils import box_utils
+    boxes = np.asarray(pred['boxes'], np.float64).reshape(-1, 7)
+    n = len(boxes)
+    cam = box_utils.boxes3d_lidar_to_kitti_camera(boxes, calib or lidar_only_calibration()) if n \
+        else np.zeros((0, 7))
+    if calib is not None and n:
+        bbox = np.asarray(box_utils.boxes3d_kitti_camera_to_imageboxes(cam, calib, image_shape=image_shape),
+                          np.float64)
+    else:
+        bbox = np.tile(np.array([0.0, 0.0, 50.0, 50.0]), (n, 1))
+    cam[:, 6] = (cam[:, 6] + np.pi) % (2 * np.pi) - np.pi            # KITTI wants ry, alpha in [-pi, pi)
+    alpha = cam[:, 6] - np.arctan2(cam[:, 0], cam[:, 2]) if n else np.zeros(0)
+    alpha = (alpha + np.pi) % (2 * np.pi) - np.pi
+    return {'name': np.asarray(pred['names']).astype(str), 'truncated': np.zeros(n), 'occluded': np.zeros(n),
+            'alpha': alpha, 'bbox': bbox.reshape(-1, 4), 'dimensions': cam[:, 3:6], 'location': cam[:, 0:3],
+            'rotation_y': cam[:, 6], 'score': np.asarray(pred['scores'], np.float64)}

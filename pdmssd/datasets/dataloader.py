@@ -1,0 +1,69 @@
+"""``build_dataloader`` and the per-worker RNG initialisation."""
+import math
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, DistributedSampler, Sampler, get_worker_info
+
+from pdmssd.registry import DATASETS
+
+__all__ = ['build_dataloader', 'worker_init_fn', 'OrderedDistributedSampler']
+
+
+def worker_init_fn(worker_id):
+    """Give the worker's dataset copy its own stream from (seed, rank, worker id, epoch); also seed the
+    worker's global numpy RNG from torch's per-worker seed (for third-party code that uses it)."""
+    info = get_worker_info()
+    np.random.seed(int(torch.initial_seed()) % (2 ** 32))
+    if info is not None and hasattr(info.dataset, 'reseed'):
+        info.dataset.reseed(worker_id)
+
+
+class OrderedDistributedSampler(Sampler):
+    """Evaluation sharding without padding: rank r gets indices r, r+W, r+2W, ... (no duplicates,
+    unlike torch's DistributedSampler, which would count padded frames twice in the metric)."""
+
+    def __init__(self, dataset, num_replicas=None, rank=None):
+        import torch.distributed as dist
+        self.num_replicas = num_replicas if num_replicas is not None else dist.get_world_size()
+        self.rank = rank if rank is not None else dist.get_rank()
+        self.total = len(dataset)
+
+    def __iter__(self):
+        return iter(range(self.rank, self.total, self.num_replicas))
+
+    def __len__(self):
+        return max(0, math.ceil((self.total - self.rank) / self.num_replicas))
+
+    def set_epoch(self, epoch):
+        pass
+
+
+def build_dataloader(dataset_cfg, class_names, batch_size, dist=False, root_path=None, workers=4, training=True,
+                     seed=None, total_epochs=0, logger=None, drop_last=False):
+    """Build ``(dataset, dataloader, sampler)`` (OpenPCDet signature).
+
+    The dataset class is ``DATASETS.get(dataset_cfg.DATASET)``. Training shuffles (DistributedSampler
+    when ``dist``); evaluation keeps the infos order (OrderedDistributedSampler when ``dist``).
+    ``seed`` seeds both the shuffling and the augmentation streams; call ``dataset.set_epoch(e)`` and
+    ``sampler.set_epoch(e)`` before each epoch. ``total_epochs`` is accepted for OpenPCDet
+    compatibility and unused.
+    """
+    if 'DATASET' not in dataset_cfg:
+        raise KeyError(f"DATA_CONFIG has no 'DATASET' key; available datasets: {DATASETS.keys()}")
+    dataset = DATASETS.get(dataset_cfg['DATASET'])(dataset_cfg, class_names=class_names, training=training,
+                                                   root_path=root_path, logger=logger, seed=seed)
+    if dist:
+        sampler = (DistributedSampler(dataset, shuffle=True, seed=0 if seed is None else int(seed))
+                   if training else OrderedDistributedSampler(dataset))
+    else:
+        sampler = None
+    generator = None
+    if seed is not None:
+        generator = torch.Generator()
+        generator.manual_seed(int(seed))
+    loader = DataLoader(dataset, batch_size=batch_size, pin_memory=False, num_workers=workers,
+                        shuffle=(sampler is None) and training, collate_fn=dataset.collate_batch,
+                        drop_last=drop_last and training, sampler=sampler, timeout=0,
+                        worker_init_fn=worker_init_fn, generator=generator)
+    return dataset, loader, sampler

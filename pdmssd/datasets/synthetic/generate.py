@@ -1,0 +1,112 @@
+"""Generate a synthetic KITTI-format dataset (scene sampling -> ray casting -> labels -> files).
+
+Determinism: frame ``i`` of split ``training`` / ``testing`` draws all its randomness from
+``numpy.random.default_rng(SeedSequence([seed, split_code, i]))`` (split_code 0 / 1), so a frame
+does not depend on the other frames, on the worker count or on the order of generation.
+"""
+import os
+import time
+from dataclasses import dataclass
+from multiprocessing import get_context
+
+import numpy as np
+
+from .camera import rect_plane, render_image, sample_camera
+from .labels import compute_labels
+from .scene import sample_scene
+from .sensor import LidarModel
+from .writer import frame_id, write_frame, write_image_sets
+
+SPLIT_CODES = {'training': 0, 'testing': 1}
+
+
+@dataclass
+class Frame:
+    """One generated frame: ``scene``, ``scan`` (:class:`.sensor.ScanResult`), ``calib``,
+    ``image_shape`` (H, W), ``annos`` (label dict), ``boxes_lidar`` (K, 7) and ``obj_index`` (K,)
+    of the labelled (non-DontCare) rows, ``plane`` (4,) rect road plane."""
+    scene: object
+    scan: object
+    calib: object
+    image_shape: tuple
+    annos: dict
+    boxes_lidar: np.ndarray
+    obj_index: np.ndarray
+    plane: np.ndarray
+
+
+def frame_rng(seed, split, index):
+    """The numpy Generator of one frame (see module docstring)."""
+    if split not in SPLIT_CODES:
+        raise ValueError(f'split must be one of {sorted(SPLIT_CODES)}, got {split!r}')
+    return np.random.default_rng(np.random.SeedSequence([int(seed), SPLIT_CODES[split], int(index)]))
+
+
+def generate_frame(seed, index, split='training', lidar=None, scene=None, calib=None, image_shape=None):
+    """Build one frame in memory.
+
+    ``scene`` / ``calib`` / ``image_shape`` override the random draws (controlled test scenes).
+    """
+    rng = frame_rng(seed, split, index)
+    lidar = lidar or LidarModel()
+    if calib is None:
+        calib, shape = sample_camera(rng)
+        image_shape = image_shape or shape
+    elif image_shape is None:
+        image_shape = (375, 1242)
+    if scene is None:
+        scene = sample_scene(rng, mount_height=lidar.mount_height)
+    scan = lidar.scan(scene, rng)
+    annos, boxes, idx = compute_labels(scene, scan, calib, image_shape)
+    return Frame(scene, scan, calib, tuple(image_shape), annos, boxes, idx, rect_plane(scene.ground, calib))
+
+
+def _work(job):
+    root, split, index, seed, num_columns = job
+    t0 = time.perf_counter()
+    fr = generate_frame(seed, index, split, lidar=LidarModel(num_columns=num_columns))
+    img = render_image(fr.scan.points, fr.calib, fr.image_shape)
+    write_frame(os.path.join(root, split), frame_id(index), fr.scan.points, fr.calib, img, fr.plane,
+                fr.annos if split == 'training' else None)
+    n_fov = int(fr.calib.fov_flag(fr.scan.points, fr.image_shape).sum())
+    return split, index, len(fr.scan.points), n_fov, len(fr.annos['name']), time.perf_counter() - t0
+
+
+def generate_dataset(out, num_train, num_val, seed=0, num_test=0, workers=1, num_columns=2048, log=None):
+    """Write a synthetic KITTI dataset to ``out``.
+
+    training/ holds frames 0 .. num_train + num_val - 1 (ImageSets/train.txt = the first num_train,
+    val.txt = the rest); testing/ holds frames 0 .. num_test - 1 (test.txt). Returns a dict of
+    statistics (frames, seconds, mean points per frame and in the camera FOV, labelled rows).
+    """
+    for name, v in (('num_train', num_train), ('num_val', num_val), ('num_test', num_test)):
+        if int(v) < 0:
+            raise ValueError(f'{name} must be >= 0, got {v}')
+    if int(workers) < 1:
+        raise ValueError(f'workers must be >= 1, got {workers}')
+    n_training = int(num_train) + int(num_val)
+    jobs = [(out, 'training', i, seed, num_columns) for i in range(n_training)]
+    jobs += [(out, 'testing', i, seed, num_columns) for i in range(int(num_test))]
+    os.makedirs(out, exist_ok=True)
+    write_image_sets(out, [frame_id(i) for i in range(num_train)],
+                     [frame_id(i) for i in range(num_train, n_training)],
+                     [frame_id(i) for i in range(int(num_test))])
+    t0 = time.perf_counter()
+    results = []
+    if workers == 1 or len(jobs) <= 1:
+        for j in jobs:
+            results.append(_work(j))
+            if log:
+                log(results[-1])
+    else:
+        # 'spawn' avoids forking a process that may hold torch/OpenMP threads
+        with get_context('spawn').Pool(int(workers)) as pool:
+            for r in pool.imap_unordered(_work, jobs, chunksize=max(1, len(jobs) // (8 * workers))):
+                results.append(r)
+                if log:
+                    log(r)
+    elapsed = time.perf_counter() - t0
+    pts = np.array([r[2] for r in results]) if results else np.zeros(1)
+    fov = np.array([r[3] for r in results]) if results else np.zeros(1)
+    return {'frames': len(results), 'seconds': elapsed, 'mean_points': float(pts.mean()),
+            'mean_points_fov': float(fov.mean()), 'labels': int(sum(r[4] for r in results))}

@@ -1,0 +1,323 @@
+"""Random street scenes for the synthetic KITTI generator.
+
+A scene is a ground surface (gently sloped plane + centimetre bumps, painted as road / lane
+markings / sidewalk / terrain) and a list of :class:`SceneObject` s in the LiDAR frame: labelled
+candidates (Car, Van, Truck, Pedestrian, Cyclist, Misc) and unlabelled distractors (building
+facades, fences, poles with signs, trees and bushes). Objects stand on the ground and never
+overlap in bird's-eye view (oriented-rectangle separating-axis test with a margin).
+
+The street runs roughly along LiDAR +x (yaw within +-0.15 rad); the ego vehicle is in one of its
+lanes. Most objects are placed ahead (the camera looks along +x), a quarter behind or beside.
+"""
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import shapes
+from .shapes import Primitives, rot_zyx
+
+
+@dataclass
+class Ground:
+    """Ground surface ``z = a x + b y + c + sum_k amp_k sin(k_k . (x, y) + phase_k)`` (LiDAR frame)
+    and its paint (road, lane markings, sidewalk, terrain) for the reflectance model."""
+    plane: np.ndarray                  # (3,) a, b, c
+    bump_k: np.ndarray                 # (K, 2)
+    bump_phase: np.ndarray             # (K,)
+    bump_amp: np.ndarray               # (K,)
+    road_yaw: float = 0.0
+    ego_u: float = 0.0                 # lateral position of the sensor in the road frame
+    road_half: float = 5.0
+    lane_width: float = 3.5
+    sidewalk: float = 2.5
+    asphalt: float = 0.2
+    concrete: float = 0.35
+    terrain: float = 0.25
+
+    def height(self, xy):
+        """(N,) ground z at (N, 2) points (plane + bumps)."""
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        z = xy @ self.plane[:2] + self.plane[2]
+        ph = xy @ self.bump_k.T + self.bump_phase
+        return z + np.sin(ph) @ self.bump_amp
+
+    def road_coords(self, xy):
+        """(s, u): along-road and lateral road coordinates of (N, 2) LiDAR points."""
+        c, s = math.cos(self.road_yaw), math.sin(self.road_yaw)
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        return xy[:, 0] * c + xy[:, 1] * s, -xy[:, 0] * s + xy[:, 1] * c + self.ego_u
+
+    def to_xy(self, s_coord, u):
+        c, s = math.cos(self.road_yaw), math.sin(self.road_yaw)
+        du = u - self.ego_u
+        return np.array([s_coord * c - du * s, s_coord * s + du * c])
+
+    def albedo(self, xy, rng):
+        """(N,) ground albedo at (N, 2) points, with per-point texture noise."""
+        s, u = self.road_coords(xy)
+        au = np.abs(u)
+        alb = np.where(au <= self.road_half, self.asphalt,
+                       np.where(au <= self.road_half + self.sidewalk, self.concrete, self.terrain))
+        edge = np.abs(au - (self.road_half - 0.3)) < 0.08
+        k = (u + self.road_half) / self.lane_width
+        lane_line = (np.abs(k - np.round(k)) * self.lane_width < 0.07) & (au < self.road_half - 1.0) \
+            & (np.mod(s, 9.0) < 3.0)
+        alb = np.where(edge | lane_line, 0.75, alb)
+        return np.clip(alb + rng.normal(0, 0.04, size=alb.shape), 0.01, 1.0)
+
+    def lidar_plane(self):
+        """(4,) (nx, ny, nz, d) of the mean plane n . p + d = 0, unit normal pointing up."""
+        a, b, c = self.plane
+        n = np.array([-a, -b, 1.0])
+        k = np.linalg.norm(n)
+        return np.array([n[0], n[1], n[2], -c]) / k
+
+
+@dataclass
+class SceneObject:
+    """One object. ``name`` is a KITTI class for label candidates and None for distractors;
+    ``box`` the LiDAR box (x, y, z centre, dx, dy, dz, heading); ``prims`` its primitives in the
+    LiDAR frame."""
+    name: object
+    box: np.ndarray
+    prims: Primitives
+
+
+@dataclass
+class Scene:
+    ground: Ground
+    objects: list = field(default_factory=list)
+
+    def primitive_arrays(self):
+        """(dict of stacked primitive arrays, (P,) int32 group ids), objects in list order."""
+        parts = [o.prims.arrays() for o in self.objects]
+        group = [np.full(len(o.prims), i, np.int32) for i, o in enumerate(self.objects)]
+        if not parts or sum(len(o.prims) for o in self.objects) == 0:
+            return Primitives().arrays(), np.zeros(0, np.int32)
+        arr = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        return arr, np.concatenate(group)
+
+    def bounding_radius(self):
+        rs = [o.prims.bounding_radius() for o in self.objects if len(o.prims)]
+        return np.concatenate(rs) if rs else np.zeros(0)
+
+    def add(self, name, local, center_xy, yaw, size_lwh):
+        """Place a locally built object with its bottom centre on the ground at ``center_xy``."""
+        l, w, h = size_lwh
+        z0 = float(self.ground.height(np.asarray(center_xy)[None])[0])
+        prims = local.transformed(rot_zyx(yaw), np.array([center_xy[0], center_xy[1], z0]))
+        box = np.array([center_xy[0], center_xy[1], z0 + h / 2, l, w, h, yaw], np.float64)
+        self.objects.append(SceneObject(name, box, prims))
+        return self.objects[-1]
+
+
+def flat_ground(mount_height=1.73):
+    """A level, bump-free ground (for controlled test scenes)."""
+    return Ground(plane=np.array([0.0, 0.0, -mount_height]), bump_k=np.zeros((0, 2)),
+                  bump_phase=np.zeros(0), bump_amp=np.zeros(0))
+
+
+def _rect_corners(fp):
+    x, y, l, w, yaw = fp
+    c, s = math.cos(yaw), math.sin(yaw)
+    loc = np.array([[l / 2, w / 2], [l / 2, -w / 2], [-l / 2, -w / 2], [-l / 2, w / 2]])
+    return loc @ np.array([[c, s], [-s, c]]) + (x, y)
+
+
+def bev_overlap(fp_a, fp_b, margin=0.0):
+    """True if two BEV rectangles (x, y, l, w, yaw), each grown by ``margin``, overlap (SAT)."""
+    a = _rect_corners((fp_a[0], fp_a[1], fp_a[2] + 2 * margin, fp_a[3] + 2 * margin, fp_a[4]))
+    b = _rect_corners((fp_b[0], fp_b[1], fp_b[2] + 2 * margin, fp_b[3] + 2 * margin, fp_b[4]))
+    for poly in (a, b):
+        for i in range(4):
+            e = poly[(i + 1) % 4] - poly[i]
+            ax = np.array([-e[1], e[0]])
+            pa, pb = a @ ax, b @ ax
+            if pa.max() < pb.min() or pb.max() < pa.min():
+                return False
+    return True
+
+
+class _Placer:
+    """Keeps the BEV footprints placed so far and rejects overlapping candidates."""
+
+    def __init__(self, ego_footprint):
+        self.fps = [ego_footprint]
+
+    def try_add(self, fp, margin):
+        if math.hypot(fp[0], fp[1]) > 100.0:
+            return False
+        # cheap radius pre-check before the exact SAT test
+        ra = 0.5 * math.hypot(fp[2], fp[3]) + margin
+        for q in self.fps:
+            rb = 0.5 * math.hypot(q[2], q[3]) + margin
+            if math.hypot(fp[0] - q[0], fp[1] - q[1]) < ra + rb and bev_overlap(fp, q, margin):
+                return False
+        self.fps.append(fp)
+        return True
+
+
+def _sample_ground(rng, mount_height):
+    pitch = float(np.clip(rng.normal(0, math.radians(0.3)), -math.radians(1.0), math.radians(1.0)))
+    roll = float(np.clip(rng.normal(0, math.radians(0.3)), -math.radians(1.0), math.radians(1.0)))
+    nk = 4
+    lam = rng.uniform(6.0, 40.0, size=nk)
+    ang = rng.uniform(0, 2 * np.pi, size=nk)
+    k = (2 * np.pi / lam)[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1)
+    road_half = float(rng.uniform(3.5, 8.0))
+    n_lanes = max(2, int(round(2 * road_half / 3.3)))
+    lane_w = 2 * road_half / n_lanes
+    ego_lane = int(rng.integers(0, n_lanes // 2)) if rng.random() < 0.8 else int(rng.integers(0, n_lanes))
+    ego_u = -road_half + (ego_lane + 0.5) * lane_w + float(rng.normal(0, 0.2))
+    # the sensor is at the origin 1.73 m above the ground directly below it: c = -h (bumps aside)
+    return Ground(plane=np.array([math.tan(pitch), math.tan(roll), -mount_height]), bump_k=k,
+                  bump_phase=rng.uniform(0, 2 * np.pi, size=nk), bump_amp=rng.uniform(0.003, 0.015, size=nk),
+                  road_yaw=float(rng.uniform(-0.15, 0.15)), ego_u=ego_u, road_half=road_half, lane_width=lane_w,
+                  sidewalk=float(rng.uniform(1.5, 4.0)), asphalt=float(rng.uniform(0.3, 0.5)),
+                  concrete=float(rng.uniform(0.3, 0.5)), terrain=float(rng.uniform(0.15, 0.35)))
+
+
+def _along(rng, fwd=(3.0, 72.0), back=(-45.0, 3.0), p_fwd=0.75):
+    lo, hi = fwd if rng.random() < p_fwd else back
+    return float(rng.uniform(lo, hi))
+
+
+def _place(scene, placer, rng, name, builder_args, sampler, margin, tries=25):
+    """Sample a pose with ``sampler(rng, l, w) -> (s, u, yaw_rel)`` until it fits, then add."""
+    g = scene.ground
+    l, w, h = builder_args
+    for _ in range(tries):
+        s_c, u, yaw_rel = sampler(rng, l, w)
+        xy = g.to_xy(s_c, u)
+        if math.hypot(xy[0], xy[1]) < 3.5:
+            continue
+        yaw = float(np.arctan2(np.sin(g.road_yaw + yaw_rel), np.cos(g.road_yaw + yaw_rel)))
+        if placer.try_add((xy[0], xy[1], l, w, yaw), margin):
+            return xy, yaw
+    return None
+
+
+def _add_labelled(scene, placer, rng, name, sampler, margin):
+    size = shapes.sample_size(name, rng)
+    pose = _place(scene, placer, rng, name, size, sampler, margin)
+    if pose is None:
+        return None
+    local = shapes.CLASS_BUILDERS[name](*size, rng)
+    return scene.add(name, local, pose[0], pose[1], size)
+
+
+def sample_scene(rng, mount_height=1.73):
+    """Draw a random street scene (see module docstring) from numpy Generator ``rng``."""
+    g = _sample_ground(rng, mount_height)
+    scene = Scene(ground=g)
+    placer = _Placer((-0.4, 0.0, 5.0, 2.0, 0.0))
+    rh, sw = g.road_half, g.sidewalk
+    rel = lambda: float(rng.normal(0, 0.03))  # noqa: E731
+
+    # 1. building facades / fences along both sides
+    for side in (-1, 1):
+        if rng.random() < 0.7:
+            s_c = -60.0
+            setback = float(rng.uniform(0.0, 4.0))
+            while s_c < 90.0:
+                seg = float(rng.uniform(6.0, 30.0))
+                if rng.random() > 0.25:
+                    depth, height = float(rng.uniform(4, 12)), float(rng.uniform(3, 15))
+                    u = side * (rh + sw + setback + depth / 2)
+                    xy = g.to_xy(s_c + seg / 2, u)
+                    if placer.try_add((xy[0], xy[1], seg, depth, g.road_yaw), 0.0):
+                        wall = shapes.make_wall(seg, depth, height, rng)
+                        if side < 0:  # windows face the street
+                            wall = wall.transformed(rot_zyx(math.pi), np.zeros(3))
+                        scene.add(None, wall, xy, g.road_yaw, (seg, depth, height))
+                s_c += seg + (float(rng.uniform(1.0, 8.0)) if rng.random() < 0.4 else 0.0)
+        elif rng.random() < 0.5:
+            u = side * (rh + sw + float(rng.uniform(0.5, 3.0)))
+            s_c = float(rng.uniform(-30, 10))
+            length = float(rng.uniform(10, 40))
+            xy = g.to_xy(s_c + length / 2, u)
+            if placer.try_add((xy[0], xy[1], length, 0.1, g.road_yaw), 0.0):
+                scene.add(None, shapes.make_fence(length, float(rng.uniform(0.8, 2.0)), rng), xy, g.road_yaw,
+                          (length, 0.06, 1.0))
+
+    n_lanes = int(round(2 * rh / g.lane_width))
+
+    def lane_sampler(r, l, w):
+        k = int(r.integers(0, n_lanes))
+        u = -rh + (k + 0.5) * g.lane_width + float(r.normal(0, 0.25))
+        yaw = (0.0 if u < 0 else math.pi) + rel()
+        return _along(r), u, yaw
+
+    def parked_sampler(r, l, w):
+        side = -1 if r.random() < 0.6 else 1
+        if r.random() < 0.15:  # perpendicular parking just off the road
+            return _along(r), side * (rh + sw * 0.2 + l / 2), math.pi / 2 + rel() + (math.pi if r.random() < .5 else 0)
+        u = side * (rh - w / 2 - float(r.uniform(0.05, 0.5)))
+        return _along(r), u, (math.pi if r.random() < 0.3 else 0.0) + rel()
+
+    def free_sampler(r, l, w):
+        return float(r.uniform(-50, 70)), float(r.uniform(-40, 40)), float(r.uniform(-math.pi, math.pi))
+
+    def vehicle_sampler(r, l, w):
+        m = r.random()
+        return (lane_sampler if m < 0.5 else parked_sampler if m < 0.9 else free_sampler)(r, l, w)
+
+    def ped_sampler(r, l, w):
+        s_c = _along(r, fwd=(3.0, 50.0))
+        if r.random() < 0.75:
+            u = (-1 if r.random() < 0.5 else 1) * float(r.uniform(rh + 0.3, rh + max(sw - 0.3, 0.4)))
+        else:
+            u = float(r.uniform(-rh, rh))
+        return s_c, u, float(r.uniform(-math.pi, math.pi))
+
+    def cyc_sampler(r, l, w):
+        side = -1 if r.random() < 0.6 else 1
+        u = side * float(r.uniform(rh - 1.6, rh - 0.4)) if r.random() < 0.8 else float(r.uniform(-rh, rh))
+        return _along(r, fwd=(3.0, 55.0)), u, (math.pi if side > 0 else 0.0) + float(r.normal(0, 0.1))
+
+    # 2. labelled objects, big first (they are the hardest to fit)
+    counts = {'Truck': int(rng.random() < 0.3), 'Van': int(rng.integers(0, 3)), 'Car': int(rng.integers(2, 13)),
+              'Cyclist': int(rng.integers(0, 4)), 'Pedestrian': int(rng.integers(0, 8)),
+              'Misc': int(rng.random() < 0.3)}
+    for name in ('Truck', 'Van', 'Car'):
+        for _ in range(counts[name]):
+            _add_labelled(scene, placer, rng, name, vehicle_sampler, 0.3)
+    for _ in range(counts['Cyclist']):
+        _add_labelled(scene, placer, rng, 'Cyclist', cyc_sampler, 0.2)
+    for _ in range(counts['Pedestrian']):
+        _add_labelled(scene, placer, rng, 'Pedestrian', ped_sampler, 0.08)
+    for _ in range(counts['Misc']):
+        _add_labelled(scene, placer, rng, 'Misc', vehicle_sampler, 0.2)
+
+    # 3. poles and trees along the sidewalks, bushes anywhere off the road
+    for side in (-1, 1):
+        s_c = float(rng.uniform(-50, -30))
+        while s_c < 80:
+            s_c += float(rng.uniform(8, 30))
+            u = side * (rh + float(rng.uniform(0.3, 0.8)))
+            xy = g.to_xy(s_c, u)
+            rad = float(rng.uniform(0.05, 0.15))
+            if placer.try_add((xy[0], xy[1], 2 * rad, 2 * rad, 0.0), 0.1):
+                scene.add(None, shapes.make_pole(float(rng.uniform(3, 8)), rad, rng, sign=rng.random() < 0.35),
+                          xy, 0.0, (2 * rad, 2 * rad, 5.0))
+        if rng.random() < 0.5:
+            s_c = float(rng.uniform(-50, -30))
+            while s_c < 80:
+                s_c += float(rng.uniform(7, 22))
+                u = side * (rh + sw * float(rng.uniform(0.3, 0.9)))
+                xy = g.to_xy(s_c, u)
+                crown = float(rng.uniform(1.0, 2.5))
+                if placer.try_add((xy[0], xy[1], 1.4 * crown, 1.4 * crown, 0.0), 0.1):
+                    trunk = float(rng.uniform(1.8, 3.5))
+                    blob = shapes.make_blob(crown, trunk + crown * 0.6, int(rng.integers(15, 35)), rng, trunk=True)
+                    scene.add(None, blob, xy, 0.0, (2 * crown, 2 * crown, trunk + 2 * crown))
+    for _ in range(int(rng.integers(0, 9))):
+        side = -1 if rng.random() < 0.5 else 1
+        rad = float(rng.uniform(0.4, 1.5))
+        u = side * (rh + sw + float(rng.uniform(0.0, 12.0)))
+        xy = g.to_xy(float(rng.uniform(-40, 70)), u)
+        if placer.try_add((xy[0], xy[1], 2 * rad, 2 * rad, 0.0), 0.1):
+            scene.add(None, shapes.make_blob(rad, 0.6 * rad, int(rng.integers(8, 22)), rng), xy, 0.0,
+                      (2 * rad, 2 * rad, 1.5 * rad))
+    return scene

@@ -1,0 +1,125 @@
+"""Set-abstraction layer with multi-scale grouping, D-FPS / ctr-aware top-k sampling and a confidence branch
+(iassd_facts §2.1, §3).
+
+Padding policy when a stage asks for more points than it gets (``npoint > N``): the sampled index list is the
+sampler's result over all N points followed by cyclic repeats (entry j >= N repeats entry j % N). This is the rule
+of ``pdmssd.ops.furthest_point_sample`` / ``topk_indices`` and so the same on every backend and device.
+"""
+import torch
+import torch.nn as nn
+
+from pdmssd import ops
+
+SAMPLE_METHODS = ('D-FPS', 'ctr_aware')
+
+
+def shared_mlp(in_channels, widths, dims=2):
+    """Conv{1,2}d 1x1 (no bias) -> BN -> ReLU per width. Returns (nn.Sequential, out_channels)."""
+    conv, bn = (nn.Conv2d, nn.BatchNorm2d) if dims == 2 else (nn.Conv1d, nn.BatchNorm1d)
+    layers, c = [], in_channels
+    for w in widths:
+        layers += [conv(c, w, kernel_size=1, bias=False), bn(w), nn.ReLU()]
+        c = w
+    return nn.Sequential(*layers), c
+
+
+def gather_xyz(xyz, idx):
+    """(B, N, 3), (B, M) long -> (B, M, 3)."""
+    return torch.gather(xyz, 1, idx[..., None].expand(-1, -1, xyz.shape[-1]))
+
+
+def ctr_aware_scores(cls_logits):
+    """(B, N, C) raw class logits -> (B, N) sampling score sigmoid(max_c logit) (sigmoid first, as the reference,
+    so that saturated scores tie exactly and ties go to the lowest index)."""
+    return torch.sigmoid(cls_logits.max(dim=-1)[0])
+
+
+class SAModuleMSG(nn.Module):
+    """One SA stage.
+
+    Args:
+        in_channels: feature channels C of the source points (0 = xyz only).
+        npoint: number of query centres to sample (-1 = take all source points in order).
+        sample_method: 'D-FPS' or 'ctr_aware' (top-k of the source points' class confidences).
+        radii, nsamples: one ball-query radius / neighbour count per scale; empty = gather-only stage (the sampled
+            source features are passed through, no MLP).
+        mlps: one list of widths per scale (input 3 + C).
+        aggregation_mlp: widths applied to the concatenated scales (Conv1d + BN + ReLU); [] = none.
+        confidence_mlp: widths of the per-point class branch on the output features; [] = no branch.
+        num_class: outputs of the confidence branch.
+    """
+
+    def __init__(self, in_channels, npoint, sample_method, radii, nsamples, mlps, aggregation_mlp, confidence_mlp,
+                 num_class):
+        super().__init__()
+        self.npoint = npoint
+        self.sample_method = sample_method
+        self.radii = list(radii)
+        self.nsamples = list(nsamples)
+        self.groupers = nn.ModuleList()
+        out = 0
+        for widths in mlps:
+            mlp, c = shared_mlp(3 + in_channels, widths, dims=2)
+            self.groupers.append(mlp)
+            out += c
+        self.gather_only = len(self.radii) == 0
+        if self.gather_only:
+            out = in_channels
+        self.aggregation = None
+        if aggregation_mlp:
+            self.aggregation, out = shared_mlp(out, aggregation_mlp, dims=1)
+        self.out_channels = out
+        self.confidence = None
+        if confidence_mlp:
+            body, c = shared_mlp(out, confidence_mlp, dims=1)
+            self.confidence = nn.Sequential(*body, nn.Conv1d(c, num_class, kernel_size=1, bias=True))
+
+    def sample(self, xyz, cls_logits=None):
+        """Query-centre indices (B, npoint) into the source points."""
+        B, N, _ = xyz.shape
+        if self.npoint == -1:
+            return torch.arange(N, device=xyz.device).expand(B, N)
+        if self.sample_method == 'D-FPS':
+            return ops.furthest_point_sample(xyz.detach().contiguous(), self.npoint)
+        if cls_logits is None:
+            raise ValueError("SAModuleMSG: 'ctr_aware' sampling needs the class logits of the source points; the "
+                             "layer that produced them must have CONFIDENCE_MLPS")
+        return ops.topk_indices(ctr_aware_scores(cls_logits.detach()).contiguous(), self.npoint)
+
+    def forward(self, xyz, features, ctr_xyz=None, cls_logits=None):
+        """
+        Args:
+            xyz: (B, N, 3) source points; features: (B, C, N) or None (C = 0).
+            ctr_xyz: (B, M, 3) query centres given from outside (CTR_INDEX); sampling is skipped.
+            cls_logits: (B, N, num_class) source-point logits for 'ctr_aware' sampling.
+        Returns:
+            new_xyz (B, M, 3), new_features (B, C_out, M), cls_preds (B, M, num_class) or None.
+        """
+        if ctr_xyz is None:
+            idx = self.sample(xyz, cls_logits)
+            new_xyz = gather_xyz(xyz, idx)
+        else:
+            idx, new_xyz = None, ctr_xyz
+        if self.gather_only:
+            if idx is None:
+                raise ValueError('SAModuleMSG: a gather-only stage (no RADIUS) cannot take external centres')
+            new_features = ops.gather_operation(features.contiguous(), idx) if features is not None else \
+                xyz.new_zeros((xyz.shape[0], 0, idx.shape[1]))
+        else:
+            src_t = xyz.detach().transpose(1, 2).contiguous()
+            scales = []
+            for radius, k, mlp in zip(self.radii, self.nsamples, self.groupers):
+                nb, count = ops.ball_query(radius, k, xyz.detach().contiguous(), new_xyz.detach().contiguous(),
+                                           return_count=True)
+                # Relative xyz keeps the gradient path to the centres (votes); the sources carry none.
+                grouped = ops.grouping_operation(src_t, nb) - new_xyz.transpose(1, 2)[..., None]
+                if features is not None and features.shape[1] > 0:
+                    grouped = torch.cat([grouped, ops.grouping_operation(features.contiguous(), nb)], dim=1)
+                # An empty ball (never the case in the reference config) gives zero input, not point 0's data.
+                grouped = grouped * (count > 0)[:, None, :, None].to(grouped.dtype)
+                scales.append(mlp(grouped).max(dim=-1)[0])
+            new_features = torch.cat(scales, dim=1)
+        if self.aggregation is not None:
+            new_features = self.aggregation(new_features)
+        cls_preds = self.confidence(new_features).transpose(1, 2) if self.confidence is not None else None
+        return new_xyz, new_features, cls_preds

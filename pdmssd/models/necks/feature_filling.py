@@ -1,0 +1,116 @@
+"""Feature Filling (FF): angle (SH) and scale (Gaussian) coefficients, coefficient fusion, height compression.
+
+For a dilation centre c with feature f_c and an offset delta of the structuring element:
+  alpha(delta) = sum_i k_i(f_c) Y_i(d(delta))              (angle coefficient, real SH, paper Eq. 12)
+  beta(delta)  = exp(-|delta|^2 / (2 s^2)) / (2 pi s^2)     (scale coefficient, isotropic Gaussian, Eq. 13-14)
+  split fusion:    alpha * f_c[:C/2] + beta * f_c[C/2:]     (C_bev = C/2, paper Fig. 6a, default)
+  straight fusion: (alpha + beta) * f_c                     (C_bev = C, paper Table 6 ablation)
+Every contribution landing in one cell is added (height compression, Fig. 6b) with a differentiable scatter-add.
+"""
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from pdmssd.models.model_utils.spherical_harmonics import num_sh_coefficients, offset_directions, real_sh_basis
+
+
+def gaussian_coefficients(offsets, sigma2):
+    """Isotropic 2-D Gaussian density N(delta; 0, sigma^2 I) at each offset.
+
+    Args:
+        offsets: (K2, 2) offsets in cells.
+        sigma2: (M,) variances in cells^2 (> 0).
+    Returns:
+        (M, K2) densities.
+    """
+    d2 = (offsets.float() ** 2).sum(-1)                                            # (K2,)
+    s2 = sigma2[:, None]
+    return torch.exp(-d2[None] / (2 * s2)) / (2 * math.pi * s2)
+
+
+def _mlp(in_channels, hidden, out_channels):
+    """Linear+ReLU hidden layers and a plain Linear output. No BatchNorm: the number of occupied cells varies
+    per batch and may be 1, and a BN here would make one frame's coefficients depend on the other frames'."""
+    layers, c = [], in_channels
+    for h in hidden:
+        layers += [nn.Linear(c, h), nn.ReLU(inplace=True)]
+        c = h
+    layers.append(nn.Linear(c, out_channels))
+    return nn.Sequential(*layers)
+
+
+class FeatureFilling(nn.Module):
+    """Angle and scale branches plus fusion and height compression.
+
+    Args:
+        in_channels: C of the dilation-centre features (must be even for split fusion).
+        offsets: (K2, 2) long structuring-element offsets in cells.
+        cell_size: (sx, sy) metres, to turn offsets into metric directions.
+        sh_degree: L; the SH branch predicts (L+1)^2 coefficients.
+        sh_fc, scale_fc: hidden widths of the two branches.
+        fusion: 'split' or 'straight'.
+        scale_eps: epsilon added to softplus for the variance (cells^2).
+    """
+
+    def __init__(self, in_channels, offsets, cell_size, sh_degree=3, sh_fc=(128,), scale_fc=(128,),
+                 fusion='split', scale_eps=1e-2):
+        super().__init__()
+        if fusion not in ('split', 'straight'):
+            raise ValueError(f"MODEL.NECK.FUSION must be 'split' or 'straight', got {fusion!r}")
+        if fusion == 'split' and in_channels % 2:
+            raise ValueError(f'MODEL.NECK.FUSION split needs an even number of input channels, got {in_channels}')
+        self.fusion = fusion
+        self.in_channels = in_channels
+        self.out_channels = in_channels // 2 if fusion == 'split' else in_channels
+        self.scale_eps = float(scale_eps)
+        self.num_sh = num_sh_coefficients(sh_degree)
+        self.sh_branch = _mlp(in_channels, list(sh_fc), self.num_sh)
+        self.scale_branch = _mlp(in_channels, list(scale_fc), 1)
+        metric = offsets.float() * torch.tensor(cell_size, dtype=torch.float32)
+        self.register_buffer('offsets', offsets.clone(), persistent=False)
+        self.register_buffer('sh_basis', real_sh_basis(offset_directions(metric), sh_degree), persistent=False)
+
+    def coefficients(self, cell_features):
+        """Per-centre coefficients.
+
+        Args:
+            cell_features: (M, C).
+        Returns:
+            alpha (M, K2), beta (M, K2), sigma2 (M,).
+        """
+        sh = self.sh_branch(cell_features)                                          # (M, n_sh)
+        alpha = sh @ self.sh_basis.t().to(sh.dtype)                                 # (M, K2)
+        sigma2 = F.softplus(self.scale_branch(cell_features)[:, 0]) + self.scale_eps
+        beta = gaussian_coefficients(self.offsets, sigma2)
+        return alpha, beta, sigma2
+
+    def forward(self, cell_features, target, valid, num_total_cells, cell_z=None):
+        """Fill and compress.
+
+        Args:
+            cell_features: (M, C) dilation-centre features (summed point features).
+            target: (M, K2) long flat target cell of each (centre, offset) pair; valid (M, K2) bool.
+            num_total_cells: B*H*W.
+            cell_z: optional (M,) z of each centre, averaged per reached cell.
+        Returns:
+            dict: ``bev`` (B*H*W, C_bev) summed contributions, ``count`` (B*H*W,) contributions per cell,
+            ``z`` (B*H*W,) mean z of the contributing centres (0 where none; only with ``cell_z``),
+            ``alpha``/``beta`` (M, K2), ``sigma2`` (M,).
+        """
+        alpha, beta, sigma2 = self.coefficients(cell_features)
+        f = cell_features
+        if self.fusion == 'split':
+            half = self.out_channels
+            contrib = alpha[..., None] * f[:, None, :half] + beta[..., None] * f[:, None, half:]
+        else:
+            contrib = (alpha + beta)[..., None] * f[:, None, :]
+        tgt = target[valid]
+        bev = f.new_zeros(num_total_cells, self.out_channels).index_add_(0, tgt, contrib[valid])
+        count = f.new_zeros(num_total_cells).index_add_(0, tgt, torch.ones_like(tgt, dtype=f.dtype))
+        out = {'bev': bev, 'count': count, 'alpha': alpha, 'beta': beta, 'sigma2': sigma2}
+        if cell_z is not None:
+            zs = cell_z.detach()[:, None].expand_as(target)[valid]
+            out['z'] = f.new_zeros(num_total_cells).index_add_(0, tgt, zs.to(f.dtype)) / count.clamp_min(1)
+        return out

@@ -1,0 +1,273 @@
+"""Checkpoints: atomic writes, exact resume, retention, and the separate "load pretrained weights" path.
+
+A training checkpoint (``checkpoint_epoch_<E>.pth`` / ``checkpoint_iter_<I>.pth``) holds:
+``model_state`` (incl. BN statistics and ``global_step``), ``optimizer_state``, ``scheduler_state`` (with the
+schedule signature), ``scaler_state`` (AMP), ``epoch`` (epochs completed), ``it`` (global optimizer steps),
+``batch_in_epoch`` (batches of the current epoch already consumed), ``rng_state`` (python / numpy / torch /
+cuda), ``data_state`` (sampler seed and position), ``nan_guard`` counters, ``cfg`` (resolved config as plain
+dicts), ``cfg_hash``, ``version`` (pdmssd version + git commit), ``torch_version`` and ``world_size``.
+All of it is tensors / ints / strings, so ``torch.load(weights_only=True)`` reads it.
+
+Writes go to a temporary file in the same folder, are fsync'ed and then ``os.replace``d over the target: a crash
+during a write leaves the previous checkpoint intact.
+"""
+import glob
+import hashlib
+import json
+import os
+import pickle
+import re
+import subprocess
+import tempfile
+
+import torch
+
+import pdmssd
+from pdmssd.config import to_plain
+
+
+def config_hash(cfg):
+    """sha1 of the resolved config's canonical JSON (first 12 hex digits)."""
+    text = json.dumps(to_plain(cfg), sort_keys=True, default=str)
+    return hashlib.sha1(text.encode()).hexdigest()[:12]
+
+
+def code_version():
+    """``'<pdmssd version>+<git commit>[-dirty]'`` (commit part omitted outside a git checkout)."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(pdmssd.__file__)))
+    try:
+        commit = subprocess.run(['git', '-C', root, 'rev-parse', '--short=10', 'HEAD'], capture_output=True,
+                                text=True, timeout=5)
+        if commit.returncode != 0:
+            return pdmssd.__version__
+        dirty = subprocess.run(['git', '-C', root, 'status', '--porcelain', '--untracked-files=no'],
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+        return f'{pdmssd.__version__}+{commit.stdout.strip()}' + ('-dirty' if dirty else '')
+    except (OSError, subprocess.SubprocessError):
+        return pdmssd.__version__
+
+
+def unwrap_model(model):
+    """The module inside DistributedDataParallel / DataParallel wrappers."""
+    return model.module if hasattr(model, 'module') and isinstance(model.module, torch.nn.Module) else model
+
+
+def _fsync_dir(path):
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_torch_save(obj, path):
+    """``torch.save`` to ``path`` atomically: temp file in the same folder, fsync, ``os.replace``.
+
+    On any exception the temp file is removed and an existing ``path`` is left untouched.
+    """
+    path = os.path.abspath(path)
+    folder = os.path.dirname(path)
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix='.' + os.path.basename(path) + '.', suffix='.tmp')
+    try:
+        with os.fdopen(fd, 'wb') as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    _fsync_dir(folder)
+    return path
+
+
+def load_checkpoint_file(path, logger=None):
+    """Read a checkpoint on CPU. Tries ``weights_only=True``; older/foreign files (e.g. OpenPCDet checkpoints
+    holding numpy objects) fall back to a full unpickle, with a warning (only load files you trust)."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f'checkpoint not found: {path}')
+    try:
+        return torch.load(path, map_location='cpu', weights_only=True)
+    except pickle.UnpicklingError as err:   # the safe loader refused an object type
+        if logger is not None:
+            logger.warning(f'{path}: weights_only load refused ({str(err).splitlines()[0][:120]}); '
+                           f'unpickling the full file')
+        return torch.load(path, map_location='cpu', weights_only=False)
+    except (EOFError, RuntimeError, OSError) as err:
+        raise RuntimeError(f'{path}: not a readable checkpoint (truncated or corrupt file): {err}') from err
+
+
+def build_checkpoint(model, optimizer=None, scheduler=None, scaler=None, *, epoch, it, batch_in_epoch=0,
+                     rng_state=None, data_state=None, nan_guard=None, cfg=None, world_size=1):
+    """The dict described in the module docstring (model states on CPU are not copied: torch.save handles it)."""
+    ckpt = {
+        'model_state': unwrap_model(model).state_dict(),
+        'optimizer_state': optimizer.state_dict() if optimizer is not None else None,
+        'scheduler_state': scheduler.state_dict() if scheduler is not None else None,
+        'scaler_state': scaler.state_dict() if scaler is not None else None,
+        'epoch': int(epoch), 'it': int(it), 'batch_in_epoch': int(batch_in_epoch),
+        'rng_state': rng_state, 'data_state': data_state, 'nan_guard': nan_guard,
+        'cfg': to_plain(cfg) if cfg is not None else None,
+        'cfg_hash': config_hash(cfg) if cfg is not None else None,
+        'version': code_version(), 'torch_version': str(torch.__version__), 'world_size': int(world_size),
+    }
+    return ckpt
+
+
+_CKPT_RE = re.compile(r'checkpoint_(epoch|iter)_(\d+)\.pth$')
+
+
+def list_checkpoints(ckpt_dir):
+    """Training checkpoints in ``ckpt_dir`` sorted oldest -> newest by (modification time, name)."""
+    files = [f for f in glob.glob(os.path.join(ckpt_dir, 'checkpoint_*.pth')) if _CKPT_RE.search(f)]
+    return sorted(files, key=lambda f: (os.path.getmtime(f), f))
+
+
+def enforce_retention(ckpt_dir, max_keep, keep=()):
+    """Delete the oldest training checkpoints beyond ``max_keep`` (never those in ``keep``). Returns removed."""
+    if max_keep is None or max_keep <= 0:
+        return []
+    files = list_checkpoints(ckpt_dir)
+    removed = []
+    keep = {os.path.abspath(k) for k in keep}
+    excess = len(files) - max_keep
+    for f in files:
+        if excess <= 0:
+            break
+        if os.path.abspath(f) in keep:
+            continue
+        os.remove(f)
+        removed.append(f)
+        excess -= 1
+    return removed
+
+
+def load_model_state(model, state, strict_shapes=True, logger=None, source='checkpoint'):
+    """Load ``state`` into ``model``.
+
+    ``strict_shapes=True`` (resume): every key must exist with the same shape, else a ValueError listing the
+    problems. ``strict_shapes=False`` (``--pretrained_model``): tensors whose name is missing or whose shape
+    differs (e.g. a head for another class count) are skipped and logged. Returns (loaded, skipped) name lists.
+    """
+    model = unwrap_model(model)
+    own = model.state_dict()
+    # OpenPCDet checkpoints saved from DDP may carry a 'module.' prefix.
+    if state and all(k.startswith('module.') for k in state):
+        state = {k[len('module.'):]: v for k, v in state.items()}
+    missing = [k for k in own if k not in state]
+    unexpected = [k for k in state if k not in own]
+    mismatched = [(k, tuple(state[k].shape), tuple(own[k].shape)) for k in own
+                  if k in state and hasattr(state[k], 'shape') and tuple(state[k].shape) != tuple(own[k].shape)]
+    if strict_shapes and (missing or unexpected or mismatched):
+        lines = [f'{source} does not match the model (use --pretrained_model to load weights with a '
+                 f'different head / class count):']
+        lines += [f'  missing in checkpoint: {k}' for k in missing[:20]]
+        lines += [f'  not in model: {k}' for k in unexpected[:20]]
+        lines += [f'  shape {k}: checkpoint {a} vs model {b}' for k, a, b in mismatched[:20]]
+        raise ValueError('\n'.join(lines))
+    bad = {k for k, _, _ in mismatched}
+    use = {k: v for k, v in state.items() if k in own and k not in bad}
+    own.update(use)
+    model.load_state_dict(own)
+    if logger is not None:
+        logger.info(f'loaded {len(use)}/{len(own)} tensors from {source}')
+        for k, a, b in mismatched:
+            logger.info(f'  skipped (shape) {k}: checkpoint {a} vs model {b}')
+        for k in missing:
+            logger.info(f'  kept initialisation (not in checkpoint): {k}')
+        for k in unexpected:
+            logger.info(f'  ignored (not in model): {k}')
+    return sorted(use), sorted(bad | set(missing))
+
+
+def load_pretrained(model, path, logger=None):
+    """``--pretrained_model``: load weights only, skipping tensors whose name/shape don't fit (logged)."""
+    ckpt = load_checkpoint_file(path, logger)
+    state = ckpt.get('model_state', ckpt) if isinstance(ckpt, dict) else ckpt
+    return load_model_state(model, state, strict_shapes=False, logger=logger, source=path)
+
+
+def _flatten(d, prefix=''):
+    out = {}
+    if isinstance(d, dict):
+        for k, v in d.items():
+            out.update(_flatten(v, f'{prefix}{k}.'))
+    else:
+        out[prefix[:-1]] = d
+    return out
+
+
+def config_differences(saved_cfg, cfg):
+    """``['A.B: old -> new', ...]`` between a checkpoint's config and the current one."""
+    a, b = _flatten(saved_cfg or {}), _flatten(to_plain(cfg) if cfg is not None else {})
+    return [f'{k}: {a.get(k)!r} -> {b.get(k)!r}' for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+
+
+def restore_training_state(ckpt, model, optimizer, scheduler, *, sampler=None, batch_size=None, scaler=None,
+                           nan_guard=None, cfg=None, allow_schedule_change=False, rank=0, world_size=1,
+                           logger=None, source='checkpoint'):
+    """Resume exactly from a training checkpoint dict; returns ``(epoch, it, batch_in_epoch)``.
+
+    Restores model (strict), optimizer, schedule (refusing a changed schedule unless
+    ``allow_schedule_change``), AMP scaler, NaN-guard counters, the sampler seed and every RNG. Call it last,
+    right before training starts, so nothing consumes the restored RNG streams first.
+    """
+    from pdmssd.train.optimization import schedule_differences
+    from pdmssd.train.train_loop import pick_rng_state
+    from pdmssd.utils.common_utils import set_rng_state
+
+    needed = [k for k in ('model_state', 'optimizer_state', 'epoch', 'it') if ckpt.get(k) is None]
+    if needed:
+        raise ValueError(f'{source} is not a training checkpoint (missing {needed}); to start a new training '
+                         f'from its weights use --pretrained_model instead of --ckpt')
+    epoch, it, batch_in_epoch = int(ckpt['epoch']), int(ckpt['it']), int(ckpt.get('batch_in_epoch', 0))
+    saved_sig = (ckpt.get('scheduler_state') or {}).get('signature')
+    if saved_sig is not None:
+        diffs = schedule_differences(saved_sig, scheduler.signature())
+        if diffs:
+            msg = (f'{source}: the learning-rate schedule changed since this checkpoint was written '
+                   f'({"; ".join(diffs)}). Resuming would jump to a different point of a different schedule '
+                   f'(the cause of OpenPCDet#1317-style accuracy drops).')
+            if not allow_schedule_change:
+                raise ValueError(msg + ' Restore NUM_EPOCHS / batch size / LR settings, or pass '
+                                       '--allow_schedule_change to continue with the new schedule.')
+            if logger is not None:
+                logger.warning(msg + ' Continuing with the new schedule (--allow_schedule_change).')
+    if batch_in_epoch > 0:
+        saved_bs, saved_ws = ckpt.get('batch_size_per_gpu'), ckpt.get('world_size', 1)
+        if (saved_bs is not None and saved_bs != batch_size) or saved_ws != world_size:
+            raise ValueError(f'{source} was written in the middle of epoch {epoch + 1} with batch/gpu={saved_bs}, '
+                             f'world_size={saved_ws}; now batch/gpu={batch_size}, world_size={world_size}. '
+                             f'A mid-epoch position cannot be mapped to another batch layout: resume with the '
+                             f'same settings or from an epoch checkpoint.')
+    load_model_state(model, ckpt['model_state'], strict_shapes=True, logger=None, source=source)
+    optimizer.load_state_dict(ckpt['optimizer_state'])
+    if ckpt.get('scheduler_state') is not None:
+        scheduler.load_state_dict(ckpt['scheduler_state'])
+    if scaler is not None and ckpt.get('scaler_state'):
+        scaler.load_state_dict(ckpt['scaler_state'])
+    if nan_guard is not None:
+        nan_guard.load_state_dict(ckpt.get('nan_guard'))
+    if sampler is not None and ckpt.get('data_state'):
+        saved_seed = int(ckpt['data_state']['seed'])
+        if saved_seed != sampler.seed and logger is not None:
+            logger.warning(f'{source}: data seed {saved_seed} of the checkpoint is used (not {sampler.seed})')
+        sampler.seed = saved_seed
+    if cfg is not None and ckpt.get('cfg') is not None and logger is not None:
+        diffs = config_differences(ckpt['cfg'], cfg)
+        if diffs:
+            logger.warning(f'{source}: config differs from the checkpoint\'s (hash {ckpt.get("cfg_hash")} -> '
+                           f'{config_hash(cfg)}): ' + '; '.join(diffs[:20]))
+    if ckpt.get('rng_state') is not None:
+        set_rng_state(pick_rng_state(ckpt['rng_state'], rank))
+    if logger is not None:
+        logger.info(f'resumed from {source}: epoch {epoch} done, step {it}, batch {batch_in_epoch} of the next '
+                    f'epoch (written by pdmssd {ckpt.get("version")}, torch {ckpt.get("torch_version")})')
+    return epoch, it, batch_in_epoch

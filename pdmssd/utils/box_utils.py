@@ -1,0 +1,263 @@
+"""3D box conversions and geometric tests (numpy; ``limit_period`` and ``boxes3d_to_corners3d`` also take torch).
+
+Conventions (OpenPCDet):
+* LiDAR box (N,7): ``x, y, z, dx, dy, dz, heading``; (x,y,z) is the geometric centre, heading is the
+  angle from +x to the box length axis, counter-clockwise about +z.
+* KITTI camera box (N,7): ``x, y, z, l, h, w, ry``; (x,y,z) is the bottom-face centre in rect
+  camera coordinates, ry the yaw about camera +y (down).
+"""
+import math
+
+import numpy as np
+
+try:
+    import torch
+except ImportError:  # pragma: no cover - torch is a hard dependency of the package, numpy paths work without
+    torch = None
+
+__all__ = ['limit_period', 'boxes3d_kitti_camera_to_lidar', 'boxes3d_lidar_to_kitti_camera',
+           'boxes3d_to_corners3d', 'boxes3d_to_corners3d_kitti_camera', 'boxes3d_kitti_camera_to_imageboxes',
+           'points_in_boxes_mask', 'points_in_boxes_hull_count', 'mask_boxes_outside_range',
+           'enlarge_box3d', 'boxes_bev_overlap', 'rotate_points_along_z', 'check_boxes']
+
+
+def _is_torch(x):
+    return torch is not None and isinstance(x, torch.Tensor)
+
+
+def limit_period(val, offset=0.5, period=2 * math.pi):
+    """Wrap angles: ``val - floor(val / period + offset) * period``; offset 0.5 -> [-period/2, period/2)."""
+    if _is_torch(val):
+        return val - torch.floor(val / period + offset) * period
+    val = np.asarray(val)
+    return val - np.floor(val / period + offset) * period
+
+
+def check_boxes(boxes, where='boxes', width=7):
+    """Return ``boxes`` as a (N, >=width) float array; ValueError naming ``where`` otherwise."""
+    b = np.asarray(boxes)
+    if b.size == 0:
+        return b.reshape(0, max(width, b.shape[-1] if b.ndim == 2 else width)).astype(np.float32)
+    if b.ndim != 2 or b.shape[1] < width:
+        raise ValueError(f'{where}: expected boxes of shape (N, {width}), got {b.shape}')
+    return b
+
+
+def boxes3d_kitti_camera_to_lidar(boxes3d_camera, calib):
+    """KITTI camera boxes (N,7) ``x y z l h w ry`` (bottom centre, rect) -> LiDAR boxes (N,7).
+
+    centre = rect_to_lidar(x, y, z) + (0, 0, h/2); (dx, dy, dz) = (l, w, h); heading = -(ry + pi/2)
+    (not wrapped, as OpenPCDet).
+    """
+    b = check_boxes(boxes3d_camera, 'boxes3d_kitti_camera_to_lidar')
+    dtype = b.dtype if b.dtype in (np.float32, np.float64) else np.float64
+    xyz_lidar = calib.rect_to_lidar(b[:, 0:3].astype(np.float64))
+    l, h, w, r = b[:, 3:4], b[:, 4:5], b[:, 5:6], b[:, 6:7]
+    xyz_lidar[:, 2] += h[:, 0] / 2
+    return np.concatenate([xyz_lidar, l, w, h, -(r + np.pi / 2)], axis=1).astype(dtype)
+
+
+def boxes3d_lidar_to_kitti_camera(boxes3d_lidar, calib):
+    """LiDAR boxes (N,7) -> KITTI camera boxes (N,7) ``x y z l h w ry`` (bottom centre, rect), ry = -heading - pi/2."""
+    b = check_boxes(boxes3d_lidar, 'boxes3d_lidar_to_kitti_camera')
+    dtype = b.dtype if b.dtype in (np.float32, np.float64) else np.float64
+    xyz = b[:, 0:3].astype(np.float64).copy()
+    dx, dy, dz, r = b[:, 3:4], b[:, 4:5], b[:, 5:6], b[:, 6:7]
+    xyz[:, 2] -= dz[:, 0] / 2
+    xyz_cam = calib.lidar_to_rect(xyz)
+    return np.concatenate([xyz_cam, dx, dz, dy, -r - np.pi / 2], axis=1).astype(dtype)
+
+
+def rotate_points_along_z(points, angle):
+    """Rotate (B,N,3+) points by (B,) angles about +z (counter-clockwise). numpy or torch."""
+    if _is_torch(points):
+        c, s = torch.cos(angle), torch.sin(angle)
+        x, y = points[..., 0], points[..., 1]
+        xr = x * c[:, None] - y * s[:, None]
+        yr = x * s[:, None] + y * c[:, None]
+        return torch.cat([xr[..., None], yr[..., None], points[..., 2:]], dim=-1)
+    points = np.asarray(points)
+    angle = np.asarray(angle, dtype=np.float64)
+    c, s = np.cos(angle)[:, None], np.sin(angle)[:, None]
+    x, y = points[..., 0], points[..., 1]
+    out = points.copy()
+    out[..., 0] = x * c - y * s
+    out[..., 1] = x * s + y * c
+    return out
+
+
+_CORNER_SIGNS = np.array([[1, 1, -1], [1, -1, -1], [-1, -1, -1], [-1, 1, -1],
+                          [1, 1, 1], [1, -1, 1], [-1, -1, 1], [-1, 1, 1]], dtype=np.float64) / 2
+
+
+def boxes3d_to_corners3d(boxes3d):
+    """LiDAR boxes (N,7+) -> corners (N,8,3), OpenPCDet order: (+,+,-), (+,-,-), (-,-,-), (-,+,-), then +dz.
+
+    numpy or torch (same type out)."""
+    if _is_torch(boxes3d):
+        signs = torch.as_tensor(_CORNER_SIGNS, dtype=boxes3d.dtype, device=boxes3d.device)
+        local = boxes3d[:, None, 3:6] * signs[None]
+        corners = rotate_points_along_z(local, boxes3d[:, 6])
+        return corners + boxes3d[:, None, 0:3]
+    b = check_boxes(boxes3d, 'boxes3d_to_corners3d')
+    local = b[:, None, 3:6].astype(np.float64) * _CORNER_SIGNS[None]
+    corners = rotate_points_along_z(local, b[:, 6]) + b[:, None, 0:3]
+    return corners.astype(b.dtype if b.dtype in (np.float32, np.float64) else np.float64)
+
+
+def boxes3d_to_corners3d_kitti_camera(boxes3d, bottom_center=True):
+    """KITTI camera boxes (N,7) ``x y z l h w ry`` -> corners (N,8,3) in rect coordinates.
+
+    Local x in +-l/2, y in {0, -h} (bottom_center) or +-h/2, z in +-w/2; rotated about camera y by ry.
+    """
+    b = np.asarray(check_boxes(boxes3d, 'boxes3d_to_corners3d_kitti_camera'), dtype=np.float64)
+    l, h, w, ry = b[:, 3:4], b[:, 4:5], b[:, 5:6], b[:, 6]
+    xs = l / 2 * np.array([1, 1, -1, -1, 1, 1, -1, -1])
+    zs = w / 2 * np.array([1, -1, -1, 1, 1, -1, -1, 1])
+    if bottom_center:
+        ys = -h * np.array([0, 0, 0, 0, 1, 1, 1, 1])
+    else:
+        ys = h / 2 * np.array([1, 1, 1, 1, -1, -1, -1, -1])
+    c, s = np.cos(ry)[:, None], np.sin(ry)[:, None]
+    x = xs * c + zs * s
+    z = -xs * s + zs * c
+    return np.stack([x, ys, z], axis=2) + b[:, None, 0:3]
+
+
+def boxes3d_kitti_camera_to_imageboxes(boxes3d, calib, image_shape=None):
+    """KITTI camera boxes (N,7) -> image_2 boxes (N,4) ``x1 y1 x2 y2``: projected corners' min/max
+    (divided by w), clipped to [0, W-1] x [0, H-1] when ``image_shape`` = (H, W) is given."""
+    corners = boxes3d_to_corners3d_kitti_camera(boxes3d)
+    boxes, _ = calib.corners3d_to_img_boxes(corners)
+    if image_shape is not None and len(boxes):
+        h, w = int(image_shape[0]), int(image_shape[1])
+        boxes[:, 0] = np.clip(boxes[:, 0], 0, w - 1)
+        boxes[:, 1] = np.clip(boxes[:, 1], 0, h - 1)
+        boxes[:, 2] = np.clip(boxes[:, 2], 0, w - 1)
+        boxes[:, 3] = np.clip(boxes[:, 3], 0, h - 1)
+    return boxes
+
+
+def _local_xyz(points, boxes):
+    """(N,3) points, (M,7) boxes -> (M,N,3) offsets in each box's frame (rotated by -heading)."""
+    p = np.asarray(points, dtype=np.float64)[:, :3]
+    b = np.asarray(boxes, dtype=np.float64)
+    d = p[None, :, :] - b[:, None, 0:3]                                           # (M,N,3)
+    c, s = np.cos(b[:, 6])[:, None], np.sin(b[:, 6])[:, None]
+    lx = d[..., 0] * c + d[..., 1] * s
+    ly = -d[..., 0] * s + d[..., 1] * c
+    return lx, ly, d[..., 2]
+
+
+def points_in_boxes_mask(points, boxes, margin=0.01, chunk=64):
+    """OpenPCDet ``points_in_boxes_cpu`` rule (GT database, removal under sampled boxes).
+
+    A point is in a box iff ``|z - cz| <= dz/2`` and ``|local x| < dx/2 + margin`` and
+    ``|local y| < dy/2 + margin`` (1 cm BEV margin by default).
+    Args: points (N,3+), boxes (M,7+). Returns bool (M,N).
+    """
+    p = np.asarray(points)
+    b = check_boxes(boxes, 'points_in_boxes_mask')
+    out = np.zeros((len(b), len(p)), dtype=bool)
+    if len(b) == 0 or len(p) == 0:
+        return out
+    for i in range(0, len(b), chunk):   # chunk over boxes: (chunk, N) temporaries stay small
+        bb = np.asarray(b[i:i + chunk, :7], dtype=np.float64)
+        lx, ly, lz = _local_xyz(p, bb)
+        out[i:i + chunk] = ((np.abs(lz) <= bb[:, 5:6] / 2) & (np.abs(lx) < bb[:, 3:4] / 2 + margin)
+                            & (np.abs(ly) < bb[:, 4:5] / 2 + margin))
+    return out
+
+
+def points_in_boxes_hull_count(points, boxes):
+    """Per-box count of points inside the closed convex hull of the box's 8 corners (OpenPCDet infos
+    ``num_points_in_gt``: scipy Delaunay ``find_simplex >= 0``). points (N,3+), boxes (M,7). Returns int32 (M,)."""
+    from scipy.spatial import Delaunay
+    p = np.asarray(points, dtype=np.float64)[:, :3]
+    b = check_boxes(boxes, 'points_in_boxes_hull_count')
+    counts = np.zeros(len(b), dtype=np.int32)
+    if len(p) == 0:
+        return counts
+    corners = boxes3d_to_corners3d(np.asarray(b[:, :7], dtype=np.float64))
+    for i in range(len(b)):
+        # Cheap pre-filter by the corners' axis-aligned bounds; Delaunay only on the survivors.
+        lo, hi = corners[i].min(0) - 1e-6, corners[i].max(0) + 1e-6
+        cand = p[np.all((p >= lo) & (p <= hi), axis=1)]
+        if len(cand) == 0:
+            continue
+        try:
+            hull = Delaunay(corners[i])
+        except Exception:   # degenerate (zero-size) box: no volume, no points
+            continue
+        counts[i] = int((hull.find_simplex(cand) >= 0).sum())
+    return counts
+
+
+def mask_boxes_outside_range(boxes, limit_range, min_num_corners=1, use_center_to_filter=False,
+                             use_z=True):
+    """Bool (N,) mask of boxes kept by the range filter.
+
+    ``use_center_to_filter``: centre inside the 3-D range (inclusive). Otherwise at least
+    ``min_num_corners`` of the 8 corners inside the range (inclusive), in 3-D (``use_z``, IA-SSD /
+    OpenPCDet 2020-06..2022-08) or in BEV only.
+    """
+    b = check_boxes(boxes, 'mask_boxes_outside_range')
+    r = np.asarray(limit_range, dtype=np.float64)
+    if len(b) == 0:
+        return np.zeros(0, dtype=bool)
+    if use_center_to_filter:
+        c = b[:, 0:3]
+        return np.all((c >= r[0:3]) & (c <= r[3:6]), axis=1)
+    corners = boxes3d_to_corners3d(np.asarray(b[:, :7], dtype=np.float64))
+    dims = 3 if use_z else 2
+    inside = np.all((corners[..., :dims] >= r[0:dims]) & (corners[..., :dims] <= r[3:3 + dims]), axis=2)
+    return inside.sum(axis=1) >= min_num_corners
+
+
+def enlarge_box3d(boxes3d, extra_width=(0, 0, 0)):
+    """Add ``extra_width`` (3,) to dx, dy, dz (centre kept). (N,7+) -> copy."""
+    b = np.array(check_boxes(boxes3d, 'enlarge_box3d'), copy=True)
+    b[:, 3:6] += np.asarray(extra_width, dtype=b.dtype)[None, :]
+    return b
+
+
+def _bev_corners(boxes):
+    """(N,7) -> (N,4,2) BEV rectangle corners (counter-clockwise)."""
+    b = np.asarray(boxes, dtype=np.float64)
+    signs = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=np.float64) / 2
+    local = b[:, None, 3:5] * signs[None]
+    c, s = np.cos(b[:, 6])[:, None], np.sin(b[:, 6])[:, None]
+    x = local[..., 0] * c - local[..., 1] * s + b[:, None, 0]
+    y = local[..., 0] * s + local[..., 1] * c + b[:, None, 1]
+    return np.stack([x, y], axis=2)
+
+
+def boxes_bev_overlap(boxes_a, boxes_b, eps=1e-9):
+    """Bool (N,M): the rotated BEV rectangles of two LiDAR box sets overlap with positive area.
+
+    Exact separating-axis test on the 4 edge normals of both rectangles; rectangles that only touch
+    (shared edge/corner, overlap area 0) do not overlap. Equivalent to ``rotated BEV IoU > 0``, the
+    collision rule of OpenPCDet's GT sampler, without computing the IoU.
+    """
+    a = check_boxes(boxes_a, 'boxes_bev_overlap(a)')
+    b = check_boxes(boxes_b, 'boxes_bev_overlap(b)')
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros((len(a), len(b)), dtype=bool)
+    ca, cb = _bev_corners(a[:, :7]), _bev_corners(b[:, :7])                       # (N,4,2), (M,4,2)
+    ha, hb = np.asarray(a[:, 6], np.float64), np.asarray(b[:, 6], np.float64)
+    axes_a = np.stack([np.stack([np.cos(ha), np.sin(ha)], 1), np.stack([-np.sin(ha), np.cos(ha)], 1)], 1)
+    axes_b = np.stack([np.stack([np.cos(hb), np.sin(hb)], 1), np.stack([-np.sin(hb), np.cos(hb)], 1)], 1)
+    n, m = len(a), len(b)
+    separated = np.zeros((n, m), dtype=bool)
+    for axes, per_a in ((axes_a, True), (axes_b, False)):
+        for k in range(2):
+            ax = axes[:, k]                                                        # (N,2) or (M,2)
+            if per_a:
+                pa = np.einsum('ncd,nd->nc', ca, ax)[:, None, :]                   # (N,1,4)
+                pb = np.einsum('mcd,nd->nmc', cb, ax)                              # (N,M,4)
+            else:
+                pa = np.einsum('ncd,md->nmc', ca, ax)                              # (N,M,4)
+                pb = np.einsum('mcd,md->mc', cb, ax)[None, :, :]                   # (1,M,4)
+            sep = (pa.max(-1) <= pb.min(-1) + eps) | (pb.max(-1) <= pa.min(-1) + eps)
+            separated |= sep
+    return ~separated

@@ -1,0 +1,163 @@
+"""Run a detector on raw point-cloud files and save the detections and pictures.
+
+    python tools/demo.py --cfg_file cfgs/kitti_models/pdm_ssd.yaml --ckpt CKPT.pth \\
+        --data_path FILE_OR_DIR [--ext .bin] [--out_dir output/demo] [--save_json] [--save_kitti] [--vis]
+
+``--data_path`` is one ``.bin``/``.npy``/``.pcd`` file or a folder of them (``--ext`` picks one extension).
+A file inside a KITTI layout (``.../velodyne/<id>.bin`` with sibling ``calib/``, ``image_2/``, ``label_2/``)
+also gets its calibration (camera-frame KITTI txt, image picture) and GT boxes (drawn green).
+
+Outputs under ``--out_dir``: ``json/<frame>.json`` (LiDAR boxes, scores, labels, names), ``kitti/<frame>.txt``
+(KITTI label format with a 16th score column; camera frame from the calibration when there is one, else the
+LiDAR-only form of :func:`pdmssd.api.prediction_to_kitti_annos`), ``vis/<frame>_{bev,image,pdm}.png``.
+"""
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split('\n')[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('--cfg_file', default=None, help='model config (default: the one stored in --ckpt)')
+    p.add_argument('--ckpt', default=None, help='checkpoint of tools/train.py (omit: random weights, for testing)')
+    p.add_argument('--data_path', required=True, help='a .bin/.npy/.pcd file or a folder of them')
+    p.add_argument('--ext', default=None, help='extension to take from a folder (.bin, .npy, .pcd; default all)')
+    p.add_argument('--out_dir', default='output/demo', help='where the outputs go')
+    p.add_argument('--save_json', action='store_true', help='write json/<frame>.json')
+    p.add_argument('--save_kitti', action='store_true', help='write kitti/<frame>.txt (KITTI label + score)')
+    p.add_argument('--vis', action='store_true', help='write vis/<frame>_*.png pictures')
+    p.add_argument('--show', action='store_true', help='open the interactive Open3D viewer (needs open3d)')
+    p.add_argument('--score_thresh', type=float, default=None, help='extra score threshold on the detections')
+    p.add_argument('--device', default='cpu', help="'cpu' or 'cuda'")
+    p.add_argument('--batch_size', type=int, default=1, help='frames per forward pass')
+    p.add_argument('--set', dest='set_cfgs', nargs='+', default=None, help='config overrides KEY VALUE ...')
+    p.add_argument('--quiet', action='store_true', help='do not print every box')
+    return p.parse_args(argv)
+
+
+def kitti_layout_extras(path):
+    """For ``<root>/velodyne/<id>.ext``: the calibration, image path and LiDAR GT boxes/names that exist."""
+    extras = {'calib': None, 'image': None, 'gt_boxes': None, 'gt_names': None, 'image_shape': None}
+    folder = os.path.dirname(os.path.abspath(path))
+    if os.path.basename(folder) != 'velodyne':
+        return extras
+    root, stem = os.path.dirname(folder), os.path.splitext(os.path.basename(path))[0]
+    calib_file = os.path.join(root, 'calib', f'{stem}.txt')
+    if not os.path.isfile(calib_file):
+        return extras
+    from pdmssd.datasets.kitti.calibration import Calibration
+    extras['calib'] = Calibration.from_file(calib_file)
+    for ext in ('.png', '.jpg'):
+        img = os.path.join(root, 'image_2', stem + ext)
+        if os.path.isfile(img):
+            extras['image'] = img
+            from pdmssd.datasets.kitti.kitti_readers import read_image_shape
+            extras['image_shape'] = read_image_shape(img) if ext == '.png' else None
+            break
+    label = os.path.join(root, 'label_2', f'{stem}.txt')
+    if os.path.isfile(label):
+        from pdmssd.datasets.kitti.kitti_label import read_label
+        from pdmssd.utils.box_utils import boxes3d_kitti_camera_to_lidar
+        annos = read_label(label)
+        keep = annos['name'] != 'DontCare'
+        cam = np.concatenate([annos['location'], annos['dimensions'], annos['rotation_y'][:, None]], axis=1)[keep]
+        extras['gt_boxes'] = (boxes3d_kitti_camera_to_lidar(cam, extras['calib']) if len(cam)
+                              else np.zeros((0, 7), np.float32))
+        extras['gt_names'] = annos['name'][keep]
+    return extras
+
+
+def prediction_to_json(pred, class_names, cfg_file=None, ckpt=None):
+    """JSON-serialisable dict of one frame's prediction."""
+    return {
+        'frame_id': pred['frame_id'], 'num_points_in_range': pred['num_points'],
+        'box_format': 'LiDAR frame: x, y, z (box centre), dx, dy, dz, heading (rad, from +x towards +y)',
+        'class_names': list(class_names),
+        'boxes_lidar': np.round(pred['boxes'].astype(np.float64), 4).tolist(),
+        'scores': np.round(pred['scores'].astype(np.float64), 4).tolist(),
+        'labels': pred['labels'].astype(int).tolist(), 'names': [str(n) for n in pred['names']],
+        'config': cfg_file, 'checkpoint': ckpt,
+    }
+
+
+def format_prediction(pred):
+    """Human-readable lines for the console."""
+    lines = [f"frame {pred['frame_id']}: {len(pred['boxes'])} detections ({pred['num_points']} points in range)"]
+    for b, s, n in zip(pred['boxes'], pred['scores'], pred['names']):
+        lines.append(f'  {n:<12s} {s:.3f}  x={b[0]:7.2f} y={b[1]:7.2f} z={b[2]:6.2f}  '
+                     f'dx={b[3]:5.2f} dy={b[4]:5.2f} dz={b[5]:5.2f}  heading={b[6]:6.2f}')
+    return lines
+
+
+def main(argv=None):
+    """Run the demo. Returns a list of ``(prediction dict, {output kind: path})`` per frame."""
+    args = parse_args(argv)
+    from pdmssd.api import Detector, prediction_to_kitti_annos
+    from pdmssd.utils.point_io import list_point_files
+
+    files = list_point_files(args.data_path, args.ext)
+    det = Detector(args.cfg_file, ckpt=args.ckpt, device=args.device, set_list=args.set_cfgs,
+                   score_thresh=args.score_thresh)
+    cfg_name = args.cfg_file or '(stored in checkpoint)'
+    print(f'pdmssd demo: {len(files)} file(s), model {det.cfg.MODEL.NAME} from {cfg_name}, '
+          f'checkpoint {args.ckpt or "none (random weights)"}, device {args.device}')
+    os.makedirs(args.out_dir, exist_ok=True)
+    results = []
+    t0 = time.perf_counter()
+    for s in range(0, len(files), max(1, args.batch_size)):
+        chunk = files[s:s + max(1, args.batch_size)]
+        extras = [kitti_layout_extras(f) for f in chunk]
+        if len(chunk) == 1 or args.vis:
+            # One frame per pass when pictures are wanted: the PDM maps and GT heatmap come from its batch_dict.
+            preds = []
+            for f, e in zip(chunk, extras):
+                pts = det.load_points(f)
+                pred, batch = det.predict(pts, frame_id=os.path.splitext(os.path.basename(f))[0],
+                                          gt_boxes=e['gt_boxes'], gt_names=e['gt_names'], return_batch_dict=True)
+                preds.append((pred, batch, pts))
+        else:
+            pts_list = [det.load_points(f) for f in chunk]
+            ids = [os.path.splitext(os.path.basename(f))[0] for f in chunk]
+            preds = [(p, None, pts) for p, pts in zip(det.predict_batch(pts_list, ids, args.batch_size), pts_list)]
+        for (pred, batch, pts), e in zip(preds, extras):
+            outputs = {}
+            fid = pred['frame_id']
+            if not args.quiet:
+                print('\n'.join(format_prediction(pred)))
+            if args.save_json:
+                path = os.path.join(args.out_dir, 'json', f'{fid}.json')
+                os.makedirs(os.path.dirname(path), exist_ok=True)
+                with open(path, 'w') as fh:
+                    json.dump(prediction_to_json(pred, det.class_names, args.cfg_file, args.ckpt), fh, indent=1)
+                outputs['json'] = path
+            if args.save_kitti:
+                from pdmssd.datasets.kitti.kitti_label import write_label
+                path = os.path.join(args.out_dir, 'kitti', f'{fid}.txt')
+                os.makedirs(os.path.dirname(path), exist_ok=True)
+                write_label(path, prediction_to_kitti_annos(pred, e['calib'], e['image_shape']), with_score=True)
+                outputs['kitti'] = path
+            if args.vis:
+                from pdmssd.vis.pictures import save_frame_pictures
+                maps = det.pdm_maps(batch) if batch is not None else None
+                outputs.update(save_frame_pictures(os.path.join(args.out_dir, 'vis'), fid, pts, pred,
+                                                   det.class_names, det.point_cloud_range, e['gt_boxes'],
+                                                   e['image'], e['calib'], maps))
+            if args.show:
+                from pdmssd.vis.open3d_viewer import show
+                show(pts, pred['boxes'], pred['labels'], e['gt_boxes'], window_name=f'pdmssd {fid}')
+            results.append((pred, outputs))
+    dt = time.perf_counter() - t0
+    written = sorted({os.path.dirname(p) for _, o in results for p in o.values()})
+    print(f'done: {len(results)} frame(s) in {dt:.1f} s, {sum(len(r[0]["boxes"]) for r in results)} detections'
+          + (f'; outputs in {", ".join(written)}' if written else ''))
+    return results
+
+
+if __name__ == '__main__':
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    main()

@@ -1,0 +1,251 @@
+"""Train a detector (OpenPCDet-style command line).
+
+    python tools/train.py --cfg_file cfgs/kitti_models/pdm_ssd.yaml [--batch_size 16] [--epochs 80]
+    torchrun --nproc_per_node=4 tools/train.py --launcher pytorch --cfg_file cfgs/kitti_models/pdm_ssd.yaml
+    python tools/train.py --cfg_file cfgs/kitti_models/pdm_ssd_cpu.yaml --max_minutes 10 --workers 0
+
+Output: <output_dir>/<cfg name>/<extra_tag>/{ckpt/, tensorboard/, eval/, log_train_<time>.txt, cfg.yaml}.
+An existing run folder is resumed from its newest checkpoint unless --no_auto_resume (or --ckpt names one).
+See docs/training.md.
+"""
+import argparse
+import datetime
+import os
+import sys
+import time
+
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('--cfg_file', required=True, help='model config YAML')
+    p.add_argument('--batch_size', type=int, default=None,
+                   help='TOTAL frames per forward over all processes (default: BATCH_SIZE_PER_GPU x world size)')
+    p.add_argument('--epochs', type=int, default=None, help='override OPTIMIZATION.NUM_EPOCHS')
+    p.add_argument('--workers', type=int, default=4, help='dataloader worker processes per rank')
+    p.add_argument('--extra_tag', default='default', help='run name under output/<cfg name>/')
+    p.add_argument('--output_dir', default=os.path.join(REPO_ROOT, 'output'), help='root of the run folders')
+    p.add_argument('--ckpt', default=None, help='training checkpoint to resume EXACTLY (model, optimizer, '
+                                                'schedule, RNG, data position)')
+    p.add_argument('--no_auto_resume', action='store_true', help='do not resume from the run folder\'s newest ckpt')
+    p.add_argument('--pretrained_model', default=None,
+                   help='weights to start from; tensors with other names/shapes (e.g. another class count) '
+                        'are skipped and logged')
+    p.add_argument('--allow_schedule_change', action='store_true',
+                   help='resume even if NUM_EPOCHS / batch / LR settings changed the schedule (warns)')
+    p.add_argument('--set', dest='set_cfgs', default=None, nargs=argparse.REMAINDER,
+                   help='config overrides: --set OPTIMIZATION.LR 0.005 MODEL.NECK.SH_DEGREE 2')
+    p.add_argument('--launcher', choices=['none', 'pytorch'], default='none', help="'pytorch' = started by torchrun")
+    p.add_argument('--dist_backend', choices=['nccl', 'gloo'], default=None, help='default: nccl with CUDA, else gloo')
+    p.add_argument('--dist_timeout', type=float, default=30.0, help='minutes before a stuck collective fails')
+    p.add_argument('--sync_bn', action='store_true', help='SyncBatchNorm under DDP')
+    p.add_argument('--find_unused_parameters', action='store_true', help='DDP: for models with unused branches')
+    p.add_argument('--fix_random_seed', action='store_true', help='seed 666 (OpenPCDet) unless --seed is given')
+    p.add_argument('--seed', type=int, default=None, help='random seed (implies a fixed seed)')
+    p.add_argument('--deterministic', action='store_true', help='torch.use_deterministic_algorithms(True)')
+    p.add_argument('--ckpt_save_interval', type=int, default=1, help='save a checkpoint every N epochs')
+    p.add_argument('--max_ckpt_save_num', type=int, default=30, help='keep the newest N checkpoints')
+    p.add_argument('--eval_after_epoch', action='store_true', help='evaluate after every saved epoch')
+    p.add_argument('--skip_eval', action='store_true', help='no evaluation at all (default: evaluate at the end)')
+    p.add_argument('--max_iters', type=int, default=None,
+                   help='stop at this global optimizer step (schedule unchanged; writes a resumable checkpoint)')
+    p.add_argument('--max_minutes', type=float, default=None, help='stop after this many minutes of training')
+    p.add_argument('--stop_on_nan', action='store_true', help='stop at the first non-finite loss (else NAN_POLICY)')
+    p.add_argument('--use_amp', action='store_true', help='mixed precision (CUDA only)')
+    p.add_argument('--device', default=None, help="'cpu' or 'cuda' (default: cuda when available)")
+    p.add_argument('--log_interval', type=int, default=20, help='log a line every N steps')
+    p.add_argument('--no_progress', action='store_true', help='no tqdm bars')
+    return p.parse_args(argv)
+
+
+# ----------------------------------------------------------------------------------------- builders
+# Module-level so that tests can substitute stand-ins; the real ones come from DATA and the model owners.
+def build_dataset(cfg, training, logger):
+    """The dataset of ``cfg.DATA_CONFIG`` (the loader is ours: pdmssd.train.data_order.build_loader)."""
+    from pdmssd.datasets import build_dataloader
+    dataset, _, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=1, dist=False, workers=0,
+                                     training=training)
+    logger.info(f'{"training" if training else "evaluation"} set: {type(dataset).__name__}, {len(dataset)} frames')
+    return dataset
+
+
+def build_model(cfg, dataset):
+    from pdmssd.models import build_detector
+    return build_detector(cfg.MODEL, num_class=len(cfg.CLASS_NAMES), dataset=dataset)
+
+
+def get_to_device():
+    from pdmssd.models import load_data_to_device
+    return load_data_to_device
+
+
+def run_dir(args, cfg_file=None):
+    name = os.path.splitext(os.path.basename(cfg_file or args.cfg_file))[0]
+    return os.path.join(os.path.abspath(args.output_dir), name, args.extra_tag)
+
+
+def setup(args):
+    """Config, distributed init, seeding, output folders, logger. Returns a dict of the pieces."""
+    import torch
+    from pdmssd.config import load_config, save_config
+    from pdmssd.train import dist as dist_utils
+    from pdmssd.utils import common_utils
+
+    cfg = load_config(args.cfg_file, args.set_cfgs)
+    if args.launcher == 'pytorch':
+        rank, world, _, device = dist_utils.init_dist_pytorch(args.dist_backend, args.dist_timeout)
+    else:
+        rank, world = 0, 1
+        device = torch.device(args.device or ('cuda' if torch.cuda.is_available() else 'cpu'))
+    if args.batch_size is not None:
+        if args.batch_size % world:
+            raise SystemExit(f'--batch_size {args.batch_size} is the total batch; it must be divisible by the '
+                             f'number of processes ({world})')
+        cfg.OPTIMIZATION.BATCH_SIZE_PER_GPU = args.batch_size // world
+    if args.epochs is not None:
+        cfg.OPTIMIZATION.NUM_EPOCHS = args.epochs
+    if args.use_amp and device.type != 'cuda':
+        raise SystemExit('--use_amp needs a CUDA device (CPU training runs in float32)')
+    seed = args.seed if args.seed is not None else (666 if args.fix_random_seed else None)
+    if seed is None:   # still reproducible afterwards: the drawn seed is logged and stored in checkpoints
+        seed = int.from_bytes(os.urandom(4), 'little')
+    seed = int(dist_utils.broadcast_object(seed))
+    common_utils.set_random_seed(seed + rank)
+    if args.deterministic:
+        common_utils.set_deterministic(True)
+
+    out = run_dir(args)
+    ckpt_dir = os.path.join(out, 'ckpt')
+    os.makedirs(ckpt_dir, exist_ok=True)
+    stamp = datetime.datetime.now().strftime('%Y%m%d-%H%M%S')
+    logger = common_utils.create_logger(os.path.join(out, f'log_train_{stamp}.txt'), rank=rank)
+    logger.info(f'command: {" ".join(sys.argv)}')
+    logger.info(f'run folder: {out}; device {device}; world size {world}; seed {seed}; '
+                f'deterministic {args.deterministic}; torch {torch.__version__}')
+    for k, v in sorted(vars(args).items()):
+        logger.info(f'{k:22s} {v}')
+    common_utils.log_config_to_file(cfg, logger)
+    if rank == 0:
+        save_config(cfg, os.path.join(out, 'cfg.yaml'))
+    tb_log = None
+    if rank == 0:
+        from tensorboardX import SummaryWriter
+        tb_log = SummaryWriter(logdir=os.path.join(out, 'tensorboard'))
+    return dict(cfg=cfg, rank=rank, world=world, device=device, seed=seed, out=out, ckpt_dir=ckpt_dir,
+                logger=logger, tb_log=tb_log)
+
+
+def main(argv=None):
+    """Train; returns a dict (state, reason, run folder, last checkpoint, eval results) for scripted use."""
+    args = parse_args(argv)
+    import torch
+    from pdmssd.train import checkpoint as ckpt_utils
+    from pdmssd.train import dist as dist_utils
+    from pdmssd.train.data_order import build_loader
+    from pdmssd.train.eval_loop import eval_one_epoch
+    from pdmssd.train.nan_guard import NanGuard, NonFiniteLossError
+    from pdmssd.train.optimization import build_optimizer, build_scheduler, total_batch_size
+    from pdmssd.train.train_loop import Trainer, TrainState
+
+    s = setup(args)
+    cfg, rank, world, device, logger = s['cfg'], s['rank'], s['world'], s['device'], s['logger']
+    optim_cfg = cfg.OPTIMIZATION
+    try:
+        train_set = build_dataset(cfg, True, logger)
+        loader, sampler = build_loader(train_set, int(optim_cfg.BATCH_SIZE_PER_GPU), shuffle=True, seed=s['seed'],
+                                       rank=rank, world_size=world, workers=args.workers,
+                                       pin_memory=device.type == 'cuda')
+        model = build_model(cfg, train_set).to(device)
+        n_params = sum(p.numel() for p in model.parameters() if p.requires_grad)
+        logger.info(f'model {type(model).__name__}: {n_params:,} trainable parameters; {len(train_set)} training '
+                    f'frames; total batch {total_batch_size(optim_cfg, world)} '
+                    f'({optim_cfg.BATCH_SIZE_PER_GPU}/gpu x {world} x accumulation {optim_cfg.GRAD_ACCUMULATION})')
+        if args.pretrained_model:
+            ckpt_utils.load_pretrained(model, args.pretrained_model, logger=logger)
+
+        optimizer = build_optimizer(model, optim_cfg, world)
+        batches = -(-sampler.per_rank // int(optim_cfg.BATCH_SIZE_PER_GPU))
+        steps_per_epoch = -(-batches // int(optim_cfg.GRAD_ACCUMULATION))
+        scheduler = build_scheduler(optimizer, optim_cfg, steps_per_epoch, world)
+        scaler = torch.amp.GradScaler('cuda') if args.use_amp else None
+        policy = 'stop' if args.stop_on_nan else optim_cfg.NAN_POLICY
+        guard = NanGuard(policy, optim_cfg.NAN_MAX_CONSECUTIVE, logger)
+
+        ckpt_path = args.ckpt
+        if ckpt_path is None and not args.no_auto_resume:
+            found = ckpt_utils.list_checkpoints(s['ckpt_dir'])
+            ckpt_path = found[-1] if found else None
+            if ckpt_path:
+                logger.info(f'auto-resume: newest checkpoint in the run folder is {ckpt_path} '
+                            f'(--no_auto_resume to start afresh)')
+        ckpt = None
+        if ckpt_path:
+            ckpt = ckpt_utils.load_checkpoint_file(ckpt_path, logger) if rank == 0 else None
+            ckpt = dist_utils.broadcast_object(ckpt)   # only rank 0 reads the file (F12)
+
+        if world > 1:
+            model = dist_utils.wrap_ddp(model, device, sync_bn=args.sync_bn,
+                                        find_unused_parameters=args.find_unused_parameters)
+        state = TrainState()
+        if ckpt is not None:   # last: nothing may consume the restored RNG streams before training
+            state = TrainState(*ckpt_utils.restore_training_state(
+                ckpt, model, optimizer, scheduler, sampler=sampler, batch_size=int(optim_cfg.BATCH_SIZE_PER_GPU),
+                scaler=scaler, nan_guard=guard, cfg=cfg, allow_schedule_change=args.allow_schedule_change,
+                rank=rank, world_size=world, logger=logger, source=ckpt_path))
+
+        to_device = get_to_device()
+        eval_state = {}
+
+        def evaluate(epoch_tag, step):
+            if 'loader' not in eval_state:
+                test_set = build_dataset(cfg, False, logger)
+                eval_state['set'] = test_set
+                eval_state['loader'] = build_loader(test_set, int(optim_cfg.BATCH_SIZE_PER_GPU), shuffle=False,
+                                                    seed=s['seed'], rank=rank, world_size=world,
+                                                    workers=args.workers)[0]
+            out_dir = os.path.join(s['out'], 'eval', f'epoch_{epoch_tag}')
+            _, result, _ = eval_one_epoch(model, eval_state['loader'], eval_state['set'], cfg.CLASS_NAMES,
+                                          to_device, device, output_dir=out_dir, logger=logger,
+                                          inference_mode=False,
+                                          eval_metric=cfg.MODEL.get('POST_PROCESSING', {}).get('EVAL_METRIC'))
+            if s['tb_log'] is not None:
+                for k, v in (result or {}).items():
+                    if isinstance(v, (int, float)):
+                        s['tb_log'].add_scalar(f'eval/{k}', v, step)
+            eval_state['last'] = result
+            return result
+
+        trainer = Trainer(model, optimizer, scheduler, loader, sampler, optim_cfg, to_device, guard, cfg,
+                          s['ckpt_dir'], logger, tb_log=s['tb_log'], device=device, scaler=scaler,
+                          ckpt_save_interval=args.ckpt_save_interval, max_ckpt_save_num=args.max_ckpt_save_num,
+                          log_interval=args.log_interval, progress=not args.no_progress)
+        t0 = time.time()
+
+        def trainer_state_it():
+            return trainer.history[-1][0] + 1 if trainer.history else 0
+
+        eval_fn = (lambda e: evaluate(e, trainer_state_it())) if (args.eval_after_epoch and not args.skip_eval) else None
+        state, reason = trainer.train(state, int(optim_cfg.NUM_EPOCHS), max_iters=args.max_iters,
+                                      max_minutes=args.max_minutes, eval_fn=eval_fn)
+        logger.info(f'training stopped ({reason}) at {state} after {(time.time() - t0) / 60:.1f} min')
+        if not args.skip_eval and not (args.eval_after_epoch and reason == 'done'):
+            evaluate(state.epoch if state.batch_in_epoch == 0 else f'{state.epoch}_it{state.it}', state.it)
+        found = ckpt_utils.list_checkpoints(s['ckpt_dir'])
+        return {'state': state, 'reason': reason, 'run_dir': s['out'], 'last_ckpt': found[-1] if found else None,
+                'eval': eval_state.get('last'), 'history': trainer.history}
+    except NonFiniteLossError as err:
+        logger.error(str(err))
+        raise
+    finally:
+        if s['tb_log'] is not None:
+            s['tb_log'].close()
+        dist_utils.destroy()
+
+
+if __name__ == '__main__':
+    from pdmssd.train.nan_guard import NonFiniteLossError as _NFE
+    try:
+        main()
+    except _NFE:
+        sys.exit(3)
