@@ -40,7 +40,7 @@ def test_sums_over_bins_match_totals(synthetic):
         assert abs(total['ap_bev'] - res.metrics[f"{t['class']}_bev/moderate_R40"]) < 1e-12
     assert 'Car breakdown by distance' in res.text and '* no num_points_in_det' in res.text
     assert 'Car_3d/moderate_R40_dist_0-20' in res.metrics and 'Car_bev/moderate_R40_pts_201+' in res.metrics
-    assert 'Pedestrian_recall_3d/moderate_R40_dist_40+' in res.metrics
+    assert 'Pedestrian_recall_3d/moderate_dist_40+' in res.metrics
 
 
 def test_points_bins_partition_fps_with_det_counts(synthetic):

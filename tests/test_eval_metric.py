@@ -1,7 +1,6 @@
 """Official KITTI metric: GT-vs-GT, hand-computed cases, frame 000008 figures, API errors, output keys."""
 import json
 import os
-import warnings
 
 import numpy as np
 import pytest

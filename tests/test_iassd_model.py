@@ -18,7 +18,7 @@ CFG_PATH = os.path.join(ROOT, 'cfgs', 'kitti_models', 'ia_ssd.yaml')
 CLASSES = ['Car', 'Pedestrian', 'Cyclist']
 
 
-def model_cfg(npoints=(512, 256, 128, 64), width=1.0, head_fc=None, **loss_over):
+def model_cfg(npoints=(256, 128, 64, 32), width=1.0, head_fc=None, **loss_over):
     """MODEL section of ia_ssd.yaml, optionally with fewer sampled points / narrower layers (tests only)."""
     with open(CFG_PATH) as f:
         cfg = yaml.safe_load(f)['MODEL']
@@ -73,18 +73,20 @@ def make_frame(boxes, n, seed, n_feat=1):
     gen = torch.Generator().manual_seed(seed)
     parts = [surface_points(b[:7], n // 8, gen) for b in boxes]
     n_ground = n - sum(p.shape[0] for p in parts)
-    ground = torch.rand(n_ground, 3, generator=gen) * torch.tensor([30.0, 24.0, 0.1]) + torch.tensor([2.0, -12.0, -1.75])
+    ground = torch.rand(n_ground, 3, generator=gen) * torch.tensor([30.0, 24.0, 0.1])
+    ground = ground + torch.tensor([2.0, -12.0, -1.75])
     xyz = torch.cat(parts + [ground])[torch.randperm(n, generator=gen)]
     feats = torch.rand(n, n_feat, generator=gen)
     return torch.cat([xyz, feats], 1), torch.tensor(boxes, dtype=torch.float32).reshape(-1, 8)
 
 
-def make_batch(frames, n=2048, n_feat=1, counts=None):
+def make_batch(frames, n=1024, n_feat=1, counts=None):
     """Collate frames (indices into SCENES, or None for a frame without GT) like DATA's collate_batch."""
     pts, gts = [], []
     for i, f in enumerate(frames):
         boxes = SCENES[f] if f is not None else []
-        p, g = make_frame(boxes, n if counts is None else counts[i], seed=100 + (f if f is not None else 9), n_feat=n_feat)
+        seed = 100 + (f if f is not None else 9)
+        p, g = make_frame(boxes, n if counts is None else counts[i], seed=seed, n_feat=n_feat)
         pts.append(torch.cat([torch.full((p.shape[0], 1), float(i)), p], 1))
         gts.append(g)
     m = max([g.shape[0] for g in gts] + [0])
@@ -214,7 +216,7 @@ def test_empty_gt_batch_and_mixed_batch_are_valid_steps():
 def test_frame_without_points_and_short_frames():
     """One frame with 0 points, one with fewer points than SA0 samples, one normal frame, in one batch."""
     net = build()
-    batch = make_batch([0, 1, 2], counts=[2048, 0, 300])
+    batch = make_batch([0, 1, 2], counts=[1024, 0, 100])
     loss, tb = train_step(net, batch)
     assert torch.isfinite(loss) and grads_finite(net)
     net.eval()
@@ -234,7 +236,7 @@ def test_frame_without_points_and_short_frames():
 def test_nan_point_names_the_frame():
     net = build().eval()
     batch = make_batch([0, 1])
-    batch['points'][2048 + 5, 2] = float('nan')
+    batch['points'][1024 + 5, 2] = float('nan')
     with pytest.raises(ValueError, match="frame '000001'"):
         net(batch)
 
@@ -285,21 +287,22 @@ def test_encode_vote_aggregate_split_and_extra_centres():
         full = bb(make_batch([0, 1]))
         part = make_batch([0, 1])
         bb.encode(part)
-        assert part['encoder_xyz'][-1].shape == (2, 64, 3)  # F4 = SA3 output
-        assert part['encoder_features'][-1].shape == (2, 256, 64)
+        assert part['encoder_xyz'][-1].shape == (2, 32, 3)  # F4 = SA3 output
+        assert part['encoder_features'][-1].shape == (2, 256, 32)
         bb.vote(part)
         bb.aggregate(part, part['vote_xyz'])
         assert torch.equal(full['centers_features'], part['centers_features'])
         # pseudo centres appended to the votes (as PDM-SSD does): the same SA5 groups around all of them
         extra = part['vote_xyz'] + torch.tensor([0.5, 0.0, 0.0])
         bb.aggregate(part, torch.cat([part['vote_xyz'], extra], 1))
-        assert part['centers_features'].shape == (2 * 128, 512)
-        assert part['centers'].shape == (256, 4)
-        assert torch.allclose(part['centers_features'].view(2, 128, 512)[:, :64], full['centers_features'].view(2, 64, 512))
+        assert part['centers_features'].shape == (2 * 64, 512)
+        assert part['centers'].shape == (128, 4)
+        assert torch.allclose(part['centers_features'].view(2, 64, 512)[:, :32],
+                              full['centers_features'].view(2, 32, 512))
     assert torch.allclose(full['centers_origin'][:, 1:], full['vote_seeds'].reshape(-1, 3))
-    off = full['vote_offsets']
-    assert torch.allclose(full['vote_xyz'] - full['vote_seeds'],
-                          torch.maximum(torch.minimum(off, torch.tensor([3., 3., 2.])), -torch.tensor([3., 3., 2.])), atol=1e-5)
+    off, lim = full['vote_offsets'], torch.tensor([3., 3., 2.])
+    assert torch.allclose(full['vote_xyz'] - full['vote_seeds'], torch.maximum(torch.minimum(off, lim), -lim),
+                          atol=1e-5)
 
 
 def test_vote_clamp_blocks_gradient_and_loss_uses_raw_offsets():
@@ -310,7 +313,7 @@ def test_vote_clamp_blocks_gradient_and_loss_uses_raw_offsets():
     with torch.no_grad():
         vote.offset.bias.copy_(torch.tensor([10.0, 0.0, -10.0]))
     votes, raw = vote.train()(seeds, feats)
-    assert float(votes[..., 0].max()) == 3.0 and float(votes[..., 2].min()) == -2.0
+    assert float(votes[..., 0].detach().max()) == 3.0 and float(votes[..., 2].detach().min()) == -2.0
     votes.sum().backward()
     assert float(vote.offset.bias.grad[0]) == 0.0 and float(vote.offset.bias.grad[1]) != 0.0
 
@@ -329,9 +332,9 @@ def test_reference_residual_switch():
 # ----------------------------------------------------------------------------------------------- overfit
 def test_overfit_single_scene():
     torch.manual_seed(0)
-    cfg = model_cfg(npoints=(256, 128, 64, 32), width=0.25, head_fc=[64, 64])
+    cfg = model_cfg(width=0.25, head_fc=[64, 64])
     net = build(cfg, seed=0)
-    batch = make_batch([0], n=1024)
+    batch = make_batch([0])
     opt = torch.optim.Adam(net.parameters(), lr=3e-3)
     net.train()
     losses = []
@@ -352,3 +355,44 @@ def test_overfit_single_scene():
     for j in range(gt.shape[0]):
         same = preds[0]['pred_labels'] == int(gt[j, 7])
         assert bool(same.any()) and float(iou[same, j].max()) > 0.5, (j, iou, preds[0]['pred_labels'])
+
+
+def test_stage_table_and_no_positive_warning():
+    import logging
+    net = build(model_cfg(npoints=None))
+    table = net.backbone_3d.describe()
+    assert '| 3 | gather | entry 3 | sampled | ctr_aware | 256 |' in table
+    assert '| 5 | SA | entry 3 | entry 5 |' in table
+    cfg = model_cfg()
+    cfg.POINT_HEAD.WARN_NO_POSITIVE_ITERS = 2
+    net = build(cfg)
+    batch = make_batch([None])
+    batch['gt_boxes'] = torch.tensor([[[60.0, 30.0, -0.9, 3.9, 1.6, 1.56, 0.0, 1]]])  # a car with no point on it
+    records = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    log = logging.getLogger('pdmssd')
+    log.addHandler(handler)
+    try:
+        for _ in range(2):
+            _, tb = train_step(net, batch)
+    finally:
+        log.removeHandler(handler)
+    assert tb['num_pos_center_cls1'] == 0
+    assert any('class id 1 had GT boxes but 0 positive centres' in r.getMessage() for r in records)
+
+
+def test_ctr_aware_sampling_follows_previous_layer_scores():
+    """SA2 centres = SA1 points in descending sigmoid(max logit) order; SA3 = gather of SA2 by SA2's scores (§3)."""
+    net = build().eval()
+    with torch.no_grad():
+        bd = net.backbone_3d.encode(make_batch([0, 1]))
+    xyz, feats, preds = bd['encoder_xyz'], bd['encoder_features'], bd['sa_ins_preds']
+    assert preds[0] is None and preds[1].shape == (2, 256, 3) and preds[2].shape == (2, 128, 3)
+    for k_src, k_out, n in ((1, 2, 128), (2, 3, 32)):
+        score = torch.sigmoid(preds[k_src].max(dim=-1)[0])
+        order = torch.sort(score, dim=1, descending=True, stable=True)[1][:, :n]
+        expect = torch.gather(xyz[k_src + 1], 1, order[..., None].expand(-1, -1, 3))
+        assert torch.equal(xyz[k_out + 1], expect)
+    order = torch.sort(torch.sigmoid(preds[2].max(-1)[0]), dim=1, descending=True, stable=True)[1][:, :32]
+    assert torch.equal(feats[4], torch.gather(feats[3], 2, order[:, None].expand(-1, 256, -1)))

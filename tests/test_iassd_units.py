@@ -54,7 +54,7 @@ def test_box_coder_reference_numbers_and_angle_limits():
 def _gt():
     g = torch.zeros(1, 4, 8)
     g[0, 0] = torch.tensor([0.0, 0.0, 0.0, 4.0, 2.0, 2.0, 0.0, 1])        # car at the origin
-    g[0, 1] = torch.tensor([1.5, 0.0, 0.0, 1.0, 1.0, 2.0, 0.0, 2])        # pedestrian overlapping the car's front
+    g[0, 1] = torch.tensor([1.8, 0.0, 0.0, 1.0, 1.0, 2.0, 0.0, 2])        # pedestrian overlapping the car's front
     g[0, 2] = torch.tensor([10.0, 10.0, 0.0, 2.0, 1.0, 1.0, math.pi / 2, 3])  # rotated cyclist
     return g  # row 3 is zero padding
 
@@ -175,10 +175,12 @@ def test_post_processing_threshold_nms_and_invalid_frames():
     gt[:, 0] = torch.tensor([0.3, 0, 0, 4, 2, 1.5, 0, 1])
     preds, recall = post_process(boxes, logits, _post_cfg(), frame_valid=torch.tensor([True, False]), gt_boxes=gt)
     p = preds[0]
-    assert p['pred_boxes'][:, 0].tolist() == [0.3, 10.0]  # overlap suppressed, low score dropped
+    assert p['pred_boxes'][:, 0].tolist() == pytest.approx([0.3, 10.0])  # overlap suppressed, low score dropped
     assert p['pred_labels'].tolist() == [1, 2]
     assert p['pred_scores'][0].item() == pytest.approx(torch.sigmoid(torch.tensor(3.0)).item())
     assert preds[1]['pred_boxes'].shape == (0, 7) and preds[1]['pred_labels'].dtype == torch.long
     assert recall['gt'] == 2 and recall['rcnn_0.7'] == 1
     multi, _ = post_process(boxes[:1], logits[:1], _post_cfg(multi=True))
-    assert multi[0]['pred_labels'].tolist() == [1, 2, 3] or multi[0]['pred_boxes'].shape[0] >= 2
+    # per class: greedy NMS among that class's scores (ties -> lower index first), then one descending sort
+    assert multi[0]['pred_labels'].tolist() == [1, 2, 2, 3, 3, 1]
+    assert multi[0]['pred_boxes'][:, 0].tolist() == pytest.approx([0.3, 10.0, 0.0, 0.0, 10.0, 10.0])

@@ -69,7 +69,7 @@ def test_truncation_grows_towards_the_image_edge():
 
 def test_truncated_object_crossing_the_camera_plane():
     """A car beside the camera that extends behind it gets a clipped box and high truncation."""
-    annos = _label([('Car', (0.5, 3.5), 0.0, CAR)])[0]
+    annos = _label([('Car', (2.0, 2.5), 0.0, CAR)])[0]   # spans x = 0.05 .. 3.95 m, camera at x = 0.27
     assert list(annos['name']) == ['Car']
     x1, y1, x2, y2 = annos['bbox'][0]
     assert x1 == 0.0 and 0 < x2 < SHAPE[1] - 1 and y2 == SHAPE[0] - 1
@@ -78,14 +78,14 @@ def test_truncated_object_crossing_the_camera_plane():
 
 def test_occlusion_levels_follow_the_visible_fraction():
     levels, fracs = [], []
-    for off in (4.0, 1.5, 1.0, 0.0):
+    for off in (4.0, 1.5, 0.5, 0.0):   # visible fractions ~1.0, 0.6, 0.17, 0.17
         annos, _, idx, scan = _label([('Car', (12, 0), 0.0, CAR), ('Car', (25, off), 0.0, CAR)])
         assert list(idx) == [0, 1]
         assert annos['occluded'][0] == 0
         levels.append(annos['occluded'][1])
         fracs.append(scan.visible[1] / scan.alone[1])
     assert levels == [0, 1, 2, 2]
-    assert fracs == sorted(fracs, reverse=True)
+    assert fracs[0] > fracs[1] > fracs[2] >= fracs[3] - 0.02
 
 
 def test_occlusion_thresholds():

@@ -108,7 +108,7 @@ def test_pretrained_with_other_class_count_skips_head(tmp_path, caplog):
     assert torch.equal(dst.cls.weight, cls_before)
     assert 'skipped (shape) cls.weight: checkpoint (2, 16) vs model (3, 16)' in caplog.text
     # the resume path is strict and explains the alternative
-    with pytest.raises(ValueError, match=r'shape cls.weight.*--pretrained_model'):
+    with pytest.raises(ValueError, match=r'(?s)--pretrained_model.*shape cls.weight'):
         C.load_model_state(dst, src.state_dict(), strict_shapes=True)
 
 

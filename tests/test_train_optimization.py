@@ -188,3 +188,24 @@ def test_gradient_accumulation_counts_optimizer_steps(tmp_path):
     assert tr.scheduler.total_steps == 6
     state, _ = tr.train(TrainState(), 3)
     assert state.it == 6 and int(model.global_step) == 9 and [h[0] for h in tr.history] == list(range(6))
+
+
+def test_amp_grad_scaler_path_runs_and_is_checkpointed(tmp_path):
+    """The AMP code path (scale -> unscale -> clip -> scaler.step -> update), exercised with torch's CPU
+    GradScaler / float16 autocast; tools/train.py only offers --use_amp on CUDA."""
+    from pdmssd.train.checkpoint import load_checkpoint_file
+    cfg = toy_cfg()
+    torch.manual_seed(0)
+    ds = ToyTrainDataset(cfg.DATA_CONFIG, TOY_CLASSES, training=True)
+    loader, sampler = build_loader(ds, 4, shuffle=True, seed=3)
+    model = ToyDetector(cfg.MODEL, 2)
+    opt = build_optimizer(model, cfg.OPTIMIZATION)
+    scaler = torch.amp.GradScaler('cpu', init_scale=2.0 ** 10)
+    tr = Trainer(model, opt, None, loader, sampler, cfg.OPTIMIZATION, toy_to_device, NanGuard(logger=LOG), cfg,
+                 str(tmp_path), LOG, progress=False, scaler=scaler)
+    tr.scheduler = build_scheduler(opt, cfg.OPTIMIZATION, tr.steps_per_epoch)
+    before = model.box.weight.detach().clone()
+    state, _ = tr.train(TrainState(), 3, max_iters=3)
+    assert all(math.isfinite(h[1]) for h in tr.history) and not torch.equal(before, model.box.weight)
+    ck = load_checkpoint_file(str(tmp_path / 'checkpoint_iter_3.pth'))
+    assert ck['scaler_state']['scale'] > 0

@@ -28,7 +28,7 @@ class ToyTrainDataset(torch.utils.data.Dataset):
         'POINT_CLOUD_RANGE': Key([0.0, -10.0, -3.0, 20.0, 10.0, 1.0], 'range'),
     }
 
-    def __init__(self, dataset_cfg, class_names, training=True, root_path=None, logger=None):
+    def __init__(self, dataset_cfg, class_names, training=True, root_path=None, logger=None, seed=None):
         self.cfg, self.class_names, self.training = dataset_cfg, list(class_names), training
         self.point_cloud_range = np.array(dataset_cfg.POINT_CLOUD_RANGE, dtype=np.float32)
         self.num_point_features = 4

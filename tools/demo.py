@@ -31,6 +31,7 @@ def parse_args(argv=None):
     p.add_argument('--save_json', action='store_true', help='write json/<frame>.json')
     p.add_argument('--save_kitti', action='store_true', help='write kitti/<frame>.txt (KITTI label + score)')
     p.add_argument('--vis', action='store_true', help='write vis/<frame>_*.png pictures')
+    p.add_argument('--vis_thresh', type=float, default=0.3, help='pictures draw predictions with at least this score')
     p.add_argument('--show', action='store_true', help='open the interactive Open3D viewer (needs open3d)')
     p.add_argument('--score_thresh', type=float, default=None, help='extra score threshold on the detections')
     p.add_argument('--device', default='cpu', help="'cpu' or 'cuda'")
@@ -70,6 +71,15 @@ def kitti_layout_extras(path):
                               else np.zeros((0, 7), np.float32))
         extras['gt_names'] = annos['name'][keep]
     return extras
+
+
+def fov_filter(det, points, extras):
+    """KITTI configs with ``FOV_POINTS_ONLY`` train on the camera field of view only: apply the same filter
+    to a KITTI-layout frame (calibration + image size known); raw clouds are used whole."""
+    if not det.cfg.DATA_CONFIG.get('FOV_POINTS_ONLY', False) or extras['calib'] is None \
+            or extras['image_shape'] is None:
+        return points
+    return points[extras['calib'].fov_flag(points, extras['image_shape'])]
 
 
 def prediction_to_json(pred, class_names, cfg_file=None, ckpt=None):
@@ -116,12 +126,12 @@ def main(argv=None):
             # One frame per pass when pictures are wanted: the PDM maps and GT heatmap come from its batch_dict.
             preds = []
             for f, e in zip(chunk, extras):
-                pts = det.load_points(f)
+                pts = fov_filter(det, det.load_points(f), e)
                 pred, batch = det.predict(pts, frame_id=os.path.splitext(os.path.basename(f))[0],
                                           gt_boxes=e['gt_boxes'], gt_names=e['gt_names'], return_batch_dict=True)
                 preds.append((pred, batch, pts))
         else:
-            pts_list = [det.load_points(f) for f in chunk]
+            pts_list = [fov_filter(det, det.load_points(f), e) for f, e in zip(chunk, extras)]
             ids = [os.path.splitext(os.path.basename(f))[0] for f in chunk]
             preds = [(p, None, pts) for p, pts in zip(det.predict_batch(pts_list, ids, args.batch_size), pts_list)]
         for (pred, batch, pts), e in zip(preds, extras):
@@ -146,7 +156,7 @@ def main(argv=None):
                 maps = det.pdm_maps(batch) if batch is not None else None
                 outputs.update(save_frame_pictures(os.path.join(args.out_dir, 'vis'), fid, pts, pred,
                                                    det.class_names, det.point_cloud_range, e['gt_boxes'],
-                                                   e['image'], e['calib'], maps))
+                                                   e['image'], e['calib'], maps, score_thresh=args.vis_thresh))
             if args.show:
                 from pdmssd.vis.open3d_viewer import show
                 show(pts, pred['boxes'], pred['labels'], e['gt_boxes'], window_name=f'pdmssd {fid}')

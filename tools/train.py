@@ -26,6 +26,8 @@ def parse_args(argv=None):
     p.add_argument('--workers', type=int, default=4, help='dataloader worker processes per rank')
     p.add_argument('--extra_tag', default='default', help='run name under output/<cfg name>/')
     p.add_argument('--output_dir', default=os.path.join(REPO_ROOT, 'output'), help='root of the run folders')
+    p.add_argument('--data_path', '--data-path', dest='data_path', default=None,
+                   help='dataset root (overrides DATA_CONFIG.DATA_PATH, which is relative to the working folder)')
     p.add_argument('--ckpt', default=None, help='training checkpoint to resume EXACTLY (model, optimizer, '
                                                 'schedule, RNG, data position)')
     p.add_argument('--no_auto_resume', action='store_true', help='do not resume from the run folder\'s newest ckpt')
@@ -61,11 +63,11 @@ def parse_args(argv=None):
 
 # ----------------------------------------------------------------------------------------- builders
 # Module-level so that tests can substitute stand-ins; the real ones come from DATA and the model owners.
-def build_dataset(cfg, training, logger):
+def build_dataset(cfg, training, logger, root_path=None):
     """The dataset of ``cfg.DATA_CONFIG`` (the loader is ours: pdmssd.train.data_order.build_loader)."""
     from pdmssd.datasets import build_dataloader
     dataset, _, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=1, dist=False, workers=0,
-                                     training=training)
+                                     training=training, root_path=root_path, logger=logger)
     logger.info(f'{"training" if training else "evaluation"} set: {type(dataset).__name__}, {len(dataset)} frames')
     return dataset
 
@@ -152,7 +154,7 @@ def main(argv=None):
     cfg, rank, world, device, logger = s['cfg'], s['rank'], s['world'], s['device'], s['logger']
     optim_cfg = cfg.OPTIMIZATION
     try:
-        train_set = build_dataset(cfg, True, logger)
+        train_set = build_dataset(cfg, True, logger, args.data_path)
         loader, sampler = build_loader(train_set, int(optim_cfg.BATCH_SIZE_PER_GPU), shuffle=True, seed=s['seed'],
                                        rank=rank, world_size=world, workers=args.workers,
                                        pin_memory=device.type == 'cuda')
@@ -199,7 +201,7 @@ def main(argv=None):
 
         def evaluate(epoch_tag, step):
             if 'loader' not in eval_state:
-                test_set = build_dataset(cfg, False, logger)
+                test_set = build_dataset(cfg, False, logger, args.data_path)
                 eval_state['set'] = test_set
                 eval_state['loader'] = build_loader(test_set, int(optim_cfg.BATCH_SIZE_PER_GPU), shuffle=False,
                                                     seed=s['seed'], rank=rank, world_size=world,

@@ -11,6 +11,10 @@ DATA_CONFIG:
     DATA_PROCESSOR:
         - NAME: mask_points_and_boxes_outside_range
           REMOVE_OUTSIDE_BOXES: True
+          # IA-SSD's box rule: keep a box if >= 1 of its 8 corners is inside the 3-D range.
+          USE_CENTER_TO_FILTER: False
+          MIN_NUM_CORNERS: 1
+          CORNERS_USE_Z: True
 
         - NAME: sample_points
           NUM_POINTS: {'train': 16384, 'test': 16384}

@@ -8,6 +8,7 @@ handling, determinism) is here. See docs/data.md.
 Randomness: every random choice uses a ``np.random.Generator``, never numpy's global RNG.
 * Training: one stream per (seed, rank, worker id, epoch), set by :func:`pdmssd.datasets.worker_init_fn`
   in each dataloader worker and by :meth:`set_epoch` in the main process.
+* Training under ``pdmssd.train``'s loader: :meth:`set_sample_seed` before each frame (per-frame seeds).
 * Test: a fresh generator seeded from ``(TEST_SEED, crc32(frame_id))`` per frame, so evaluation is
   repeatable whatever the worker count or order.
 """
@@ -114,6 +115,14 @@ class DatasetTemplate(torch_data.Dataset):
         """Call before each epoch: new streams for the main process and (at iterator creation) the workers."""
         self.epoch = int(epoch)
         self.reseed(self.worker_id)
+
+    def set_sample_seed(self, seed):
+        """Per-frame seeding hook (pdmssd.train.data_order): the next training item uses
+        ``default_rng(seed)``, and GT sampling draws independently per frame, so a frame's augmentation is
+        a function of ``seed`` alone. Test mode ignores it (frames are seeded from their id)."""
+        self.rng = np.random.default_rng(int(seed))
+        if self.data_augmentor is not None:
+            self.data_augmentor.set_stateless(True)
 
     def frame_rng(self, frame_id):
         """Deterministic generator of one frame (test mode): seeded from TEST_SEED and crc32(frame_id)."""

@@ -75,16 +75,20 @@ def validate_dataset(root, fmt='auto', num_features=4, point_cloud_range=None, m
         return rep
     lo, hi, clo, chi, counts = np.full(3, np.inf), np.full(3, -np.inf), np.full(3, np.inf), np.full(3, -np.inf), []
     pcr = None if point_cloud_range is None else np.asarray(point_cloud_range, np.float64)
-    seen = set()
+    seen, shared = {}, []
     for split, ids in _frame_lists(root, fmt).items():
         rep['splits'][split] = len(ids)
         dup = len(ids) - len(set(ids))
         if dup:
             rep['warnings'].append(f'split {split}: {dup} duplicate frame ids')
         for fid in ids:
-            if (split, fid) in seen:
+            # each file is checked once; KITTI's test split lives in testing/, the others in training/
+            key = ('testing' if fmt == 'kitti' and split == 'test' else 'training', fid)
+            if key in seen:
+                if seen[key] != split:
+                    shared.append(f'{fid} ({seen[key]}, {split})')
                 continue
-            seen.add((split, fid))
+            seen[key] = split
             try:
                 pts, boxes, names = _load_frame(root, fmt, split, fid, num_features)
             except (FileNotFoundError, ValueError) as err:
@@ -118,6 +122,8 @@ def validate_dataset(root, fmt='auto', num_features=4, point_cloud_range=None, m
     if counts:
         c = np.asarray(counts)
         rep['points_per_frame'] = {'min': int(c.min()), 'median': float(np.median(c)), 'max': int(c.max())}
+    if shared:
+        rep['warnings'].append(f'{len(shared)} frames are listed in several splits: {", ".join(shared[:max_listed])}')
     if rep['num_frames'] == 0 and not rep['errors']:
         rep['errors'].append('no frames found')
     for key, what in (('empty_frames', 'frames with no points'), ('frames_without_boxes', 'labelled frames with no box'),
@@ -131,7 +137,7 @@ def validate_dataset(root, fmt='auto', num_features=4, point_cloud_range=None, m
 
 def format_report(rep):
     """Human-readable text of a :func:`validate_dataset` report."""
-    lines = [f"dataset {rep['root']} (format: {rep['format']}): {rep['num_frames']} frames readable",
+    lines = [f"dataset {rep['root']} (format: {rep['format']}): {rep['num_frames']} distinct frames readable",
              '  splits: ' + (', '.join(f'{k}={v}' for k, v in rep['splits'].items()) or 'none')]
     if rep['points_per_frame']:
         p = rep['points_per_frame']

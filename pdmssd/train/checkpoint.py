@@ -19,6 +19,7 @@ import pickle
 import re
 import subprocess
 import tempfile
+import warnings
 
 import torch
 
@@ -96,9 +97,12 @@ def load_checkpoint_file(path, logger=None):
     try:
         return torch.load(path, map_location='cpu', weights_only=True)
     except pickle.UnpicklingError as err:   # the safe loader refused an object type
+        msg = (f'{path}: weights_only load refused ({str(err).splitlines()[0][:120]}); unpickling the full file '
+               f'(only do this with files you trust)')
         if logger is not None:
-            logger.warning(f'{path}: weights_only load refused ({str(err).splitlines()[0][:120]}); '
-                           f'unpickling the full file')
+            logger.warning(msg)
+        else:
+            warnings.warn(msg)
         return torch.load(path, map_location='cpu', weights_only=False)
     except (EOFError, RuntimeError, OSError) as err:
         raise RuntimeError(f'{path}: not a readable checkpoint (truncated or corrupt file): {err}') from err

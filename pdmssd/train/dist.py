@@ -87,6 +87,9 @@ def wrap_ddp(model, device, sync_bn=False, find_unused_parameters=False):
     branches that do not contribute to the loss every step (the error message from DDP says so).
     """
     if sync_bn:
+        if device.type != 'cuda':
+            raise ValueError('--sync_bn needs CUDA devices (torch SyncBatchNorm has no CPU implementation); '
+                             'on CPU each process keeps its own BN statistics (rank 0\'s are saved)')
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
     ids = [device.index] if device.type == 'cuda' else None
     return torch.nn.parallel.DistributedDataParallel(model, device_ids=ids,

@@ -117,7 +117,7 @@ class Trainer:
     def _forward(self, batch):
         self.to_device(batch, self.device)
         amp = self.scaler is not None
-        ctx = torch.autocast('cuda', dtype=torch.float16) if amp else contextlib.nullcontext()
+        ctx = torch.autocast(self.device.type, dtype=torch.float16) if amp else contextlib.nullcontext()
         with ctx:
             ret_dict, tb_dict, disp_dict = self.model(batch)
         inner = ckpt_utils.unwrap_model(self.model)
@@ -131,6 +131,10 @@ class Trainer:
         lr = self.scheduler.step(it)
         self.optimizer.zero_grad(set_to_none=True)
         skip, loss_sum, terms, data_time, grad_norm = False, 0.0, {}, 0.0, None
+        # BN running statistics are updated by the forward itself: keep a copy so that a skipped (non-finite)
+        # step cannot leave NaN statistics behind (they would poison every later evaluation).
+        buffers = [(b, b.detach().clone()) for n, b in self.model.named_buffers()
+                   if not n.endswith('global_step')]
         for m in range(n_micro):
             t0 = time.perf_counter()
             batch = next(data_iter)
@@ -174,6 +178,9 @@ class Trainer:
                 self.scaler.update()
         if not stepped:
             self.optimizer.zero_grad(set_to_none=True)
+            with torch.no_grad():
+                for b, saved in buffers:
+                    b.copy_(saved)
         return loss_sum, terms, stepped, grad_norm, data_time, lr
 
     def _log_step(self, it, loss, terms, lr, grad_norm, stepped, dt, data_time, epoch):

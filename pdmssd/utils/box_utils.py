@@ -138,18 +138,7 @@ def boxes3d_kitti_camera_to_imageboxes(boxes3d, calib, image_shape=None):
     return boxes
 
 
-def _local_xyz(points, boxes):
-    """(N,3) points, (M,7) boxes -> (M,N,3) offsets in each box's frame (rotated by -heading)."""
-    p = np.asarray(points, dtype=np.float64)[:, :3]
-    b = np.asarray(boxes, dtype=np.float64)
-    d = p[None, :, :] - b[:, None, 0:3]                                           # (M,N,3)
-    c, s = np.cos(b[:, 6])[:, None], np.sin(b[:, 6])[:, None]
-    lx = d[..., 0] * c + d[..., 1] * s
-    ly = -d[..., 0] * s + d[..., 1] * c
-    return lx, ly, d[..., 2]
-
-
-def points_in_boxes_mask(points, boxes, margin=0.01, chunk=64):
+def points_in_boxes_mask(points, boxes, margin=0.01):
     """OpenPCDet ``points_in_boxes_cpu`` rule (GT database, removal under sampled boxes).
 
     A point is in a box iff ``|z - cz| <= dz/2`` and ``|local x| < dx/2 + margin`` and
@@ -161,11 +150,20 @@ def points_in_boxes_mask(points, boxes, margin=0.01, chunk=64):
     out = np.zeros((len(b), len(p)), dtype=bool)
     if len(b) == 0 or len(p) == 0:
         return out
-    for i in range(0, len(b), chunk):   # chunk over boxes: (chunk, N) temporaries stay small
-        bb = np.asarray(b[i:i + chunk, :7], dtype=np.float64)
-        lx, ly, lz = _local_xyz(p, bb)
-        out[i:i + chunk] = ((np.abs(lz) <= bb[:, 5:6] / 2) & (np.abs(lx) < bb[:, 3:4] / 2 + margin)
-                            & (np.abs(ly) < bb[:, 4:5] / 2 + margin))
+    xyz = np.asarray(p[:, :3], dtype=np.float64)
+    bb = np.asarray(b[:, :7], dtype=np.float64)
+    # per box: a cheap axis-aligned pre-filter (half diagonal + margin), then the exact test on the few candidates
+    reach = np.hypot(bb[:, 3] / 2 + margin, bb[:, 4] / 2 + margin) + 1e-6
+    for i, box in enumerate(bb):
+        cand = np.flatnonzero((np.abs(xyz[:, 0] - box[0]) <= reach[i]) & (np.abs(xyz[:, 1] - box[1]) <= reach[i])
+                              & (np.abs(xyz[:, 2] - box[2]) <= box[5] / 2))
+        if len(cand) == 0:
+            continue
+        d = xyz[cand] - box[:3]
+        c, s_ = np.cos(box[6]), np.sin(box[6])
+        lx = d[:, 0] * c + d[:, 1] * s_
+        ly = -d[:, 0] * s_ + d[:, 1] * c
+        out[i, cand] = (np.abs(lx) < box[3] / 2 + margin) & (np.abs(ly) < box[4] / 2 + margin)
     return out
 
 

@@ -49,19 +49,24 @@ def draw_boxes_bev(ax, boxes, color, labels=None, scores=None, class_names=None,
     corners = to_uv(box_corners_bev(boxes[:, :7]))                       # (M,4,2)
     centres = to_uv(boxes[:, :2])
     fronts = (corners[:, 0] + corners[:, 3]) / 2
-    for k in range(len(boxes)):
-        col = color if color is not None else class_color(labels[k] if labels is not None else 1)
-        ring = np.vstack([corners[k], corners[k][:1]])
-        ax.plot(ring[:, 0], ring[:, 1], color=col, linewidth=linewidth, linestyle=linestyle)
-        ax.plot([centres[k, 0], fronts[k, 0]], [centres[k, 1], fronts[k, 1]], color=col, linewidth=linewidth)
-        if text and (scores is not None or labels is not None):
+    cols = [color if color is not None else class_color(labels[k] if labels is not None else 1)
+            for k in range(len(boxes))]
+    # One LineCollection for all edges: per-box ax.plot calls dominate the drawing time for many boxes.
+    ring = np.stack([corners, np.roll(corners, -1, axis=1)], axis=2)      # (M,4,2,2) the 4 edges
+    heading = np.stack([centres, fronts], axis=1)[:, None]                # (M,1,2,2) centre -> front
+    segs = np.concatenate([ring, heading], axis=1).reshape(-1, 2, 2)
+    from matplotlib.collections import LineCollection
+    ax.add_collection(LineCollection(segs, colors=np.repeat(np.array(cols, dtype=object), 5).tolist(),
+                                     linewidths=linewidth, linestyles=linestyle))
+    if text and (scores is not None or labels is not None):
+        for k in range(len(boxes)):
             name = ''
             if labels is not None and class_names:
                 lab = int(labels[k])
                 name = class_names[lab - 1] if 1 <= lab <= len(class_names) else str(lab)
             tag = f'{name} {scores[k]:.2f}'.strip() if scores is not None else name
             top = corners[k][np.argmax(corners[k][:, 1])]
-            ax.text(top[0], top[1] + 0.6, tag, color=col, fontsize=6, ha='center', va='bottom')
+            ax.text(top[0], top[1] + 0.6, tag, color=cols[k], fontsize=6, ha='center', va='bottom', clip_on=True)
 
 
 def draw_bev(ax, points=None, gt_boxes=None, pred_boxes=None, pred_scores=None, pred_labels=None,

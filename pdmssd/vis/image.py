@@ -65,16 +65,19 @@ def draw_image_boxes(ax, image, calib, gt_boxes=None, pred_boxes=None, pred_scor
 def _draw_projected(ax, boxes, calib, colors, tags, lw):
     if len(boxes) == 0:
         return
+    from matplotlib.collections import LineCollection
     uv, depth = project_boxes(boxes[:, :7], calib)
-    for k in range(len(boxes)):
-        front = depth[k] > 0.1
-        if not front.any():
-            continue
-        for a, b in BOX_EDGES + FRONT_EDGES:
-            if front[a] and front[b]:
-                ax.plot(uv[k, [a, b], 0], uv[k, [a, b], 1], color=colors[k], linewidth=lw)
-        if tags:
-            top = uv[k, 4:][front[4:]] if front[4:].any() else uv[k][front]
+    edges = np.array(BOX_EDGES + FRONT_EDGES)                              # (E,2)
+    front = depth > 0.1                                                    # (M,8)
+    ok = front[:, edges[:, 0]] & front[:, edges[:, 1]]                     # (M,E) both ends in front
+    segs = uv[:, edges]                                                    # (M,E,2,2)
+    seg_colors = np.repeat(np.array(colors, dtype=object)[:, None], len(edges), axis=1)
+    ax.add_collection(LineCollection(segs[ok], colors=seg_colors[ok].tolist(), linewidths=lw))
+    if tags:
+        for k in range(len(boxes)):
+            if not front[k].any():
+                continue
+            top = uv[k, 4:][front[k, 4:]] if front[k, 4:].any() else uv[k][front[k]]
             ax.text(top[:, 0].mean(), top[:, 1].min() - 4, tags[k], color=colors[k], fontsize=7,
                     ha='center', va='bottom', clip_on=True)
 

@@ -25,12 +25,13 @@ def draw_grid_map(ax, grid, pc_range, title, cmap='magma', vmin=0.0, vmax=1.0, g
     # Plot coordinates are u = -y (horizontal), v = x (vertical): transpose to rows = x, then flip the
     # columns so that the largest y (leftmost) comes first.
     img = grid.T[:, ::-1]
-    ax.imshow(img, origin='lower', extent=(-y1, -y0, x0, x1), cmap=cmap, vmin=vmin, vmax=vmax,
-              interpolation='nearest', aspect='equal')
+    im = ax.imshow(img, origin='lower', extent=(-y1, -y0, x0, x1), cmap=cmap, vmin=vmin, vmax=vmax,
+                   interpolation='nearest', aspect='equal')
     if points is not None:
         draw_points_bev(ax, points, pc_range, max_points=20000)
     if gt_boxes is not None:
         draw_boxes_bev(ax, clean_boxes(gt_boxes), GT_COLOR, text=False, linewidth=0.9)
+    return im
 
 
 def coverage_image(coverage, centres=None):
@@ -83,7 +84,11 @@ def save_pdm_figure(path, maps, points=None, gt_boxes=None, pred_boxes=None, pre
         if grid is None:
             setup_bev_axes(ax, pc_range, name + ': not available')
             continue
-        draw_grid_map(ax, grid, pc_range, name, cmap=cmap, vmax=vmax, gt_boxes=gt_boxes)
+        im = draw_grid_map(ax, grid, pc_range, name, cmap=cmap, vmax=vmax, gt_boxes=gt_boxes)
+        if k > 0:       # heatmaps: a colour bar, so that a weak (untrained) prediction reads as weak
+            cax = ax.inset_axes([0.86, 0.55, 0.025, 0.4])
+            fig.colorbar(im, cax=cax)
+            cax.tick_params(labelsize=6, colors='white')
     return save_png(fig, path)
 
 

@@ -41,6 +41,12 @@ class DataAugmentor:
     def needs_road_plane(self):
         return any(getattr(a, 'use_road_plane', False) for a in self.augmentors)
 
+    def set_stateless(self, flag=True):
+        """Make augmentors with cross-frame state (gt_sampling) draw per frame only (see set_sample_seed)."""
+        for aug in self.augmentors:
+            if hasattr(aug, 'stateless'):
+                aug.stateless = bool(flag)
+
     def __call__(self, data_dict, rng):
         """data_dict with ``points`` (N,C), ``gt_boxes`` (M,7), ``gt_names`` (M,), ``gt_boxes_mask`` (M,)."""
         for aug in self.augmentors:

@@ -3,7 +3,8 @@
 Per training frame, for each ``SAMPLE_GROUPS`` entry ``Class:n`` in order:
 1. k = n - (#scene GT of that class) with ``LIMIT_WHOLE_SCENE``, else n; skip if k <= 0.
 2. Take the next k entries of the class's shuffled list (re-shuffled with the dataset RNG when exhausted;
-   may return fewer than k near the end of a permutation).
+   may return fewer than k near the end of a permutation). Under per-frame seeding (``stateless``) k
+   entries are drawn without replacement from the whole class list instead.
 3. Reject every candidate whose BEV rectangle overlaps (area > 0, i.e. rotated BEV IoU > 0) a scene box
    of *any* class, an already accepted box, or another candidate of the same draw (both rejected).
 Accepted objects are (optionally) put on the road plane, the scene points inside them are removed
@@ -73,6 +74,10 @@ class DataBaseSampler:
         self.use_road_plane = bool(cfg['USE_ROAD_PLANE'])
         self.limit_whole_scene = bool(cfg['LIMIT_WHOLE_SCENE'])
         self.extra_width = np.asarray(cfg['REMOVE_EXTRA_WIDTH'], dtype=np.float32)
+        # False: OpenPCDet's per-class permutation walked across frames (state of this worker's copy).
+        # True (set by DatasetTemplate.set_sample_seed): each frame draws an independent subset, so a
+        # frame's augmentation depends only on its seed (worker count / resume invariant).
+        self.stateless = False
         self.db_infos = {name: [] for name in self.class_names}
         for rel in cfg['DB_INFO_PATH']:
             path = os.path.join(self.root_path, rel)
@@ -109,6 +114,8 @@ class DataBaseSampler:
         entries = self.db_infos[group['name']]
         if not entries:
             return []
+        if self.stateless:   # per-frame seeding: a fresh subset, independent of earlier frames
+            return [entries[i] for i in rng.choice(len(entries), min(k, len(entries)), replace=False)]
         if group['pointer'] >= len(entries):
             group['indices'] = rng.permutation(len(entries))
             group['pointer'] = 0

@@ -90,8 +90,12 @@ class CustomDataset(DatasetTemplate):
             input_dict['gt_names'] = np.asarray(info['annos']['name']).astype(str)
         return input_dict
 
-    def evaluation(self, det_annos, class_names, **kwargs):
-        """KITTI 3D/BEV AP on the virtual camera (see module docstring). Returns (result_str, result_dict)."""
+    def evaluation(self, det_annos, class_names, eval_metric='kitti', output_path=None, breakdown=None):
+        """KITTI 3D/BEV AP on the virtual camera (see module docstring). Returns (result_str, result_dict).
+
+        Arguments as :meth:`KittiDataset.evaluation`."""
+        if eval_metric != 'kitti':
+            raise ValueError(f"evaluation: only eval_metric='kitti' is implemented, got {eval_metric!r}")
         if not self.infos or 'annos' not in self.infos[0]:
             raise ValueError(f'split {self.split!r} has no labels; cannot evaluate')
         from ..kitti.eval import get_official_eval_result
@@ -111,4 +115,4 @@ class CustomDataset(DatasetTemplate):
             d['frame_id'] = fid
             dt.append(d)
         kitti_classes = [name_map.get(c, c) for c in class_names]
-        return get_official_eval_result(gt, dt, kitti_classes, **kwargs)
+        return get_official_eval_result(gt, dt, kitti_classes, breakdown=breakdown)

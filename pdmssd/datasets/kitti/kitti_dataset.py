@@ -103,12 +103,16 @@ class KittiDataset(DatasetTemplate):
             write_predictions(os.fspath(output_path), annos)
         return annos
 
-    def evaluation(self, det_annos, class_names, **kwargs):
+    def evaluation(self, det_annos, class_names, eval_metric='kitti', output_path=None, breakdown=None):
         """Official KITTI metric (EVAL's evaluator) against this dataset's infos annos.
 
         Returns ``(result_str, result_dict)``. ``det_annos`` must follow the infos order (with
-        ``frame_id`` keys they are reordered/checked by the evaluator).
+        ``frame_id`` keys they are reordered/checked by the evaluator). ``eval_metric`` must be 'kitti';
+        ``output_path`` is accepted for OpenPCDet call compatibility (result files are written by
+        ``generate_prediction_dicts``); ``breakdown`` is passed to the evaluator.
         """
+        if eval_metric != 'kitti':
+            raise ValueError(f"evaluation: only eval_metric='kitti' is implemented, got {eval_metric!r}")
         if not self.infos or 'annos' not in self.infos[0]:
             raise ValueError(f'split {self.split!r} has no labels; cannot evaluate (write result files instead)')
         from .eval import get_official_eval_result
@@ -118,4 +122,4 @@ class KittiDataset(DatasetTemplate):
             a['frame_id'] = str(info['point_cloud']['lidar_idx'])
             gt_annos.append(a)
         dt_annos = [copy.deepcopy(a) for a in det_annos]
-        return get_official_eval_result(gt_annos, dt_annos, class_names, **kwargs)
+        return get_official_eval_result(gt_annos, dt_annos, class_names, breakdown=breakdown)

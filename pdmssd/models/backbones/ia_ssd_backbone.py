@@ -100,6 +100,21 @@ class IASSD_Backbone(nn.Module):
         self.vote_input_channels = channels[self.layer_input[self.vote_index]]
         self.num_point_features = channels[-1]
 
+    def describe(self):
+        """Markdown table of the layer list: type, source entry, sampler, npoint, radii, nsample, widths, output."""
+        sa = self.model_cfg.SA_CONFIG
+        rows = ['| k | type | source | centres | sampler | npoint | radius | nsample | MLPs | agg | conf | out ch |',
+                '|---|---|---|---|---|---|---|---|---|---|---|---|']
+        for k, t in enumerate(sa.LAYER_TYPE):
+            ctr = self.ctr_index[k]
+            kind = 'vote' if t == 'Vote_Layer' else ('gather' if not sa.RADIUS_LIST[k] else 'SA')
+            sampler = '-' if t == 'Vote_Layer' or ctr != -1 or sa.NPOINT_LIST[k] == -1 else sa.SAMPLE_METHOD_LIST[k]
+            centres = f'entry {ctr}' if ctr != -1 else ('seeds' if t == 'Vote_Layer' else 'sampled')
+            rows.append(f'| {k} | {kind} | entry {self.layer_input[k]} | {centres} | {sampler} | '
+                        f'{sa.NPOINT_LIST[k]} | {sa.RADIUS_LIST[k]} | {sa.NSAMPLE_LIST[k]} | {sa.MLPS[k]} | '
+                        f'{sa.AGGREGATION_MLPS[k]} | {sa.CONFIDENCE_MLPS[k]} | {self.stack_channels[k + 1]} |')
+        return '\n'.join(rows)
+
     # ------------------------------------------------------------------------------------------- config checks
     @staticmethod
     def _validate(sa):
@@ -213,7 +228,8 @@ class IASSD_Backbone(nn.Module):
 
     def encode(self, batch_dict):
         """Layers before the vote layer. Adds ``encoder_xyz`` (list of (B, N_j, 3)), ``encoder_features`` (list of
-        (B, C_j, N_j) or None), ``sa_ins_preds`` (per layer (B, N_k, num_class) logits or None), ``frame_valid`` (B,)."""
+        (B, C_j, N_j) or None), ``sa_ins_preds`` (per layer (B, N_k, num_class) logits or None) and
+        ``frame_valid`` (B,)."""
         xyz, feats, valid = self.split_points(batch_dict)
         batch_dict['frame_valid'] = valid
         batch_dict['encoder_xyz'] = [xyz]

@@ -8,7 +8,8 @@ from pdmssd.registry import DETECTORS
 @DETECTORS.register('IASSD')
 class IASSD(Detector3DTemplate):
     """Single-stage point detector of Zhang et al. (CVPR 2022). Training returns
-    ``({'loss'}, tb_dict, disp_dict)`` with every loss term in ``tb_dict``; eval returns ``(pred_dicts, recall_dict)``."""
+    ``({'loss'}, tb_dict, disp_dict)`` with every loss term in ``tb_dict``; eval returns
+    ``(pred_dicts, recall_dict)``."""
     MODULE_TOPOLOGY = ['backbone_3d', 'point_head']
     CONFIG_KEYS = {
         'BACKBONE_3D': Key(REQUIRED, 'point backbone', module='BACKBONES'),

@@ -6,6 +6,8 @@ Subclassing (PDM-SSD's hybrid head): override :meth:`IASSD_Head.get_center_featu
 to add terms. Targets are computed on ``batch_dict['centers_xyz']`` (all centres, votes + pseudo centres alike);
 the vote loss uses only ``vote_seeds`` / ``vote_offsets``.
 """
+import logging
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -15,6 +17,8 @@ from pdmssd.models.model_utils import losses as L
 from pdmssd.models.model_utils.box_coder import BOX_CODERS, MEAN_SIZE_KITTI
 from pdmssd.models.model_utils.target_assigner import assign_points_to_boxes
 from pdmssd.registry import HEADS
+
+logger = logging.getLogger('pdmssd')
 
 BOX_CODER_CONFIG_KEYS = {
     'ANGLE_BIN_NUM': Key(12, 'number of heading bins (code size 6 + 2 * bins)'),
@@ -93,6 +97,9 @@ class IASSD_Head(nn.Module):
         'REG_FC': Key([256, 256], 'hidden widths of the box branch'),
         'TARGET_CONFIG': Key(schema=TARGET_CONFIG_KEYS, doc='target assignment'),
         'LOSS_CONFIG': Key(schema=LOSS_CONFIG_KEYS, doc='losses'),
+        'WARN_NO_POSITIVE_ITERS': Key(200, 'log a warning when a class has GT boxes in the batch but no positive '
+                                      'centre for this many consecutive training iterations (0 = never); usually '
+                                      'a target-width / point-density problem on custom data'),
     }
 
     def __init__(self, model_cfg, input_channels, num_class, predict_boxes_when_training=False, **kwargs):
@@ -109,6 +116,7 @@ class IASSD_Head(nn.Module):
         self.cls_center_layers = fc_branch(input_channels, self.model_cfg.CLS_FC, num_class)
         self.box_center_layers = fc_branch(input_channels, self.model_cfg.REG_FC, self.box_coder.code_size)
         self.forward_ret_dict = None
+        self._no_pos_iters = [0] * num_class
 
     # ------------------------------------------------------------------------------------------- forward
     def get_center_features(self, batch_dict):
@@ -147,11 +155,13 @@ class IASSD_Head(nn.Module):
         if gt_boxes.shape[1] and int(gt_boxes[..., 7].max()) > self.num_class:
             raise ValueError(f'IASSD_Head: gt_boxes hold class id {int(gt_boxes[..., 7].max())} but the model has '
                              f'{self.num_class} classes (frames {batch_dict.get("frame_id")})')
+        gt_boxes = gt_boxes.to(batch_dict['centers_xyz'].dtype)
         valid = batch_dict['frame_valid']
         tc = self.model_cfg.TARGET_CONFIG
         out = {}
         vt = assign_points_to_boxes(batch_dict['vote_seeds'], gt_boxes, extend_width=tc.VOTE_EXTRA_WIDTH,
                                     frame_valid=valid)
+        out['gt_class_counts'] = [int(((gt_boxes[..., 7] == c)).sum()) for c in range(1, self.num_class + 1)]
         out['vote_cls_labels'] = vt['point_cls_labels']
         out['vote_center_targets'] = vt['gt_of_points'][..., :3]
         out.update(self.assign_center_targets(batch_dict['centers_xyz'], gt_boxes, valid))
@@ -188,6 +198,7 @@ class IASSD_Head(nn.Module):
             term, tb_dict = fn(tb_dict)
             loss = loss + term
         tb_dict['loss_point'] = _f(loss)
+        tb_dict['loss'] = _f(loss)
         return loss, tb_dict
 
     def get_vote_loss(self, tb_dict):
@@ -237,7 +248,23 @@ class IASSD_Head(nn.Module):
         tb_dict['num_pos_center'] = int(pos.sum())
         for c in range(1, self.num_class + 1):
             tb_dict[f'num_pos_center_cls{c}'] = int((labels == c).sum())
+        self._watch_positives(tb_dict, r['gt_class_counts'])
         return loss, tb_dict
+
+    def _watch_positives(self, tb_dict, gt_counts):
+        """Count consecutive iterations in which a class had GT boxes but no positive centre; warn at the limit."""
+        limit = self.model_cfg.WARN_NO_POSITIVE_ITERS
+        for c in range(self.num_class):
+            if gt_counts[c] == 0:
+                continue
+            if tb_dict[f'num_pos_center_cls{c + 1}'] > 0:
+                self._no_pos_iters[c] = 0
+                continue
+            self._no_pos_iters[c] += 1
+            if limit and self._no_pos_iters[c] % limit == 0:
+                logger.warning('IASSD_Head: class id %d had GT boxes but 0 positive centres in the last %d training '
+                               'iterations; check TARGET_CONFIG widths, MAX_TRANSLATE_RANGE and the point density '
+                               'of that class', c + 1, self._no_pos_iters[c])
 
     def get_center_box_loss(self, tb_dict):
         r = self.forward_ret_dict

@@ -1,4 +1,5 @@
-"""PointResidual_BinOri box coder: centre/size residuals w.r.t. a point and a class mean size, heading as bin + residual.
+"""PointResidual_BinOri box coder: centre/size residuals w.r.t. a point and a class mean size, heading as
+bin + residual.
 
 Code layout (length ``6 + 2 * num_bins``; 30 for 12 bins):
 ``[x_t, y_t, z_t, dx_t, dy_t, dz_t, bin logits (num_bins), bin residuals (num_bins)]``.

@@ -142,10 +142,11 @@ def compute_breakdown(data, gt_annos, dt_annos, class_idx, cfg, names):
                 rows.append(row)
                 if label != 'all':
                     tag = f'{cfg.difficulty}_R40_{key}_{label}{suffix}'
+                    rtag = f'{cfg.difficulty}_{key}_{label}{suffix}'  # recall with all detections
                     metrics[f'{cname}_3d/{tag}'] = row['ap_3d']
                     metrics[f'{cname}_bev/{tag}'] = row['ap_bev']
-                    metrics[f'{cname}_recall_3d/{tag}'] = row['recall_3d']
-                    metrics[f'{cname}_recall_bev/{tag}'] = row['recall_bev']
+                    metrics[f'{cname}_recall_3d/{rtag}'] = row['recall_3d']
+                    metrics[f'{cname}_recall_bev/{rtag}'] = row['recall_bev']
                     metrics[f'{cname}_num_gt/{cfg.difficulty}_{key}_{label}'] = nvalid
             tables.append({'kind': key, 'title': title, 'class': cname, 'difficulty': cfg.difficulty,
                            'iou_set': cfg.iou_set,

@@ -244,15 +244,13 @@ def evaluate(gt_annos, dt_annos, classes=('Car', 'Pedestrian', 'Cyclist'), frame
                                         'iou_threshold': float(MIN_OVERLAPS[s, mi, ci]),
                                         'recall_points': 40 if r40 else 11, 'value': vals[m][d],
                                         'num_gt': num_gt[name][DIFFICULTIES[d]]})
-    # flat dict: the OpenPCDet keys (set 0, R40) in OpenPCDet's order, then the extras
-    order = [('aos', 0, True)] if data.compute_aos else []
-    order += [('3d', 0, True), ('bev', 0, True), ('bbox', 0, True)]
+    # flat dict: OpenPCDet's keys (strict set, R40) first and in its order, then the extras
+    value = {(e['class'], e['metric'], e['difficulty'], e['iou_set'], e['recall_points']): e['value']
+             for e in entries}
     for ci in class_idx:
-        for m, s, r40 in order:
-            for e in entries:
-                if (e['class'] == CLASS_NAMES[ci] and e['metric'] == KEY_METRIC[m] and e['iou_set'] == 'strict'
-                        and e['recall_points'] == 40):
-                    metrics[f"{e['class']}_{e['metric']}/{e['difficulty']}_R40"] = e['value']
+        for m in (['aos'] if data.compute_aos else []) + ['3d', 'bev', 'image']:
+            for d in DIFFICULTIES:
+                metrics[f'{CLASS_NAMES[ci]}_{m}/{d}_R40'] = value[(CLASS_NAMES[ci], m, d, 'strict', 40)]
     for e in entries:
         suffix = ('_R40' if e['recall_points'] == 40 else '_R11') + ('_loose' if e['iou_set'] == 'loose' else '')
         key = f"{e['class']}_{e['metric']}/{e['difficulty']}{suffix}"

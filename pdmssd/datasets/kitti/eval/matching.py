@@ -13,8 +13,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .rotate_iou import (_bev_iou_matrix, _image_iou_matrix, _iou3d_matrix, camera_boxes_3d,
-                         camera_boxes_bev)
+from .rotate_iou import _bev_iou_matrix, _image_iou_matrix, _iou3d_matrix, camera_boxes_3d
 
 NUM_SAMPLE_PTS = 41
 MIN_HEIGHT = (40.0, 25.0, 25.0)

@@ -1,0 +1,50 @@
+# PDM-SSD (joint) sized for a laptop CPU (quickstart / smoke runs): pdm_ssd.yaml with the reductions of
+# ia_ssd_cpu.yaml (4096 points, 1024/256/128/64 centres, ~half widths and neighbours), 64 pseudo centres to match
+# the 64 votes, 0.8 m BEV cells (88 x 100 grid) and 32-wide heatmap convs. Everything else (neck, SH degree 3,
+# split fusion, 5 x 5 dilation, losses, adam_onecycle) is the full model's. Not a KITTI benchmark model.
+#   python tools/train.py --cfg_file cfgs/kitti_models/pdm_ssd_cpu.yaml --data_path data/synthetic_kitti --max_minutes 10
+_BASE_CONFIG_: pdm_ssd.yaml
+
+DATA_CONFIG:
+    DATA_PROCESSOR:
+        - NAME: mask_points_and_boxes_outside_range
+          REMOVE_OUTSIDE_BOXES: True
+          USE_CENTER_TO_FILTER: False
+          MIN_NUM_CORNERS: 1
+          CORNERS_USE_Z: True
+
+        - NAME: sample_points
+          NUM_POINTS: {'train': 4096, 'test': 4096}
+
+        - NAME: shuffle_points
+          SHUFFLE_ENABLED: {'train': True, 'test': False}
+
+MODEL:
+    BACKBONE_3D:
+        SA_CONFIG:
+            NPOINT_LIST:        [1024, 256, 128, 64, -1, -1]
+            NSAMPLE_LIST:       [[8, 16], [8, 16], [8, 16], [], [], [8, 16]]
+            MLPS: [[[8, 8, 16], [16, 16, 32]],
+                   [[32, 32, 64], [32, 48, 64]],
+                   [[64, 64, 128], [64, 96, 128]],
+                   [],
+                   [64],
+                   [[128, 128, 256], [128, 192, 256]]]
+            AGGREGATION_MLPS:   [[32], [64], [128], [], [], [256]]
+            CONFIDENCE_MLPS:    [[], [64], [128], [], [], []]
+
+    NECK:
+        CELL_SIZE: [0.8, 0.8]
+        SH_FC: [64]
+        SCALE_FC: [64]
+        HEATMAP:
+            NUM_FILTERS: [32, 32]
+
+    POINT_HEAD:
+        CLS_FC: [128, 128]
+        REG_FC: [128, 128]
+        NUM_PSEUDO_CENTERS: 64
+
+OPTIMIZATION:
+    BATCH_SIZE_PER_GPU: 2
+    NUM_EPOCHS: 20
