@@ -388,8 +388,8 @@ def test_ctr_aware_sampling_follows_previous_layer_scores():
     with torch.no_grad():
         bd = net.backbone_3d.encode(make_batch([0, 1]))
     xyz, feats, preds = bd['encoder_xyz'], bd['encoder_features'], bd['sa_ins_preds']
-    assert preds[0] is None and preds[1].shape == (2, 256, 3) and preds[2].shape == (2, 128, 3)
-    for k_src, k_out, n in ((1, 2, 128), (2, 3, 32)):
+    assert preds[0] is None and preds[1].shape == (2, 128, 3) and preds[2].shape == (2, 64, 3)
+    for k_src, k_out, n in ((1, 2, 64), (2, 3, 32)):
         score = torch.sigmoid(preds[k_src].max(dim=-1)[0])
         order = torch.sort(score, dim=1, descending=True, stable=True)[1][:, :n]
         expect = torch.gather(xyz[k_src + 1], 1, order[..., None].expand(-1, -1, 3))
