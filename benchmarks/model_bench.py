@@ -8,7 +8,7 @@ intensity), the same frame for every config. Models run in eval mode under ``tor
 
 Latency: wall time of every stage measured with forward pre/post hooks (``time.perf_counter``; CUDA is synchronised
 in the hooks): each backbone layer (SA0.., Vote), every other top-level module (neck, point_head), post-processing,
-and "backbone other" (input split and bookkeeping = backbone total - its layers). One warm-up run, then the median
+and "backbone other" (input split and bookkeeping = time in the backbone's encode/vote/aggregate minus its layers). One warm-up run, then the median
 over ``--repeats`` runs. ``total`` is the median of the whole ``model(batch_dict)`` call.
 
 FLOPs: ``torch.utils.flop_counter.FlopCounterMode`` over one forward pass counts the dense aten ops (convolutions,
@@ -137,7 +137,9 @@ def bench_config(path, points, repeats, device, n_points):
     timer = StageTimer(device)
     bb = getattr(model, 'backbone_3d', None)
     if bb is not None:
-        timer.add('backbone (all)', bb)
+        # PDM-SSD calls encode/vote/aggregate directly, so the backbone is timed through those three methods.
+        for stage in ('encode', 'vote', 'aggregate'):
+            timer.wrap(f'_bb_{stage}', bb, stage)
         for k, layer in enumerate(bb.layers):
             timer.add('Vote' if type(layer).__name__ == 'VoteLayer' else f'SA{k}', layer)
     for name, module in model.named_children():
@@ -156,7 +158,8 @@ def bench_config(path, points, repeats, device, n_points):
     times = dict(timer.times)
     if bb is not None:  # per run: backbone total minus its layers, then the median
         layers = [k for k in times if k.startswith('SA') or k == 'Vote']
-        whole = times.pop('backbone (all)')
+        parts = [times.pop(f'_bb_{stage}') for stage in ('encode', 'vote', 'aggregate')]
+        whole = [sum(run) for run in zip(*parts)]
         times['backbone other'] = [w - sum(times[k][i] for k in layers) for i, w in enumerate(whole)]
     med = {k: statistics.median(v) * 1e3 for k, v in times.items()}
     med['total'] = statistics.median(totals) * 1e3

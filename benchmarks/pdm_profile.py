@@ -1,17 +1,17 @@
-"""PDM-SSD profile: parameter counts (total / neck / head), FLOPs per module at batch 1, and CPU latency of
-IA-SSD, PDM-SSD(A) and PDM-SSD(J) measured side by side in one run (interleaved repeats, medians and ratios).
+"""PDM-SSD profile: parameter counts split into backbone / neck / head, and FLOPs per top-level module at batch 1
+(the neck's share), for IA-SSD, PDM-SSD(A) and PDM-SSD(J). Latency is benchmarks/model_bench.py's job:
 
-    python benchmarks/pdm_profile.py [--repeats 5] [--threads 2] [--no-latency]
+    python benchmarks/pdm_profile.py [--threads 2]
+    python benchmarks/model_bench.py cfgs/kitti_models/ia_ssd.yaml cfgs/kitti_models/pdm_ssd_aux.yaml \
+        cfgs/kitti_models/pdm_ssd.yaml
 
 Inputs are synthetic KITTI-like frames of 16384 points (ground plane plus box surfaces in the KITTI range), so the
 numbers do not depend on a dataset being installed. Models have random weights (latency and FLOPs do not depend on
-the weights, except through the number of boxes reaching NMS, which is capped by the score threshold).
+the weights).
 """
 import argparse
 import os
-import statistics
 import sys
-import time
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
@@ -61,9 +61,7 @@ def flops_by_module(model, bd):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
-    ap.add_argument('--repeats', type=int, default=5)
     ap.add_argument('--threads', type=int, default=2)
-    ap.add_argument('--no-latency', action='store_true')
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     print(f'torch {torch.__version__}, {args.threads} threads, ops backend {ops.BACKEND}')
@@ -93,24 +91,6 @@ def main():
               f'{(total - neck - head) / 1e9:6.2f}, neck {neck / 1e9:5.2f} ({100 * neck / total:4.1f} %), '
               f'head {head / 1e9:5.2f}')
 
-    if args.no_latency:
-        return
-    print(f'\n## CPU latency, batch 1, 16384 points, {args.repeats} interleaved repeats after 1 warm-up')
-    times = {n: [] for n in models}
-    frames = [frame(s) for s in range(args.repeats + 1)]
-    with torch.no_grad():
-        for r, bd in enumerate(frames):
-            for n, m in models.items():
-                t0 = time.perf_counter()
-                m(dict(bd))
-                if r:
-                    times[n].append(time.perf_counter() - t0)
-    base = statistics.median(times['IA-SSD'])
-    for n, ts in times.items():
-        med = statistics.median(ts)
-        print(f'{n:12s} median {1000 * med:8.1f} ms  (min {1000 * min(ts):8.1f})  x{med / base:.2f} of IA-SSD')
-    a, j = statistics.median(times['PDM-SSD(A)']), statistics.median(times['PDM-SSD(J)'])
-    print(f'J / A = {j / a:.2f} (paper: 84/68 = {84 / 68:.2f});  A / IA-SSD = {a / base:.2f} (paper: 1.00)')
 
 
 if __name__ == '__main__':

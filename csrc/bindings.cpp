@@ -1,4 +1,6 @@
 // Python bindings of pdmssd.ops._ext: one entry per op, dispatching on the tensor's device.
+#include <torch/extension.h>
+
 #include "ops.h"
 
 #include <string>

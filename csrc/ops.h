@@ -2,7 +2,12 @@
 // Python-side wrappers (pdmssd/ops/*.py) validate shapes, dtypes and devices and handle empty inputs,
 // so the kernels below receive contiguous, non-empty tensors.
 #pragma once
-#include <torch/extension.h>
+// Light ATen headers only (not torch/extension.h): the kernels compile several times faster.
+#include <ATen/Dispatch.h>
+#include <ATen/core/Tensor.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/zeros.h>
+#include <c10/util/Exception.h>
 #include <tuple>
 
 #define PDMSSD_CHECK_INPUT(x) TORCH_CHECK((x).is_contiguous(), #x " must be contiguous")

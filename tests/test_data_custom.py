@@ -211,3 +211,12 @@ def test_custom_three_column_files(tmp_path):
     batch = next(iter(loader))
     assert ds.num_point_features == 3 and batch['points'].shape == (4096, 4)
     assert max(len(ds[i]['gt_boxes']) for i in range(2)) > 3          # objects pasted from the 3-column db
+
+
+def test_items_never_modify_infos(custom_root):
+    ds = CustomDataset(custom_cfg(), CLASSES, training=True, root_path=str(custom_root), seed=0)
+    before = [info['annos']['gt_boxes_lidar'].copy() for info in ds.infos]
+    for i in range(len(ds)):
+        ds[i]
+    for b, info in zip(before, ds.infos):
+        np.testing.assert_array_equal(b, info['annos']['gt_boxes_lidar'])

@@ -271,3 +271,27 @@ def test_dontcare_only_and_empty_labels(tmp_path):
                      'Car 0.00 0 1.74 741.18 168.83 792.25 208.43 1.70 1.63 4.08 7.24 1.55 33.20 1.95\n')
     with pytest.raises(ValueError, match='DontCare rows must come after'):
         get_frame_info(str(root), 'training', '000008')
+
+
+def _load_tool(name):
+    import importlib.util
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'tools', f'{name}.py')
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_create_kitti_infos_cli(tmp_path, capsys):
+    tool = _load_tool('create_kitti_infos')
+    root = tmp_path / 'k'
+    shutil.copytree(KITTI, root)
+    assert tool.main(['--data-path', str(root), '--workers', '2']) == 0
+    out = capsys.readouterr().out
+    for name in ('kitti_infos_train.pkl', 'kitti_infos_val.pkl', 'kitti_infos_trainval.pkl', 'kitti_dbinfos_train.pkl'):
+        assert (root / name).is_file() and name in out
+    assert len(os.listdir(root / 'gt_database')) == 6
+    (root / 'training' / 'label_2' / '000008.txt').write_text('Car 0 0 0 1 2 3\n')
+    assert tool.main(['--data-path', str(root), '--workers', '1']) == 1
+    err = capsys.readouterr().err
+    assert 'label_2/000008.txt:1' in err and '15 fields' in err

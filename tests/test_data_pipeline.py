@@ -275,7 +275,9 @@ def test_distributed_samplers(tmp_path, kitti_root):
     ds.infos = ds.infos * 5
     shards = [list(OrderedDistributedSampler(ds, num_replicas=2, rank=r)) for r in range(2)]
     assert shards == [[0, 2, 4], [1, 3]] and [len(OrderedDistributedSampler(ds, 2, r)) for r in range(2)] == [3, 2]
-    dist.init_process_group('gloo', init_method=f'file://{tmp_path}/pg', rank=0, world_size=1)
+    owner = not dist.is_initialized()          # another test may have left a group behind: reuse it
+    if owner:
+        dist.init_process_group('gloo', init_method=f'file://{tmp_path}/pg', rank=0, world_size=1)
     try:
         cfg = kitti_cfg()
         cfg['DATA_AUGMENTOR']['AUG_CONFIG_LIST'] = cfg['DATA_AUGMENTOR']['AUG_CONFIG_LIST'][1:]
@@ -287,7 +289,8 @@ def test_distributed_samplers(tmp_path, kitti_root):
         assert isinstance(test_sampler, OrderedDistributedSampler)
         assert next(iter(loader))['points'].shape == (16384, 5)
     finally:
-        dist.destroy_process_group()
+        if owner:
+            dist.destroy_process_group()
 
 
 def test_corners_torch_matches_numpy():

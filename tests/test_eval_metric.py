@@ -235,6 +235,10 @@ def test_frame_alignment_errors_and_reordering():
     del bad['score']
     with pytest.raises(ValueError, match='predictions of frame 000000.*score'):
         evaluate(gt[:1], [bad], ['Car'])
+    nan = {k: np.array(v, copy=True) for k, v in dt[3].items()}
+    nan['location'][0, 2] = np.nan
+    with pytest.raises(ValueError, match="predictions of frame 000003: 'location' contains NaN"):
+        evaluate(gt[3:4], [nan], ['Car'])
 
 
 def test_keys_entries_and_json(tmp_path):

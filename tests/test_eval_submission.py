@@ -105,6 +105,32 @@ def test_cli_folder_evaluation(tmp_path):
         cli.main(['--label-dir', str(lab), '--pred-dir', str(tmp_path / 'pred'), '--split-file', str(split)])
 
 
+def test_cli_with_infos_and_score_thresh(tmp_path, capsys):
+    import pickle
+    gt, dt = make_dataset(50, seed=4)
+    ids = [g['frame_id'] for g in gt]
+    infos = [{'point_cloud': {'num_features': 4, 'lidar_idx': f}, 'image': {'image_idx': f},
+              'annos': {k: v for k, v in g.items() if k != 'frame_id'}} for f, g in zip(ids, gt)]
+    with open(tmp_path / 'infos.pkl', 'wb') as f:
+        pickle.dump(infos, f)
+    write_predictions(tmp_path / 'pred', dt, ids)
+    spec = importlib.util.spec_from_file_location('kitti_eval_cli', os.path.join(REPO, 'tools', 'kitti_eval.py'))
+    cli = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cli)
+    assert cli.main(['--infos', str(tmp_path / 'infos.pkl'), '--pred-dir', str(tmp_path / 'pred'),
+                     '--classes', 'Car', '--json', str(tmp_path / 'a.json')]) == 0
+    out = capsys.readouterr().out
+    assert 'Car breakdown by LiDAR points in the GT box' in out and 'Headline' in out
+    full = json.load(open(tmp_path / 'a.json'))
+    assert full['num_frames'] == 50 and 'Car_3d/moderate_R40_pts_201+' in full['metrics']
+    cli.main(['--infos', str(tmp_path / 'infos.pkl'), '--pred-dir', str(tmp_path / 'pred'), '--classes', 'Car',
+              '--score-thresh', '0.95', '--no-breakdown', '--json', str(tmp_path / 'b.json')])
+    out = capsys.readouterr().out
+    assert 'breakdown' not in out
+    strict = json.load(open(tmp_path / 'b.json'))
+    assert strict['metrics']['Car_3d/moderate_R40'] < full['metrics']['Car_3d/moderate_R40']
+
+
 def test_lidar_predictions_to_annos_reproduces_labels():
     from pdmssd.datasets.kitti.calibration import Calibration
     from pdmssd.utils import box_utils

@@ -262,6 +262,7 @@ def test_config_files_build(name, mode):
     ia_model = M.build_detector(ia.MODEL, 3, point_cloud_range=PC_RANGE, num_point_features=4, class_names=CLASSES)
     if mode == 'auxiliary':
         assert _count(model) - _count(model.neck) == _count(ia_model)
+        ia_model.load_state_dict(model.ia_ssd_state_dict(), strict=True)   # same names and shapes as IA-SSD
     else:
         assert _count(model) > _count(ia_model) + _count(model.neck)
 

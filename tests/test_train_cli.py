@@ -3,6 +3,7 @@ real config loading, dataset/model builders and batch conversion are used): trai
 """
 import glob
 import importlib.util
+import json
 import os
 import pickle
 
@@ -90,6 +91,8 @@ def test_train_layout_resume_and_test(toy_yaml, tmp_path):
         annos = pickle.load(f)
     assert [a['frame_id'] for a in annos] == [f'{i:06d}' for i in range(10)]    # dataset order
     assert len(os.listdir(os.path.join(ev, 'final_result', 'data'))) == 10
+    info = json.load(open(os.path.join(ev, 'final_result', 'submission_info.json')))
+    assert info['epoch'] == '3' and info['class_names'] == ['Car', 'Pedestrian'] and info['frames'] == 10
     t = res['infer_time']
     assert t['latency_bs1_ms_median'] > 0 and t['throughput_bs'] == 2 and t['throughput_fps_model'] > 0
     assert 'torch' in t['hardware'] and os.path.isfile(os.path.join(ev, 'infer_time.json'))

@@ -1,17 +1,15 @@
-"""DistributedDataParallel smoke test: 2 CPU processes on gloo, a few steps, identical weights on both ranks.
-
-Frame 3 is NaN: whichever rank draws it, both ranks must skip that step together (else the weights diverge or
-the gradient all-reduce hangs, which the join timeout turns into a failure).
-"""
-import logging
+"""DistributedDataParallel: tools/train.py under torchrun with 2 CPU processes on gloo (identical weights on both
+ranks, NaN-skip agreement, rank-0 checkpoints, resume), plus sharding and SyncBN checks in-process."""
 import os
 import socket
-import time
+import subprocess
+import sys
 
+import pytest
 import torch
-import torch.multiprocessing as mp
+import yaml
 
-LOG = logging.getLogger('test_train_dist')
+from test_train_standins import toy_cfg_dict
 
 
 def _free_port():
@@ -20,63 +18,70 @@ def _free_port():
         return s.getsockname()[1]
 
 
-def _worker(rank, world, port, out_dir):
-    torch.set_num_threads(1)
-    os.environ.update(MASTER_ADDR='127.0.0.1', MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world),
-                      LOCAL_RANK=str(rank))
-    from test_train_standins import TOY_CLASSES, ToyDetector, ToyTrainDataset, toy_cfg, toy_to_device
-    from pdmssd.train import dist as dist_utils
-    from pdmssd.train.data_order import build_loader
-    from pdmssd.train.nan_guard import NanGuard
-    from pdmssd.train.optimization import build_optimizer, build_scheduler
-    from pdmssd.train.train_loop import Trainer, TrainState
-
-    r, w, _, device = dist_utils.init_dist_pytorch(backend='gloo', timeout_min=1)
-    assert (r, w) == (rank, world)
-    cfg = toy_cfg(NAN_FRAMES=[3])
-    cfg.OPTIMIZATION.BATCH_SIZE_PER_GPU = 2
-    torch.manual_seed(100 + rank)   # different init per rank: DDP must broadcast rank 0's weights
-    ds = ToyTrainDataset(cfg.DATA_CONFIG, TOY_CLASSES, training=True)
-    loader, sampler = build_loader(ds, 2, shuffle=True, seed=4, rank=rank, world_size=world)
-    model = ToyDetector(cfg.MODEL, 2)
-    try:
-        dist_utils.wrap_ddp(model, device, sync_bn=True)
-        raise AssertionError('SyncBN on CPU must be refused')
-    except ValueError as err:
-        assert 'needs CUDA' in str(err)
-    model = dist_utils.wrap_ddp(model, device)
-    opt = build_optimizer(model, cfg.OPTIMIZATION, world)
-    tr = Trainer(model, opt, None, loader, sampler, cfg.OPTIMIZATION, toy_to_device,
-                 NanGuard('skip', 5, LOG), cfg, out_dir, LOG, progress=False)
-    tr.scheduler = build_scheduler(opt, cfg.OPTIMIZATION, tr.steps_per_epoch, world)
-    state, reason = tr.train(TrainState(), 2, max_iters=5)
-    shard = [i for e in range(2) for i in sampler.shard(e)]
-    torch.save({'state': dict(model.module.named_parameters()), 'history': tr.history, 'shard': shard,
-                'steps_per_epoch': tr.steps_per_epoch, 'it': state.it},
-               os.path.join(out_dir, f'rank{rank}.pt'))
-    dist_utils.destroy()
+def test_sampler_shards_are_disjoint_and_padded():
+    from pdmssd.train.data_order import ResumableSampler
+    shards = [ResumableSampler(10, shuffle=True, seed=4, rank=r, world_size=3).shard(1) for r in range(3)]
+    assert [len(s) for s in shards] == [4, 4, 4]                       # ceil(10 / 3), padded by repetition
+    flat = [i for s in shards for i in s]
+    assert sorted(set(flat)) == list(range(10)) and len(flat) == 12
+    assert ResumableSampler(10, shuffle=True, seed=4).shard(1) != ResumableSampler(10, shuffle=True, seed=4).shard(2)
 
 
-def test_ddp_two_cpu_processes_gloo(tmp_path):
-    world = 2
-    ctx = mp.spawn(_worker, args=(world, _free_port(), str(tmp_path)), nprocs=world, join=False)
-    deadline = time.time() + 90
-    while not ctx.join(timeout=5):
-        if time.time() > deadline:
-            for p in ctx.processes:
-                p.kill()
-            raise AssertionError('DDP workers did not finish in 90 s (hang)')
-    r0 = torch.load(tmp_path / 'rank0.pt', weights_only=False)
-    r1 = torch.load(tmp_path / 'rank1.pt', weights_only=False)
-    assert r0['steps_per_epoch'] == 3 and r0['it'] == 5      # 10 frames / 2 ranks / batch 2 -> 3 steps
-    for k, v in r0['state'].items():
-        assert torch.equal(v, r1['state'][k]), k            # identical weights on both ranks
-    # the shards of an epoch are disjoint and cover the set
-    assert sorted(r0['shard'][:5] + r1['shard'][:5]) == list(range(10))
-    # the NaN frame made both ranks skip the same step(s)
+def test_sync_bn_on_cpu_is_refused():
+    from pdmssd.train.dist import wrap_ddp
+    with pytest.raises(ValueError, match='--sync_bn needs CUDA'):
+        wrap_ddp(torch.nn.BatchNorm1d(3), torch.device('cpu'), sync_bn=True)
+
+
+_WRAPPER = '''
+import os, sys, importlib.util, torch
+sys.path.insert(0, {tests!r})
+import test_train_standins  # registers the stand-in dataset / detector names
+spec = importlib.util.spec_from_file_location('train_tool', {train!r})
+tool = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(tool)
+res = tool.main(sys.argv[2:])
+torch.save({{'params': dict(res['model'].named_parameters()), 'history': res['history'], 'it': res['state'].it}},
+           os.path.join({out!r}, 'rank%s_%s.pt' % (os.environ['RANK'], sys.argv[1])))
+'''
+
+
+def test_torchrun_train_tool_two_processes_and_resume(tmp_path):
+    """tools/train.py --launcher pytorch under torchrun (2 CPU processes, gloo), then a resumed second launch."""
+    tests = os.path.dirname(os.path.abspath(__file__))
+    repo = os.path.dirname(tests)
+    wrapper = tmp_path / 'run_train.py'
+    wrapper.write_text(_WRAPPER.format(tests=tests, train=os.path.join(repo, 'tools', 'train.py'),
+                                       out=str(tmp_path)))
+    d = toy_cfg_dict(NAN_FRAMES=[3])
+    d['OPTIMIZATION'].update(BATCH_SIZE_PER_GPU=2, NUM_EPOCHS=2)
+    cfg = tmp_path / 'toy_ddp.yaml'
+    cfg.write_text(yaml.safe_dump(d))
+    env = dict(os.environ, OMP_NUM_THREADS='1')
+
+    def launch(tag, *extra):
+        cmd = [sys.executable, '-m', 'torch.distributed.run', '--nproc_per_node', '2', '--master_port',
+               str(_free_port()), str(wrapper), tag, '--cfg_file', str(cfg), '--launcher', 'pytorch',
+               '--output_dir', str(tmp_path / 'out'), '--workers', '0', '--no_progress', '--seed', '1',
+               '--skip_eval', '--dist_timeout', '1', '--batch_size', '4', *extra]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=150, env=env)
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+        return [torch.load(tmp_path / f'rank{r}_{tag}.pt', weights_only=False) for r in (0, 1)]
+
+    first = launch('a', '--max_iters', '2')            # 10 frames / 2 ranks / 2 per gpu -> 3 steps per epoch
+    assert first[0]['it'] == first[1]['it'] == 2
+    second = launch('b')                               # auto-resume: rank 0 reads checkpoint_iter_2, broadcasts
+    r0, r1 = second
+    assert [h[0] for h in r0['history']] == [2, 3, 4, 5] and r0['it'] == 6
+    for k, v in r0['params'].items():
+        assert torch.equal(v, r1['params'][k]), k
+    # frame 3 is NaN: whichever rank draws it, both skip that step together (no divergence, no hang)
     assert [h[3] for h in r0['history']] == [h[3] for h in r1['history']] and not all(h[3] for h in r0['history'])
-    # rank 0 alone wrote the checkpoint, holding every rank's RNG state
-    names = sorted(os.listdir(tmp_path))
-    assert 'checkpoint_iter_5.pth' in names and 'checkpoint_epoch_1.pth' in names
-    ck = torch.load(tmp_path / 'checkpoint_iter_5.pth', weights_only=True)
-    assert ck['world_size'] == 2 and len(ck['rng_state']['per_rank']) == 2
+    run = tmp_path / 'out' / 'toy_ddp' / 'default'
+    logs = sorted(run.glob('log_train_*.txt'))
+    assert len(logs) >= 1 and 'world size 2' in logs[-1].read_text()
+    assert 'total batch 4 (2/gpu x 2 x accumulation 1)' in logs[-1].read_text()
+    assert sorted(p.name for p in (run / 'ckpt').iterdir()) == ['checkpoint_epoch_1.pth', 'checkpoint_epoch_2.pth',
+                                                                 'checkpoint_iter_2.pth']
+    ck = torch.load(run / 'ckpt' / 'checkpoint_iter_2.pth', weights_only=True)
+    assert ck['world_size'] == 2 and len(ck['rng_state']['per_rank']) == 2    # every rank's RNG is resumed

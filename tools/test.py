@@ -131,6 +131,15 @@ def main(argv=None):
                                           output_dir=out_dir, save_to_file=args.save_to_file, logger=logger,
                                           inference_mode=True, eval_metric=eval_metric, progress=True)
             results[path] = result
+            if args.save_to_file and rank == 0:   # what exactly produced these txt files (KITTI submissions)
+                info = {'checkpoint': os.path.abspath(path), 'epoch': epoch, 'split': split,
+                        'class_names': list(cfg.CLASS_NAMES), 'frames': len(test_set),
+                        'score_thresh': cfg.MODEL.get('POST_PROCESSING', {}).get('SCORE_THRESH'),
+                        'cfg_file': os.path.abspath(args.cfg_file), 'cfg_hash': ckpt_utils.config_hash(cfg),
+                        'trained_cfg_hash': ckpt.get('cfg_hash') if isinstance(ckpt, dict) else None,
+                        'code_version': ckpt_utils.code_version()}
+                with open(os.path.join(out_dir, 'final_result', 'submission_info.json'), 'w') as f:
+                    json.dump(info, f, indent=1)
             return epoch, result
 
         if not args.eval_all:

@@ -139,7 +139,7 @@ def setup(args):
 
 
 def main(argv=None):
-    """Train; returns a dict (state, reason, run folder, last checkpoint, eval results) for scripted use."""
+    """Train; returns a dict (state, reason, run_dir, last_ckpt, eval, history, model) for scripted use."""
     args = parse_args(argv)
     import torch
     from pdmssd.train import checkpoint as ckpt_utils
@@ -235,7 +235,7 @@ def main(argv=None):
             evaluate(state.epoch if state.batch_in_epoch == 0 else f'{state.epoch}_it{state.it}', state.it)
         found = ckpt_utils.list_checkpoints(s['ckpt_dir'])
         return {'state': state, 'reason': reason, 'run_dir': s['out'], 'last_ckpt': found[-1] if found else None,
-                'eval': eval_state.get('last'), 'history': trainer.history}
+                'eval': eval_state.get('last'), 'history': trainer.history, 'model': ckpt_utils.unwrap_model(model)}
     except NonFiniteLossError as err:
         logger.error(str(err))
         raise

@@ -11,6 +11,7 @@ All of it is tensors / ints / strings, so ``torch.load(weights_only=True)`` read
 Writes go to a temporary file in the same folder, are fsync'ed and then ``os.replace``d over the target: a crash
 during a write leaves the previous checkpoint intact.
 """
+import functools
 import glob
 import hashlib
 import json
@@ -33,6 +34,7 @@ def config_hash(cfg):
     return hashlib.sha1(text.encode()).hexdigest()[:12]
 
 
+@functools.lru_cache(maxsize=1)
 def code_version():
     """``'<pdmssd version>+<git commit>[-dirty]'`` (commit part omitted outside a git checkout)."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(pdmssd.__file__)))

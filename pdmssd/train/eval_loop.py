@@ -56,7 +56,7 @@ def eval_one_epoch(model, loader, dataset, class_names, to_device, device, outpu
 
     ``output_dir`` receives ``result.pkl`` and, with ``save_to_file``, ``final_result/data/<frame>.txt``.
     """
-    model = unwrap_model(model) if not dist_utils.is_dist() else model
+    model = unwrap_model(model)   # every rank holds the same weights: no DDP collectives during evaluation
     was_training = model.training
     model.eval()
     rank, _ = dist_utils.get_dist_info()

@@ -26,7 +26,7 @@ OPTIMIZATION_KEYS = {
                                  'GRAD_ACCUMULATION'),
     'NUM_EPOCHS': Key(80, 'training epochs (sets the OneCycle length)'),
     'OPTIMIZER': Key('adam_onecycle', 'optimizer + schedule', choices=['adam_onecycle', 'adam', 'sgd']),
-    'LR': Key(0.01, 'peak (onecycle) or base (adam/sgd) learning rate, for the total batch LR_REFERENCE_BATCH'),
+    'LR': Key(0.01, 'peak (onecycle) or base (adam/sgd) learning rate (rescaled only if LR_SCALE_RULE is set)'),
     'WEIGHT_DECAY': Key(0.01, 'decoupled (adam_onecycle, all params incl. BN/bias) or L2 (adam/sgd) weight decay'),
     'MOMENTUM': Key(0.9, 'SGD momentum (sgd only)'),
     'MOMS': Key([0.95, 0.85], 'adam_onecycle: Adam beta1 at the start/peak of the cycle (goes back at the end)'),

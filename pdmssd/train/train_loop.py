@@ -95,7 +95,8 @@ class Trainer:
         self.batch_size = int(loader.batch_size)
         self.batches_per_epoch = math.ceil(sampler.per_rank / self.batch_size)
         self.steps_per_epoch = iters_per_epoch(self.batches_per_epoch, self.accum)
-        self.history = []   # (it, loss, {terms}) of every optimizer step, for tests and summaries
+        self.history = []   # (it, loss, {terms}, stepped) of every optimizer step, for tests and summaries
+        self.last_saved = (None, None)   # (global step, path) of the newest checkpoint written
 
     # ------------------------------------------------------------------------------------- checkpoints
     def save(self, state, name):
@@ -111,6 +112,7 @@ class Trainer:
         path = ckpt_utils.atomic_torch_save(ckpt, os.path.join(self.ckpt_dir, name))
         removed = ckpt_utils.enforce_retention(self.ckpt_dir, self.max_ckpt_save_num, keep=[path])
         self.logger.info(f'saved {path}' + (f' (removed {len(removed)} old)' if removed else ''))
+        self.last_saved = (state.it, path)
         return path
 
     # ------------------------------------------------------------------------------------- one step
@@ -201,7 +203,7 @@ class Trainer:
             self.tb_log.add_scalar('meta_data/data_time_s', data_time, it)
         if it % self.log_interval == 0:
             gn = f'{float(grad_norm):.3f}' if grad_norm is not None else '-'
-            term_str = ' '.join(f'{k}={v:.4f}' for k, v in terms.items())
+            term_str = ' '.join(f'{k}={v:.4g}' for k, v in terms.items())
             self.logger.info(f'epoch {epoch + 1} it {it}: loss={loss:.4f} lr={lr:.3e} grad_norm={gn} '
                              f'time={dt:.2f}s data={data_time:.2f}s peak_mem={_peak_memory_mb(self.device):.0f}MB '
                              f'{"" if stepped else "[skipped] "}{term_str}')
@@ -268,5 +270,6 @@ class Trainer:
         if bar is not None:
             bar.close()
         self.logger.info(f'stopping early ({reason}) at {state}')
-        self.save(state, f'checkpoint_iter_{state.it}.pth')
+        if not (state.batch_in_epoch == 0 and self.last_saved[0] == state.it):   # else the epoch ckpt is it
+            self.save(state, f'checkpoint_iter_{state.it}.pth')
         return state, reason

@@ -34,11 +34,12 @@ def draw_points_bev(ax, points, pc_range=None, max_points=60000, color_by='heigh
 
 
 def draw_boxes_bev(ax, boxes, color, labels=None, scores=None, class_names=None, linewidth=1.2, text=True,
-                   linestyle='-'):
+                   linestyle='-', max_text=25):
     """Draw (M, 7) LiDAR boxes as rotated rectangles with a heading line; optional ``name score`` text.
 
     Args:
         color: one colour for all boxes, or None to colour each by its 1-based ``labels``.
+        max_text: only the ``max_text`` highest-scoring boxes get a text label (readability).
     """
     boxes = as_numpy(boxes)
     if boxes is None or len(boxes) == 0:
@@ -59,7 +60,8 @@ def draw_boxes_bev(ax, boxes, color, labels=None, scores=None, class_names=None,
     ax.add_collection(LineCollection(segs, colors=np.repeat(np.array(cols, dtype=object), 5).tolist(),
                                      linewidths=linewidth, linestyles=linestyle))
     if text and (scores is not None or labels is not None):
-        for k in range(len(boxes)):
+        order = np.argsort(-scores, kind='stable') if scores is not None else np.arange(len(boxes))
+        for k in order[:max_text]:
             name = ''
             if labels is not None and class_names:
                 lab = int(labels[k])

@@ -53,16 +53,20 @@ def draw_image_boxes(ax, image, calib, gt_boxes=None, pred_boxes=None, pred_scor
     pb = pb.reshape(-1, pb.shape[-1])
     ps = None if pred_scores is None else as_numpy(pred_scores).reshape(-1)
     pl = np.ones(len(pb), np.int64) if pred_labels is None else as_numpy(pred_labels).reshape(-1)
-    keep = np.ones(len(pb), bool) if ps is None else ps >= score_thresh
+    idx = np.arange(len(pb)) if ps is None else np.flatnonzero(ps >= score_thresh)
+    if ps is not None:                                   # highest scores first: they get the text labels
+        idx = idx[np.argsort(-ps[idx], kind='stable')]
     tags = []
-    for k in np.flatnonzero(keep):
+    for k in idx:
         lab = int(pl[k])
         name = class_names[lab - 1] if class_names and 1 <= lab <= len(class_names) else str(lab)
         tags.append(f'{name} {ps[k]:.2f}' if ps is not None else name)
-    _draw_projected(ax, pb[keep], calib, [class_color(pl[k]) for k in np.flatnonzero(keep)], tags, 1.2)
+    _draw_projected(ax, pb[idx], calib, [class_color(pl[k]) for k in idx], tags, 1.2)
 
 
-def _draw_projected(ax, boxes, calib, colors, tags, lw):
+def _draw_projected(ax, boxes, calib, colors, tags, lw, max_text=25):
+    """Project and draw ``boxes``; ``tags`` (texts, boxes in descending score order) label the first
+    ``max_text`` boxes."""
     if len(boxes) == 0:
         return
     from matplotlib.collections import LineCollection
@@ -74,7 +78,7 @@ def _draw_projected(ax, boxes, calib, colors, tags, lw):
     seg_colors = np.repeat(np.array(colors, dtype=object)[:, None], len(edges), axis=1)
     ax.add_collection(LineCollection(segs[ok], colors=seg_colors[ok].tolist(), linewidths=lw))
     if tags:
-        for k in range(len(boxes)):
+        for k in range(min(len(boxes), max_text)):
             if not front[k].any():
                 continue
             top = uv[k, 4:][front[k, 4:]] if front[k, 4:].any() else uv[k][front[k]]

@@ -52,7 +52,9 @@ class DataAugmentor:
         for aug in self.augmentors:
             data_dict = aug(data_dict, rng)
         if 'gt_boxes' in data_dict and len(data_dict['gt_boxes']):
-            data_dict['gt_boxes'][:, 6] = limit_period(data_dict['gt_boxes'][:, 6], offset=0.5, period=2 * np.pi)
+            boxes = np.array(data_dict['gt_boxes'], copy=True)
+            boxes[:, 6] = limit_period(boxes[:, 6], offset=0.5, period=2 * np.pi)
+            data_dict['gt_boxes'] = boxes
         mask = data_dict.pop('gt_boxes_mask', None)
         if mask is not None and 'gt_boxes' in data_dict:
             data_dict['gt_boxes'] = data_dict['gt_boxes'][mask]

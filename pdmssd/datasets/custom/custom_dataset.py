@@ -86,7 +86,7 @@ class CustomDataset(DatasetTemplate):
                                     nonfinite=self.dataset_cfg.NONFINITE_POINTS)
         input_dict = {'frame_id': fid, 'points': points}
         if 'annos' in info:
-            input_dict['gt_boxes'] = np.asarray(info['annos']['gt_boxes_lidar'], np.float32).reshape(-1, 7)
+            input_dict['gt_boxes'] = np.array(info['annos']['gt_boxes_lidar'], np.float32).reshape(-1, 7)  # a copy: infos stay intact
             input_dict['gt_names'] = np.asarray(info['annos']['name']).astype(str)
         return input_dict
 

@@ -7,7 +7,7 @@ does not depend on the other frames, on the worker count or on the order of gene
 import os
 import time
 from dataclasses import dataclass
-from multiprocessing import get_context
+from multiprocessing import get_all_start_methods, get_context
 
 import numpy as np
 
@@ -99,8 +99,10 @@ def generate_dataset(out, num_train, num_val, seed=0, num_test=0, workers=1, num
             if log:
                 log(results[-1])
     else:
-        # 'spawn' avoids forking a process that may hold torch/OpenMP threads
-        with get_context('spawn').Pool(int(workers)) as pool:
+        # fork (Linux) starts workers without re-importing the package (torch comes with it, ~3 s
+        # per worker); the workers run only numpy/numba code, never torch, so forking is safe
+        method = 'fork' if 'fork' in get_all_start_methods() else 'spawn'
+        with get_context(method).Pool(int(workers)) as pool:
             for r in pool.imap_unordered(_work, jobs, chunksize=max(1, len(jobs) // (8 * workers))):
                 results.append(r)
                 if log:

@@ -37,14 +37,19 @@ def rot_zyx(yaw=0.0, pitch=0.0, roll=0.0):
     return rz @ ry @ rx
 
 
+def _cross(a, b):
+    # np.cross is ~50x slower than this for single 3-vectors
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def _frame_from_axis(axis):
     """Rotation whose local z is the unit vector ``axis``."""
     z = np.asarray(axis, np.float64)
-    z = z / np.linalg.norm(z)
+    z = z / math.sqrt(z @ z)
     ref = np.array([1.0, 0, 0]) if abs(z[0]) < 0.9 else np.array([0, 1.0, 0])
-    x = np.cross(ref, z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
+    x = _cross(ref, z)
+    x /= math.sqrt(x @ x)
+    y = _cross(z, x)
     return np.stack([x, y, z], axis=1)
 
 

@@ -98,8 +98,14 @@ def align_frames(gt_annos, dt_annos, frame_ids=None):
                          'give one (possibly empty) annos dict per frame, in the same order')
     names = [g if g is not None else f'#{k}' for k, g in enumerate(gt_ids)]
     for k, (g, d) in enumerate(zip(gt_annos, dt_annos)):
-        check_annos(g, where=f'ground truth of frame {names[k]}')
-        check_annos(d, where=f'predictions of frame {names[k]}', require_score=True)
+        for side, a in (('ground truth', g), ('predictions', d)):
+            where = f'{side} of frame {names[k]}'
+            check_annos(a, where=where, require_score=side == 'predictions')
+            # NaN boxes or scores (e.g. from a diverged model) would silently never match
+            for key in ('truncated', 'occluded', 'alpha', 'bbox', 'dimensions', 'location', 'rotation_y') + \
+                    (('score',) if side == 'predictions' else ()):
+                if not np.all(np.isfinite(np.asarray(a[key], np.float64))):
+                    raise ValueError(f'{where}: {key!r} contains NaN/inf')
     return gt_annos, dt_annos, names
 
 

@@ -1,0 +1,83 @@
+"""tools/quickstart.py: the planning helpers, and the whole pipeline end to end in --smoke form (~1 min)."""
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+from PIL import Image
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_spec = importlib.util.spec_from_file_location('pdmssd_quickstart', os.path.join(REPO, 'tools', 'quickstart.py'))
+qs = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(qs)
+
+
+def test_defaults_and_smoke_arguments():
+    a = qs.parse_args([])
+    assert (a.minutes, a.train_frames, a.val_frames, a.smoke) == (12.0, 120, 24, False)
+    assert a.cfg_file.endswith(os.path.join('cfgs', 'kitti_models', 'pdm_ssd_cpu.yaml')) and os.path.isfile(a.cfg_file)
+    s = qs.parse_args(['--smoke'])
+    assert (s.minutes, s.train_frames, s.val_frames) == (1.5, 4, 2)
+    assert qs.parse_args(['--minutes', '3']).minutes == 3.0
+    with pytest.raises(SystemExit):
+        qs.parse_args(['--minutes', '0'])
+
+
+def test_epoch_plan_fits_the_budget():
+    # 1.5 s per step, 60 steps per epoch, 8 minutes -> 5 complete epochs (480 s / 90 s)
+    assert qs.plan_epochs(1.5, 60, 480, smoke=False) == 5
+    assert qs.plan_epochs(30.0, 60, 480, smoke=False) == 1        # too slow: one (truncated) epoch, never 0
+    assert qs.plan_epochs(1.5, 60, 480, smoke=True) == 2
+
+
+def test_history_summary():
+    hist = [(i, 10.0 - i * 0.1, {}, True) for i in range(50)] + [(50, float('nan'), {}, False)]
+    s = qs.summarize_history(hist)
+    assert s['steps'] == 50 and s['loss_first'] > s['loss_last']
+    assert qs.summarize_history([]) is None
+
+
+def test_smoke_config_is_a_valid_smaller_model(tmp_path):
+    from pdmssd.config import load_config
+    path = qs.write_smoke_config(str(tmp_path), qs.DEFAULT_CFG)
+    cfg = load_config(path)
+    assert cfg.MODEL.NAME == 'PDMSSD' and cfg.MODEL.NECK.MODE == 'joint'
+    assert cfg.MODEL.BACKBONE_3D.SA_CONFIG.NPOINT_LIST[:4] == [256, 128, 64, 32]
+    assert cfg.DATA_CONFIG.DATA_PROCESSOR[1].NUM_POINTS == {'train': 1024, 'test': 1024}
+
+
+def test_real_frame_is_shipped():
+    for sub, ext in (('velodyne', '.bin'), ('calib', '.txt'), ('image_2', '.png'), ('label_2', '.txt')):
+        assert os.path.isfile(os.path.join(qs.REAL_FRAME_ROOT, 'training', sub, qs.REAL_FRAME + ext))
+
+
+def test_smoke_end_to_end(tmp_path):
+    out = tmp_path / 'qs'
+    env = dict(os.environ, OMP_NUM_THREADS='1')
+    proc = subprocess.run([sys.executable, os.path.join(REPO, 'tools', 'quickstart.py'), '--smoke',
+                           '--out_dir', str(out), '--workers', '1'], capture_output=True, text=True, env=env,
+                          timeout=600, cwd=str(tmp_path))
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert 'quickstart finished in' in proc.stdout
+    with open(out / 'summary.json') as f:
+        s = json.load(f)
+    assert set(s['stage_seconds']) == {'data', 'plan', 'train', 'eval', 'pictures'}
+    assert s['train']['stopped'] == 'done' and os.path.isfile(s['train']['checkpoint'])
+    assert s['train']['loss']['steps'] == s['plan']['epochs'] * s['plan']['steps_per_epoch'] == 4
+    assert 'Car_3d/moderate_R40' in s['eval']['metrics']                 # the KITTI metric ran
+    with open(out / 'metrics.json') as f:
+        assert len(json.load(f)) > 20
+    assert os.path.isfile(out / 'data' / 'kitti_synthetic' / 'kitti_infos_train.pkl')
+    assert os.path.isdir(out / 'data' / 'kitti_synthetic' / 'gt_database')
+    real = s['pictures']['real_kitti_000008']
+    assert set(real) >= {'bev', 'image', 'pdm', 'json', 'kitti'}
+    for name, pics in s['pictures'].items():
+        for kind in ('bev', 'image', 'pdm'):
+            im = Image.open(pics[kind])
+            im.load()
+            assert im.format == 'PNG' and im.size[0] >= 900, (name, kind, im.size)
+    assert Image.open(real['image']).size == (1242, 375 + 22)
+    # everything stayed under --out_dir (nothing in the working directory)
+    assert sorted(os.listdir(tmp_path)) == ['qs']

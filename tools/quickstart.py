@@ -1,0 +1,333 @@
+"""The README's main command: a complete PDM-SSD run on a CPU, from nothing, in a bounded time.
+
+    python tools/quickstart.py [--minutes 12] [--out_dir output/quickstart] [--smoke]
+
+Stages (everything under ``--out_dir``):
+
+1. ``data/``      a synthetic ray-cast KITTI-format dataset (tools/make_synthetic_kitti.py's generator),
+                  then infos pkls and the GT database (tools/create_kitti_infos.py),
+2. ``train/``     PDM-SSD (cfgs/kitti_models/pdm_ssd_cpu.yaml) trained by tools/train.py; the number of epochs
+                  is chosen from a measured training step so that the one-cycle schedule *finishes* inside the
+                  time budget (``--max_minutes`` is only the safety net),
+3. evaluation     tools/test.py on the synthetic val split with the KITTI metric (AP_R40 / AP_R11),
+4. ``pictures/``  BEV, camera and PDM-figure pictures of val frames and of the real KITTI frame 000008
+                  (shipped in tests/data/kitti), with JSON and KITTI-txt detections (tools/demo.py),
+5. ``summary.json`` / ``summary.txt``: what was done, how long each stage took, the metrics, where files are.
+
+``--smoke`` is the same pipeline on 6 frames with a smaller model and 2 epochs (about 1-2 minutes); the tests run it.
+"""
+import argparse
+import importlib.util
+import json
+import math
+import os
+import shutil
+import sys
+import time
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DEFAULT_CFG = os.path.join(REPO, 'cfgs', 'kitti_models', 'pdm_ssd_cpu.yaml')
+REAL_FRAME_ROOT = os.path.join(REPO, 'tests', 'data', 'kitti')
+REAL_FRAME = '000008'
+HEADLINE_KEYS = ('Car_3d/moderate_R40', 'Pedestrian_3d/moderate_R40', 'Cyclist_3d/moderate_R40',
+                 'Car_bev/moderate_R40', 'Car_3d/moderate_R40_loose')
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split('\n')[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('--out_dir', default=os.path.join('output', 'quickstart'), help='everything goes here')
+    p.add_argument('--minutes', type=float, default=None,
+                   help='total time budget in minutes, data generation included (default 12; --smoke: 1.5)')
+    p.add_argument('--smoke', action='store_true', help='tiny version of every stage (~1-2 min), used by the tests')
+    p.add_argument('--cfg_file', default=DEFAULT_CFG, help='model config to train (default: pdm_ssd_cpu.yaml)')
+    p.add_argument('--train_frames', type=int, default=None, help='synthetic training frames (default 120; smoke 4)')
+    p.add_argument('--val_frames', type=int, default=None, help='synthetic val frames (default 24; smoke 2)')
+    p.add_argument('--workers', type=int, default=2, help='processes for data generation / info threads')
+    p.add_argument('--seed', type=int, default=0, help='seed of the data and of training')
+    p.add_argument('--device', default='cpu', help="'cpu' or 'cuda'")
+    p.add_argument('--vis_thresh', type=float, default=0.2, help='pictures draw predictions with at least this score')
+    p.add_argument('--regenerate', action='store_true', help='rebuild the dataset even if an identical one exists')
+    args = p.parse_args(argv)
+    if args.minutes is None:
+        args.minutes = 1.5 if args.smoke else 12.0
+    if args.train_frames is None:
+        args.train_frames = 4 if args.smoke else 120
+    if args.val_frames is None:
+        args.val_frames = 2 if args.smoke else 24
+    if args.minutes <= 0 or args.train_frames < 2 or args.val_frames < 1:
+        p.error('--minutes must be > 0, --train_frames >= 2 and --val_frames >= 1')
+    return args
+
+
+def load_tool(name):
+    """Import ``tools/<name>.py`` as a module (the tools are scripts, not a package)."""
+    path = os.path.join(REPO, 'tools', f'{name}.py')
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f'quickstart needs {path}')
+    spec = importlib.util.spec_from_file_location(f'pdmssd_tool_{name}', path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+class Clock:
+    """Stage timer: prints a header per stage and keeps the durations for the summary."""
+
+    def __init__(self, budget_s):
+        self.t0 = time.time()
+        self.budget_s = budget_s
+        self.stages = {}
+
+    def elapsed(self):
+        return time.time() - self.t0
+
+    def left(self):
+        return self.budget_s - self.elapsed()
+
+    def stage(self, name, what):
+        clock = self
+
+        class _Stage:
+            def __enter__(self):
+                self.t = time.time()
+                print(f'\n[{clock.elapsed() / 60:5.1f} min] == {name}: {what}', flush=True)
+                return self
+
+            def __exit__(self, *exc):
+                clock.stages[name] = round(time.time() - self.t, 1)
+                if exc[0] is None:
+                    print(f'[{clock.elapsed() / 60:5.1f} min] == {name} done in {clock.stages[name]:.0f} s', flush=True)
+                return False
+        return _Stage()
+
+
+# ----------------------------------------------------------------------------------------- stages
+def write_smoke_config(out_dir, base_cfg):
+    """A smaller model for --smoke: 1024 points, 256/128/64/32 centres (same modules as the base config)."""
+    path = os.path.join(out_dir, 'pdm_ssd_smoke.yaml')
+    with open(path, 'w') as f:
+        f.write(f"""# Written by tools/quickstart.py --smoke: {os.path.basename(base_cfg)} with fewer points and centres.
+_BASE_CONFIG_: {base_cfg}
+DATA_CONFIG:
+  DATA_PROCESSOR:
+    - NAME: mask_points_and_boxes_outside_range
+      REMOVE_OUTSIDE_BOXES: True
+      USE_CENTER_TO_FILTER: False
+      MIN_NUM_CORNERS: 1
+      CORNERS_USE_Z: True
+    - NAME: sample_points
+      NUM_POINTS: {{'train': 1024, 'test': 1024}}
+    - NAME: shuffle_points
+      SHUFFLE_ENABLED: {{'train': True, 'test': False}}
+MODEL:
+  BACKBONE_3D:
+    SA_CONFIG:
+      NPOINT_LIST: [256, 128, 64, 32, -1, -1]
+  POINT_HEAD:
+    NUM_PSEUDO_CENTERS: 32
+""")
+    return path
+
+
+def make_data(data_dir, args):
+    """Synthetic KITTI-format frames + infos + GT database; reused when an identical set already exists."""
+    stamp_file = os.path.join(data_dir, 'quickstart_stamp.json')
+    stamp = {'train': args.train_frames, 'val': args.val_frames, 'seed': args.seed, 'smoke': args.smoke}
+    if not args.regenerate and os.path.isfile(stamp_file):
+        with open(stamp_file) as f:
+            if json.load(f) == stamp and os.path.isfile(os.path.join(data_dir, 'kitti_dbinfos_train.pkl')):
+                print(f'reusing the dataset in {data_dir} (same frames and seed; --regenerate to rebuild)')
+                return False
+    if os.path.isdir(data_dir):
+        shutil.rmtree(data_dir)
+    from tqdm import tqdm
+    from pdmssd.datasets.synthetic.generate import generate_dataset
+    total = args.train_frames + args.val_frames
+    with tqdm(total=total, desc='synthetic frames', unit='frame', dynamic_ncols=True) as bar:
+        # smoke: half the azimuth columns (half the rays) -- the frames only have to exercise the pipeline
+        stats = generate_dataset(data_dir, args.train_frames, args.val_frames, seed=args.seed, num_test=0,
+                                 workers=max(1, args.workers), num_columns=1024 if args.smoke else 2048,
+                                 log=lambda r: bar.update(1))
+    print(f'{stats["frames"]} frames, {stats["mean_points"]:.0f} points/frame on average, '
+          f'{stats["labels"]} label rows')
+    load_tool('create_kitti_infos').main(['--data-path', data_dir, '--workers', str(max(1, args.workers)),
+                                          '--splits', 'train', 'val'])
+    with open(stamp_file, 'w') as f:
+        json.dump(stamp, f)
+    return True
+
+
+def measure_train_step(cfg_file, data_dir, seed):
+    """Seconds of one training step (data loading included) and steps per epoch, measured on this machine.
+
+    Two steps are run; the second is timed (the first pays one-time costs). Nothing is saved.
+    """
+    import torch
+    from pdmssd.config import load_config
+    from pdmssd.datasets import build_dataloader
+    from pdmssd.models import build_detector, load_data_to_device
+    cfg = load_config(cfg_file)
+    bs = int(cfg.OPTIMIZATION.BATCH_SIZE_PER_GPU)
+    dataset, loader, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=bs, root_path=data_dir,
+                                          workers=0, training=True, seed=seed)
+    model = build_detector(cfg.MODEL, num_class=len(cfg.CLASS_NAMES), dataset=dataset).train()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    times = []
+    it = iter(loader)
+    for _ in range(2):
+        t = time.perf_counter()
+        batch = next(it)
+        load_data_to_device(batch, 'cpu')
+        loss = model(batch)[0]['loss']
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        times.append(time.perf_counter() - t)
+    return times[-1], math.ceil(len(dataset) / bs), bs
+
+
+def plan_epochs(step_s, steps_per_epoch, train_s, smoke):
+    """Epochs whose complete schedule fits ``train_s`` (at least 1; smoke: 2)."""
+    if smoke:
+        return 2
+    return max(1, int(train_s / (step_s * steps_per_epoch)))
+
+
+def summarize_history(history):
+    """Mean loss of the first and last 10 % of the optimizer steps (shows whether it learned)."""
+    losses = [float(h[1]) for h in history if math.isfinite(float(h[1]))]
+    if not losses:
+        return None
+    k = max(1, len(losses) // 10)
+    return {'steps': len(losses), 'loss_first': sum(losses[:k]) / k, 'loss_last': sum(losses[-k:]) / k}
+
+
+def pictures(out_dir, cfg_file, ckpt, data_dir, args):
+    """Demo on 2 synthetic val frames and on the real frame 000008. Returns {frame: {kind: path}}."""
+    demo = load_tool('demo')
+    pics = {}
+    with open(os.path.join(data_dir, 'ImageSets', 'val.txt')) as f:
+        val_ids = [ln.strip() for ln in f if ln.strip()][:1 if args.smoke else 2]
+    sources = [(f'synthetic_val_{i}', os.path.join(data_dir, 'training', 'velodyne', f'{i}.bin')) for i in val_ids]
+    real_bin = os.path.join(REAL_FRAME_ROOT, 'training', 'velodyne', f'{REAL_FRAME}.bin')
+    if os.path.isfile(real_bin):
+        # A private copy of the KITTI layout (velodyne, calib, image_2, label_2), so demo finds calib/image/labels.
+        real_root = os.path.join(out_dir, 'real_kitti_000008')
+        for sub, ext in (('velodyne', '.bin'), ('calib', '.txt'), ('image_2', '.png'), ('label_2', '.txt')):
+            src = os.path.join(REAL_FRAME_ROOT, 'training', sub, REAL_FRAME + ext)
+            if os.path.isfile(src):
+                os.makedirs(os.path.join(real_root, 'training', sub), exist_ok=True)
+                shutil.copy(src, os.path.join(real_root, 'training', sub, REAL_FRAME + ext))
+        sources.append((f'real_kitti_{REAL_FRAME}', os.path.join(real_root, 'training', 'velodyne', REAL_FRAME + '.bin')))
+    else:
+        print(f'WARNING: the real KITTI frame is missing ({real_bin}); only synthetic frames are drawn')
+    for name, path in sources:
+        res = demo.main(['--cfg_file', cfg_file, '--ckpt', ckpt, '--data_path', path, '--device', args.device,
+                         '--out_dir', os.path.join(out_dir, 'pictures', name), '--save_json', '--save_kitti',
+                         '--vis', '--vis_thresh', str(args.vis_thresh), '--quiet'])
+        pred, paths = res[0]
+        pics[name] = {'detections': int(len(pred['boxes'])), 'max_score': float(pred['scores'].max()) if len(pred['scores']) else None,
+                      **paths}
+    return pics
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    out_dir = os.path.abspath(args.out_dir)
+    os.makedirs(out_dir, exist_ok=True)
+    clock = Clock(args.minutes * 60.0)
+    print(f'pdmssd quickstart: budget {args.minutes:g} min, output in {out_dir}'
+          + (' (smoke run)' if args.smoke else ''))
+    summary = {'out_dir': out_dir, 'budget_minutes': args.minutes, 'smoke': args.smoke, 'seed': args.seed}
+    cfg_file = os.path.abspath(args.cfg_file)
+    if args.smoke:
+        cfg_file = write_smoke_config(out_dir, cfg_file)
+    summary['cfg_file'] = cfg_file
+    data_dir = os.path.join(out_dir, 'data', 'kitti_synthetic')
+
+    with clock.stage('data', f'{args.train_frames} train + {args.val_frames} val synthetic frames, infos, GT database'):
+        make_data(data_dir, args)
+    summary['data_dir'] = data_dir
+
+    with clock.stage('plan', 'measuring one training step on this machine'):
+        step_s, steps_per_epoch, bs = measure_train_step(cfg_file, data_dir, args.seed)
+        # Reserve time for the evaluation (about one forward per val frame) and the pictures.
+        reserve = 25 + args.val_frames * step_s / bs * 0.6 + 3 * (8 + step_s)
+        train_s = max(step_s * 4, clock.left() - reserve)
+        epochs = plan_epochs(step_s, steps_per_epoch, train_s, args.smoke)
+        print(f'one step (batch {bs}) takes {step_s:.2f} s, {steps_per_epoch} steps per epoch; '
+              f'{train_s / 60:.1f} min for training -> {epochs} epoch(s), {epochs * steps_per_epoch} steps')
+        if epochs * steps_per_epoch * step_s > train_s * 1.05:
+            print('WARNING: this machine is too slow for one full epoch in the budget; training stops at the time '
+                  'limit with an unfinished learning-rate schedule (raise --minutes or lower --train_frames)')
+    summary['plan'] = {'step_seconds': round(step_s, 3), 'steps_per_epoch': steps_per_epoch, 'epochs': epochs,
+                       'batch_size': bs}
+
+    train_root = os.path.join(out_dir, 'train')
+    run_name = os.path.splitext(os.path.basename(cfg_file))[0]
+    run = os.path.join(train_root, run_name, 'quickstart')
+    if os.path.isdir(run):                 # a quickstart run always trains from scratch
+        shutil.rmtree(run)
+    with clock.stage('train', f'{run_name} for {epochs} epoch(s) (tools/train.py)'):
+        res = load_tool('train').main([
+            '--cfg_file', cfg_file, '--data_path', data_dir, '--output_dir', train_root, '--extra_tag', 'quickstart',
+            '--epochs', str(epochs), '--workers', '0', '--seed', str(args.seed), '--device', args.device,
+            '--skip_eval', '--max_minutes', f'{max(train_s * 1.15, 30) / 60:.3f}', '--ckpt_save_interval', '1',
+            '--max_ckpt_save_num', '2'])
+    ckpt = res['last_ckpt']
+    if ckpt is None:
+        raise RuntimeError(f'training wrote no checkpoint in {run}/ckpt')
+    summary['train'] = {'run_dir': res['run_dir'], 'checkpoint': ckpt, 'stopped': res['reason'],
+                        'loss': summarize_history(res.get('history') or [])}
+
+    with clock.stage('eval', 'KITTI metric on the synthetic val split (tools/test.py)'):
+        results = load_tool('test').main(['--cfg_file', cfg_file, '--ckpt', ckpt, '--data_path', data_dir,
+                                          '--output_dir', train_root, '--extra_tag', 'quickstart', '--workers', '0',
+                                          '--device', args.device])
+    metrics = results.get(ckpt) or {}
+    summary['eval'] = {'metrics': {k: round(float(metrics[k]), 2) for k in HEADLINE_KEYS if k in metrics},
+                       'folder': os.path.join(run, 'eval')}
+    with open(os.path.join(out_dir, 'metrics.json'), 'w') as f:
+        json.dump({k: float(v) for k, v in metrics.items() if isinstance(v, (int, float))}, f, indent=1)
+
+    with clock.stage('pictures', 'detections and pictures: synthetic val frames and the real KITTI frame 000008'):
+        summary['pictures'] = pictures(out_dir, cfg_file, ckpt, data_dir, args)
+
+    summary['stage_seconds'] = clock.stages
+    summary['total_minutes'] = round(clock.elapsed() / 60, 2)
+    with open(os.path.join(out_dir, 'summary.json'), 'w') as f:
+        json.dump(summary, f, indent=1)
+    text = format_summary(summary)
+    with open(os.path.join(out_dir, 'summary.txt'), 'w') as f:
+        f.write(text + '\n')
+    print('\n' + text)
+    return summary
+
+
+def format_summary(s):
+    lines = [f'quickstart finished in {s["total_minutes"]:.1f} min (budget {s["budget_minutes"]:g} min); '
+             f'stages: ' + ', '.join(f'{k} {v:.0f} s' for k, v in s['stage_seconds'].items()),
+             f'  config      {s["cfg_file"]}',
+             f'  data        {s["data_dir"]}  (frames, ImageSets, infos pkls, gt_database)']
+    t = s['train']
+    loss = t['loss']
+    lines.append(f'  training    {t["run_dir"]}  ({s["plan"]["epochs"]} epoch(s), stopped: {t["stopped"]}'
+                 + (f'; loss {loss["loss_first"]:.2f} -> {loss["loss_last"]:.2f} over {loss["steps"]} steps'
+                    if loss else '') + ')')
+    lines.append(f'  checkpoint  {t["checkpoint"]}')
+    m = s['eval']['metrics']
+    lines.append('  KITTI AP_R40 (moderate, val): ' + (', '.join(f'{k} {v:.2f}' for k, v in m.items()) or 'n/a'))
+    lines.append(f'  eval files  {s["eval"]["folder"]}  (result.pkl, log); all metrics: '
+                 f'{os.path.join(s["out_dir"], "metrics.json")}')
+    for name, p in s['pictures'].items():
+        pics = ', '.join(os.path.basename(v) for k, v in p.items() if k in ('bev', 'image', 'pdm'))
+        folder = os.path.dirname(p['bev'])
+        lines.append(f'  pictures    {name}: {p["detections"]} detections -> {folder}/ ({pics}; json/, kitti/ beside)')
+    lines.append(f'  summary     {os.path.join(s["out_dir"], "summary.json")}')
+    return '\n'.join(lines)
+
+
+if __name__ == '__main__':
+    sys.path.insert(0, REPO)
+    main()
