@@ -8,8 +8,9 @@ intensity), the same frame for every config. Models run in eval mode under ``tor
 
 Latency: wall time of every stage measured with forward pre/post hooks (``time.perf_counter``; CUDA is synchronised
 in the hooks): each backbone layer (SA0.., Vote), every other top-level module (neck, point_head), post-processing,
-and "backbone other" (input split and bookkeeping = time in the backbone's encode/vote/aggregate minus its layers). One warm-up run, then the median
-over ``--repeats`` runs. ``total`` is the median of the whole ``model(batch_dict)`` call.
+and "backbone other" (input split and bookkeeping = time in the backbone's encode/vote/aggregate minus its
+layers). One warm-up run per config, then ``--repeats`` runs interleaved across the configs (so that load changes on
+a shared machine hit all of them alike); medians are reported. ``total`` is the whole ``model(batch_dict)`` call.
 
 FLOPs: ``torch.utils.flop_counter.FlopCounterMode`` over one forward pass counts the dense aten ops (convolutions,
 linear layers, matmuls; 1 multiply-add = 2 FLOPs). The point ops outside aten (FPS, ball query, grouping) are not
@@ -124,47 +125,56 @@ def dense_flops(model, batch):
     return counter.get_total_flops()
 
 
-def bench_config(path, points, repeats, device, n_points):
-    cfg = load_config(path)
-    model = M.build_detector(cfg.MODEL, len(cfg.CLASS_NAMES), num_point_features=num_point_features(cfg),
-                             class_names=list(cfg.CLASS_NAMES),
-                             point_cloud_range=cfg.DATA_CONFIG.get('POINT_CLOUD_RANGE', None)).to(device).eval()
-    batch = {'points': torch.from_numpy(points[:, :1 + num_point_features(cfg)]).to(device), 'batch_size': 1,
-             'frame_id': np.array(['bench'])}
-    res = {'params': sum(p.numel() for p in model.parameters() if p.requires_grad)}
-    res['dense_gflops'] = dense_flops(model, batch) / 1e9
-    res['ops_gflops'] = ops_flops_estimate(model, batch) / 1e9
-    timer = StageTimer(device)
-    bb = getattr(model, 'backbone_3d', None)
-    if bb is not None:
-        # PDM-SSD calls encode/vote/aggregate directly, so the backbone is timed through those three methods.
-        for stage in ('encode', 'vote', 'aggregate'):
-            timer.wrap(f'_bb_{stage}', bb, stage)
-        for k, layer in enumerate(bb.layers):
-            timer.add('Vote' if type(layer).__name__ == 'VoteLayer' else f'SA{k}', layer)
-    for name, module in model.named_children():
-        if module is not bb:
-            timer.add(name, module)
-    timer.wrap('post_processing', model, 'post_processing')
-    totals = []
-    with torch.no_grad():
-        model(copy.copy(batch))  # warm-up
-        timer.reset()
-        for _ in range(repeats):
+class ConfigBench:
+    """One config: model, input, FLOP counts and stage hooks. ``run()`` times one forward pass."""
+
+    def __init__(self, path, points, device):
+        cfg = load_config(path)
+        n_feat = num_point_features(cfg)
+        self.model = M.build_detector(cfg.MODEL, len(cfg.CLASS_NAMES), num_point_features=n_feat,
+                                      class_names=list(cfg.CLASS_NAMES),
+                                      point_cloud_range=cfg.DATA_CONFIG.get('POINT_CLOUD_RANGE', None))
+        self.model = self.model.to(device).eval()
+        self.batch = {'points': torch.from_numpy(points[:, :1 + n_feat]).to(device), 'batch_size': 1,
+                      'frame_id': np.array(['bench'])}
+        self.res = {'params': sum(p.numel() for p in self.model.parameters() if p.requires_grad),
+                    'dense_gflops': dense_flops(self.model, self.batch) / 1e9,
+                    'ops_gflops': ops_flops_estimate(self.model, self.batch) / 1e9}
+        self.timer = StageTimer(device)
+        self.bb = getattr(self.model, 'backbone_3d', None)
+        if self.bb is not None:
+            # PDM-SSD calls encode/vote/aggregate directly, so the backbone is timed through those three methods.
+            for stage in ('encode', 'vote', 'aggregate'):
+                self.timer.wrap(f'_bb_{stage}', self.bb, stage)
+            for k, layer in enumerate(self.bb.layers):
+                self.timer.add('Vote' if type(layer).__name__ == 'VoteLayer' else f'SA{k}', layer)
+        for name, module in self.model.named_children():
+            if module is not self.bb:
+                self.timer.add(name, module)
+        self.timer.wrap('post_processing', self.model, 'post_processing')
+        self.totals = []
+
+    def run(self):
+        with torch.no_grad():
             t0 = time.perf_counter()
-            model(copy.copy(batch))
-            timer.sync()
-            totals.append(time.perf_counter() - t0)
-    times = dict(timer.times)
-    if bb is not None:  # per run: backbone total minus its layers, then the median
-        layers = [k for k in times if k.startswith('SA') or k == 'Vote']
-        parts = [times.pop(f'_bb_{stage}') for stage in ('encode', 'vote', 'aggregate')]
-        whole = [sum(run) for run in zip(*parts)]
-        times['backbone other'] = [w - sum(times[k][i] for k in layers) for i, w in enumerate(whole)]
-    med = {k: statistics.median(v) * 1e3 for k, v in times.items()}
-    med['total'] = statistics.median(totals) * 1e3
-    res['ms'] = med
-    return res
+            self.model(copy.copy(self.batch))
+            self.timer.sync()
+            self.totals.append(time.perf_counter() - t0)
+
+    def reset(self):
+        self.timer.reset()
+        self.totals = []
+
+    def result(self):
+        times = dict(self.timer.times)
+        if self.bb is not None:  # per run: backbone total minus its layers, then the median
+            layers = [k for k in times if k.startswith('SA') or k == 'Vote']
+            parts = [times.pop(f'_bb_{stage}') for stage in ('encode', 'vote', 'aggregate')]
+            whole = [sum(run) for run in zip(*parts)]
+            times['backbone other'] = [w - sum(times[k][i] for k in layers) for i, w in enumerate(whole)]
+        med = {k: statistics.median(v) * 1e3 for k, v in times.items()}
+        med['total'] = statistics.median(self.totals) * 1e3
+        return dict(self.res, ms=med)
 
 
 def main(argv=None):
@@ -184,7 +194,14 @@ def main(argv=None):
     points = synthetic_frame(args.points)
     print(f'model_bench: batch 1, {args.points} points, {repeats} timed runs (median), device {device}, '
           f'ops backend {ops.BACKEND}, torch threads {torch.get_num_threads()}')
-    results = {os.path.basename(p): bench_config(p, points, repeats, device, args.points) for p in args.configs}
+    benches = {os.path.basename(p): ConfigBench(p, points, device) for p in args.configs}
+    for b in benches.values():  # warm-up
+        b.run()
+        b.reset()
+    for _ in range(repeats):  # interleaved, so that machine load drifts hit every config alike
+        for b in benches.values():
+            b.run()
+    results = {name: b.result() for name, b in benches.items()}
     names = list(results)
     stages = []
     for r in results.values():

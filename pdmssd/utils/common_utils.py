@@ -27,7 +27,7 @@ def set_random_seed(seed):
 
 
 def set_deterministic(enabled=True):
-    """Make torch pick deterministic kernels (error on ops that have none).
+    """Make torch pick deterministic kernels (error on ops that have none); ``False`` undoes it.
 
     On CUDA this also disables cuDNN autotuning and sets ``CUBLAS_WORKSPACE_CONFIG`` (must happen before the
     first cuBLAS call). Atomic-add based custom ops (if any) stay non-deterministic on GPU; see docs/training.md.
@@ -36,7 +36,8 @@ def set_deterministic(enabled=True):
         os.environ.setdefault('CUBLAS_WORKSPACE_CONFIG', ':4096:8')
     torch.use_deterministic_algorithms(bool(enabled), warn_only=False)
     torch.backends.cudnn.deterministic = bool(enabled)
-    torch.backends.cudnn.benchmark = not enabled
+    if enabled:   # autotuning picks kernels by timing, i.e. differently run to run
+        torch.backends.cudnn.benchmark = False
 
 
 def derive_seed(*parts):
