@@ -179,7 +179,8 @@ class ConfigBench:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
-    ap.add_argument('configs', nargs='*', default=[os.path.join(ROOT, 'cfgs/kitti_models/ia_ssd.yaml')])
+    ap.add_argument('configs', nargs='*', default=[os.path.join(ROOT, f'cfgs/kitti_models/{n}.yaml')
+                                                   for n in ('ia_ssd', 'pdm_ssd_aux', 'pdm_ssd')])
     ap.add_argument('--points', type=int, default=16384, help='points in the frame (default 16384)')
     ap.add_argument('--repeats', type=int, default=10, help='timed runs per config (median reported)')
     ap.add_argument('--quick', action='store_true', help='3 timed runs (smoke test of the script)')

@@ -1,7 +1,9 @@
 """PDM-SSD profile: parameter counts split into backbone / neck / head, and FLOPs per top-level module at batch 1
-(the neck's share), for IA-SSD, PDM-SSD(A) and PDM-SSD(J). Latency is benchmarks/model_bench.py's job:
+(the neck's share), for IA-SSD, PDM-SSD(A) and PDM-SSD(J). Per-stage latency is benchmarks/model_bench.py's job;
+``--latency N`` adds a cross-check that *interleaves* the three models over N frames (one warm-up), so that load
+changes on a shared machine hit all three alike, and prints medians and ratios:
 
-    python benchmarks/pdm_profile.py [--threads 2]
+    python benchmarks/pdm_profile.py [--threads 2] [--latency 5]
     python benchmarks/model_bench.py cfgs/kitti_models/ia_ssd.yaml cfgs/kitti_models/pdm_ssd_aux.yaml \
         cfgs/kitti_models/pdm_ssd.yaml
 
@@ -11,7 +13,9 @@ the weights).
 """
 import argparse
 import os
+import statistics
 import sys
+import time
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
@@ -62,6 +66,7 @@ def flops_by_module(model, bd):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     ap.add_argument('--threads', type=int, default=2)
+    ap.add_argument('--latency', type=int, default=0, help='interleaved timed frames per model (0 = skip)')
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     print(f'torch {torch.__version__}, {args.threads} threads, ops backend {ops.BACKEND}')
@@ -91,6 +96,24 @@ def main():
               f'{(total - neck - head) / 1e9:6.2f}, neck {neck / 1e9:5.2f} ({100 * neck / total:4.1f} %), '
               f'head {head / 1e9:5.2f}')
 
+    if args.latency <= 0:
+        return
+    print(f'\n## CPU latency, batch 1, 16384 points: {args.latency} interleaved frames after 1 warm-up')
+    times = {n: [] for n in models}
+    with torch.no_grad():
+        for r in range(args.latency + 1):
+            bd = frame(100 + r)
+            for n, m in models.items():
+                t0 = time.perf_counter()
+                m(dict(bd))
+                if r:
+                    times[n].append(time.perf_counter() - t0)
+    base = statistics.median(times['IA-SSD'])
+    for n, ts in times.items():
+        med = statistics.median(ts)
+        print(f'{n:12s} median {1000 * med:8.1f} ms  (min {1000 * min(ts):8.1f})  {med / base:.2f}x IA-SSD')
+    a, j = statistics.median(times['PDM-SSD(A)']), statistics.median(times['PDM-SSD(J)'])
+    print(f'J / A = {j / a:.2f} (paper: 84 / 68 FPS = {84 / 68:.2f});  A / IA-SSD = {a / base:.2f} (paper: 1.00)')
 
 
 if __name__ == '__main__':

@@ -2,9 +2,8 @@
 //
 // Cells are at least the radius wide (times 1 + 1e-4, so rounding in the cell coordinate can never move
 // a neighbour two cells away), so every neighbour of a centre lies in the 3x3x3 cells around it.
-// A counting sort fills the cells in ascending point index; a centre's hits from the <= 9 runs of
-// x-adjacent cells are collected and the nsample smallest indices are kept in ascending order, which is
-// exactly "the first nsample points in index order with d^2 < r^2".
+// A counting sort fills the cells in ascending point index; the nsample smallest hit indices over the
+// 27 cells, in ascending order, are exactly "the first nsample points in index order with d^2 < r^2".
 #include "ops.h"
 
 #include <ATen/Parallel.h>
@@ -85,33 +84,42 @@ struct Grid {
 };
 
 template <typename T>
-void query_one(const Grid<T>& g, T r2, int64_t nsample, T qx, T qy, T qz, std::vector<int64_t>& hits,
+void query_one(const Grid<T>& g, T r2, int64_t nsample, T qx, T qy, T qz, std::vector<int64_t>& heap,
                int64_t* out, int64_t* count) {
-  hits.clear();
+  // heap: max-heap of the nsample smallest hit indices so far. Each cell lists its points in ascending
+  // index, so once the heap is full a cell is abandoned at its first index above the heap's maximum:
+  // dense balls cost about nsample candidates per cell, not the whole cell.
+  heap.clear();
+  const size_t cap = size_t(nsample);
   int64_t x0, x1, y0, y1, z0, z1;
   g.span(0, qx, x0, x1);
   g.span(1, qy, y0, y1);
   g.span(2, qz, z0, z1);
-  if (x0 <= x1) {
-    for (int64_t cz = z0; cz <= z1; ++cz) {
-      for (int64_t cy = y0; cy <= y1; ++cy) {
-        const int64_t row = (cz * g.dim[1] + cy) * g.dim[0];
-        const int64_t s = g.start[row + x0], e = g.start[row + x1 + 1];  // x-adjacent cells are contiguous
-        for (int64_t k = s; k < e; ++k) {
+  for (int64_t cz = z0; cz <= z1; ++cz) {
+    for (int64_t cy = y0; cy <= y1; ++cy) {
+      const int64_t row = (cz * g.dim[1] + cy) * g.dim[0];
+      for (int64_t cx = x0; cx <= x1; ++cx) {
+        const int64_t e = g.start[row + cx + 1];
+        for (int64_t k = g.start[row + cx]; k < e; ++k) {
+          const int64_t id = g.id[k];
+          if (heap.size() == cap && id > heap.front()) break;
           const T dx = g.x[k] - qx, dy = g.y[k] - qy, dz = g.z[k] - qz;
-          if (dx * dx + dy * dy + dz * dz < r2) hits.push_back(g.id[k]);
+          if (!(dx * dx + dy * dy + dz * dz < r2)) continue;
+          if (heap.size() == cap) {
+            std::pop_heap(heap.begin(), heap.end());
+            heap.back() = id;
+          } else {
+            heap.push_back(id);
+          }
+          std::push_heap(heap.begin(), heap.end());
         }
       }
     }
   }
-  const int64_t n = int64_t(hits.size());
-  const int64_t keep = std::min(n, nsample);
-  if (n > nsample) {
-    std::nth_element(hits.begin(), hits.begin() + nsample, hits.end());
-  }
-  std::sort(hits.begin(), hits.begin() + keep);
-  for (int64_t j = 0; j < keep; ++j) out[j] = hits[j];
-  const int64_t pad = keep ? hits[0] : 0;  // empty slots repeat the first hit; an empty ball is all 0
+  std::sort_heap(heap.begin(), heap.end());
+  const int64_t keep = int64_t(heap.size());
+  for (int64_t j = 0; j < keep; ++j) out[j] = heap[j];
+  const int64_t pad = keep ? heap[0] : 0;  // empty slots repeat the first hit; an empty ball is all 0
   for (int64_t j = keep; j < nsample; ++j) out[j] = pad;
   *count = keep;
 }

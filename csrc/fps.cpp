@@ -17,6 +17,7 @@
 
 #include <algorithm>
 #include <numeric>
+#include <type_traits>
 #include <vector>
 
 #include "simd_dispatch.h"
@@ -24,50 +25,73 @@
 namespace {
 
 constexpr double kInit = 1e10;
-constexpr int64_t kTreeMinPoints = 6144;  // below this, brute force is faster (measured, see docs/ops.md)
-constexpr int64_t kLeafSize = 48;
+#ifndef PDMSSD_FPS_TREE_MIN
+#define PDMSSD_FPS_TREE_MIN 1024  // below this, brute force is as fast (measured, see docs/ops.md)
+#endif
+#ifndef PDMSSD_FPS_LEAF
+#define PDMSSD_FPS_LEAF 64
+#endif
+constexpr int64_t kTreeMinPoints = PDMSSD_FPS_TREE_MIN;
+constexpr int64_t kLeafSize = PDMSSD_FPS_LEAF;
 
-// d[i] = min(d[i], |p_i - c|^2) over [0, n); returns max_i d[i]. Lanes let the compiler vectorise
-// both the update and the max without reassociating any floating-point sum.
+// d[i] = min(d[i], |p_i - c|^2) over [0, n); returns the first (lowest) i of max_i d[i]. Written with
+// GCC/Clang vector types so it is vectorised whatever the optimiser decides; element-wise ops only, no
+// sum is reassociated. Each lane keeps its own running max and the first position reaching it.
 template <typename T>
-PDMSSD_ALWAYS_INLINE T update_and_max(const T* x, const T* y, const T* z, T* d, int64_t n, T px, T py, T pz) {
+PDMSSD_ALWAYS_INLINE int64_t update_argmax(const T* __restrict__ x, const T* __restrict__ y,
+                                           const T* __restrict__ z, T* __restrict__ d, int64_t n, T px, T py,
+                                           T pz) {
+  typedef T V __attribute__((vector_size(32)));
+  typedef typename std::conditional<sizeof(T) == 4, int32_t, int64_t>::type I;
+  typedef I IV __attribute__((vector_size(32)));
   constexpr int L = 32 / sizeof(T);
-  T m[L];
-  for (int l = 0; l < L; ++l) m[l] = T(-1);
+  V m = V{} - T(1);
+  IV mi = IV{}, pos;
+  for (int l = 0; l < L; ++l) pos[l] = I(l);
   int64_t i = 0;
-  for (; i + L <= n; i += L) {
-    for (int l = 0; l < L; ++l) {
-      const T dx = x[i + l] - px, dy = y[i + l] - py, dz = z[i + l] - pz;
-      const T dd = dx * dx + dy * dy + dz * dz;
-      const T v = dd < d[i + l] ? dd : d[i + l];
-      d[i + l] = v;
-      m[l] = v > m[l] ? v : m[l];
-    }
+  for (; i + L <= n; i += L, pos += I(L)) {
+    V xv, yv, zv, dv;
+    __builtin_memcpy(&xv, x + i, sizeof(V));
+    __builtin_memcpy(&yv, y + i, sizeof(V));
+    __builtin_memcpy(&zv, z + i, sizeof(V));
+    __builtin_memcpy(&dv, d + i, sizeof(V));
+    const V dx = xv - px, dy = yv - py, dz = zv - pz;
+    const V dd = dx * dx + dy * dy + dz * dz;
+    const V v = dd < dv ? dd : dv;
+    __builtin_memcpy(d + i, &v, sizeof(V));
+    const IV gt = v > m;  // strict: a lane keeps its earliest position of its max
+    m = gt ? v : m;
+    mi = gt ? pos : mi;
   }
   T best = T(-1);
+  int64_t arg = 0;
+  for (int l = 0; l < L; ++l) {
+    if (m[l] > best || (m[l] == best && int64_t(mi[l]) < arg)) {
+      best = m[l];
+      arg = mi[l];
+    }
+  }
   for (; i < n; ++i) {
     const T dx = x[i] - px, dy = y[i] - py, dz = z[i] - pz;
     const T dd = dx * dx + dy * dy + dz * dz;
     const T v = dd < d[i] ? dd : d[i];
     d[i] = v;
-    best = v > best ? v : best;
+    if (v > best) {  // tail positions are above every lane position: strict keeps the lowest
+      best = v;
+      arg = i;
+    }
   }
-  for (int l = 0; l < L; ++l) best = m[l] > best ? m[l] : best;
-  return best;
+  return arg;
 }
 
-PDMSSD_SIMD_VARIANTS(update_and_max, float, (const float* x, const float* y, const float* z, float* d, int64_t n,
-                                             float px, float py, float pz), (x, y, z, d, n, px, py, pz))
-PDMSSD_SIMD_VARIANTS(update_and_max, double, (const double* x, const double* y, const double* z, double* d,
-                                              int64_t n, double px, double py, double pz),
+PDMSSD_SIMD_VARIANTS(update_argmax, float, int64_t,
+                     (const float* x, const float* y, const float* z, float* d, int64_t n, float px, float py,
+                      float pz),
                      (x, y, z, d, n, px, py, pz))
-
-template <typename T>
-inline int64_t first_equal(const T* d, int64_t n, T v) {
-  int64_t i = 0;
-  while (i < n && d[i] != v) ++i;
-  return i;
-}
+PDMSSD_SIMD_VARIANTS(update_argmax, double, int64_t,
+                     (const double* x, const double* y, const double* z, double* d, int64_t n, double px,
+                      double py, double pz),
+                     (x, y, z, d, n, px, py, pz))
 
 template <typename T>
 void fps_brute(const T* p, int64_t N, int64_t npoint, int64_t* out) {
@@ -80,8 +104,7 @@ void fps_brute(const T* p, int64_t N, int64_t npoint, int64_t* out) {
   int64_t cur = 0;
   out[0] = 0;
   for (int64_t j = 1; j < npoint; ++j) {
-    const T best = simd_update_and_max(x.data(), y.data(), z.data(), d.data(), N, x[cur], y[cur], z[cur]);
-    cur = first_equal(d.data(), N, best);
+    cur = simd_update_argmax(x.data(), y.data(), z.data(), d.data(), N, x[cur], y[cur], z[cur]);
     out[j] = cur;
   }
 }
@@ -188,9 +211,9 @@ class FpsTree {
     if (!(bound < mx_[nd])) return;  // no point of this node can get closer than its current max
     if (nd >= first_leaf_) {
       const int64_t lo = lo_[nd], n = hi_[nd] - lo;
-      const T m = simd_update_and_max(&x_[lo], &y_[lo], &z_[lo], &d_[lo], n, px, py, pz);
-      mx_[nd] = m;
-      best_[nd] = lo + first_equal(&d_[lo], n, m);
+      const int64_t arg = lo + simd_update_argmax(&x_[lo], &y_[lo], &z_[lo], &d_[lo], n, px, py, pz);
+      mx_[nd] = d_[arg];
+      best_[nd] = arg;
       return;
     }
     update(2 * nd + 1, px, py, pz);

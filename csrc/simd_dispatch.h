@@ -10,14 +10,14 @@
 #endif
 
 #if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__)) && !defined(__CUDACC__)
-#define PDMSSD_SIMD_VARIANTS(name, T, params, args)                                  \
-  __attribute__((target("avx2"))) static T name##_avx2 params { return name<T> args; } \
-  static T name##_base params { return name<T> args; }                                 \
-  static inline T simd_##name params {                                                  \
+#define PDMSSD_SIMD_VARIANTS(name, T, R, params, args)                                 \
+  __attribute__((target("avx2"))) static R name##_avx2 params { return name<T> args; } \
+  static R name##_base params { return name<T> args; }                                 \
+  static inline R simd_##name params {                                                  \
     static const bool avx2 = __builtin_cpu_supports("avx2");                            \
     return avx2 ? name##_avx2 args : name##_base args;                                  \
   }
 #else
-#define PDMSSD_SIMD_VARIANTS(name, T, params, args) \
-  static inline T simd_##name params { return name<T> args; }
+#define PDMSSD_SIMD_VARIANTS(name, T, R, params, args) \
+  static inline R simd_##name params { return name<T> args; }
 #endif

@@ -195,8 +195,10 @@ class Detector:
                          else f'{i:06d}' for i, p in enumerate(items)]
         if len(frame_ids) != len(items):
             raise ValueError(f'predict_batch: {len(items)} point clouds but {len(frame_ids)} frame ids')
+        if int(batch_size) < 1:
+            raise ValueError(f'predict_batch: batch_size must be >= 1, got {batch_size}')
         results = []
-        for s in range(0, len(items), max(1, int(batch_size))):
+        for s in range(0, len(items), int(batch_size)):
             chunk = [(p, f, None, None) for p, f in zip(items[s:s + batch_size], frame_ids[s:s + batch_size])]
             results += [r for r, _ in self._run(chunk, False)]
         return results
@@ -227,8 +229,15 @@ class Detector:
         return results
 
     def _points_in_range(self, pts):
-        r = self.point_cloud_range
-        return int(((pts[:, 0] >= r[0]) & (pts[:, 0] <= r[3]) & (pts[:, 1] >= r[1]) & (pts[:, 1] <= r[4])).sum())
+        """Points kept by the config's own range mask processor (reported as ``num_points``)."""
+        proc = self.frames.template.data_processor
+        if 'mask_points_and_boxes_outside_range' not in proc.names:
+            return len(pts)
+        mask = proc.processors[proc.names.index('mask_points_and_boxes_outside_range')]
+        try:
+            return len(mask({'points': pts, 'frame_id': 'count'}, None)['points'])
+        except ValueError:           # EMPTY_FRAME_POLICY 'error': nothing in range
+            return 0
 
     def _to_numpy_prediction(self, pd, frame_id, num_points):
         boxes = pd['pred_boxes'].detach().cpu().numpy().reshape(-1, 7).astype(np.float32)

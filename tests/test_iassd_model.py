@@ -173,13 +173,15 @@ def test_backends_give_same_predictions():
     if len(ops.available_backends()) < 2:
         pytest.skip('compiled extension not built: only the torch backend exists')
     net = build().eval()
-    batch = make_batch([0, 2])
+    batch = make_batch([0, 2], counts=[1024, 100])  # the short, padded frame must match too
     out = {}
     for backend in ops.available_backends():
         with ops.use_backend(backend), torch.no_grad():
             out[backend] = net(copy.copy(batch))[0]
     for a, b in zip(out['ext'], out['torch']):
+        assert a['pred_boxes'].shape == b['pred_boxes'].shape
         assert torch.allclose(a['pred_boxes'], b['pred_boxes'], atol=1e-4)
+        assert torch.allclose(a['pred_scores'], b['pred_scores'], atol=1e-5)
 
 
 def test_eval_outputs_and_types():
@@ -213,10 +215,16 @@ def test_empty_gt_batch_and_mixed_batch_are_valid_steps():
     assert torch.isfinite(loss)
 
 
-def test_frame_without_points_and_short_frames():
-    """One frame with 0 points, one with fewer points than SA0 samples, one normal frame, in one batch."""
+@pytest.mark.parametrize('backend', ops.available_backends())
+def test_frame_without_points_and_short_frames(backend):
+    """Frames with 0, 100 (fewer than SA0 samples) and 1 point next to a normal frame, in one batch."""
+    with ops.use_backend(backend):
+        _frame_without_points_and_short_frames()
+
+
+def _frame_without_points_and_short_frames():
     net = build()
-    batch = make_batch([0, 1, 2], counts=[1024, 0, 100])
+    batch = make_batch([0, 1, 2, 0], counts=[1024, 0, 100, 1])
     loss, tb = train_step(net, batch)
     assert torch.isfinite(loss) and grads_finite(net)
     net.eval()
@@ -396,3 +404,26 @@ def test_ctr_aware_sampling_follows_previous_layer_scores():
         assert torch.equal(xyz[k_out + 1], expect)
     order = torch.sort(torch.sigmoid(preds[2].max(-1)[0]), dim=1, descending=True, stable=True)[1][:, :32]
     assert torch.equal(feats[4], torch.gather(feats[3], 2, order[:, None].expand(-1, 256, -1)))
+
+
+def test_ragged_batch_is_batch_invariant():
+    """A frame with fewer points (even fewer than SA0 samples) gives the same predictions alone and in a batch with
+    larger frames (its cloud is padded there by cyclic repetition)."""
+    net = build()
+    train_step(net, make_batch([0, 1, 2]))
+    net.eval()
+    for n_short in (600, 100):
+        with torch.no_grad():
+            alone, _ = net(make_batch([2], counts=[n_short]))
+            mixed, _ = net(make_batch([0, 2, 1], counts=[1024, n_short, 0]))
+        a, b = alone[0], mixed[1]
+        assert a['pred_boxes'].shape == b['pred_boxes'].shape, n_short
+        assert torch.allclose(a['pred_boxes'], b['pred_boxes'], atol=1e-5)
+        assert torch.allclose(a['pred_scores'], b['pred_scores'], atol=1e-6)
+        assert mixed[2]['pred_boxes'].shape[0] == 0
+        # stricter: every stage output of the frame is the same, not only the final boxes
+        with torch.no_grad():
+            one = net.backbone_3d(make_batch([2], counts=[n_short]))
+            many = net.backbone_3d(make_batch([0, 2, 1], counts=[1024, n_short, 0]))
+        for j in range(1, len(one['encoder_xyz'])):
+            assert torch.allclose(one['encoder_xyz'][j][0], many['encoder_xyz'][j][1], atol=1e-6), (n_short, j)

@@ -184,3 +184,78 @@ def test_post_processing_threshold_nms_and_invalid_frames():
     # per class: greedy NMS among that class's scores (ties -> lower index first), then one descending sort
     assert multi[0]['pred_labels'].tolist() == [1, 2, 2, 3, 3, 1]
     assert multi[0]['pred_boxes'][:, 0].tolist() == pytest.approx([0.3, 10.0, 0.0, 0.0, 10.0, 10.0])
+
+
+def test_load_data_to_device_converts_numeric_arrays_only():
+    import numpy as np
+    from pdmssd.models import load_data_to_device
+    batch = {'points': np.zeros((4, 5), dtype=np.float64), 'gt_boxes': np.zeros((1, 1, 8), dtype=np.float32),
+             'frame_id': np.array(['000008']), 'batch_size': 1, 'image_shape': np.array([[375, 1242]]),
+             'labels': np.array([1, 2], dtype=np.int32), 'mask': np.array([True, False]), 'calib': [object()]}
+    out = load_data_to_device(batch, 'cpu')
+    assert out['points'].dtype == torch.float32 and out['gt_boxes'].dtype == torch.float32
+    assert out['labels'].dtype == torch.int64 and out['mask'].dtype == torch.bool
+    assert isinstance(out['frame_id'], np.ndarray) and isinstance(out['image_shape'], np.ndarray)
+    assert out['batch_size'] == 1 and isinstance(out['calib'], list)
+
+
+def _head(**loss_cfg):
+    from pdmssd.models.heads.ia_ssd_head import IASSD_Head
+    return IASSD_Head({'NAME': 'IASSD_Head', 'LOSS_CONFIG': loss_cfg}, input_channels=8, num_class=3)
+
+
+def test_head_cls_and_box_loss_normalisation():
+    """§6.3 / §6.4 computed by hand on 4 centres: 2 positives, 1 ignored, 1 background."""
+    gen = torch.Generator().manual_seed(0)
+    cls_preds = torch.randn(4, 3, generator=gen)
+    box_preds = torch.randn(4, 30, generator=gen)
+    labels = torch.tensor([[1, 3, -1, 0]])
+    ctr = torch.tensor([[0.8, 0.5, 0.0, 0.0]])
+    box_labels = torch.zeros(1, 4, 8)
+    box_labels[0, 0] = torch.tensor([0.1, -0.2, 0.05, 0.0, 0.1, -0.1, 4, 0.3])
+    box_labels[0, 1] = torch.tensor([-0.3, 0.2, 0.0, 0.2, 0.0, 0.0, 11, -0.6])
+    ret = {'center_cls_preds': cls_preds, 'center_box_preds': box_preds, 'center_cls_labels': labels,
+           'center_centerness': ctr, 'center_box_labels': box_labels, 'gt_class_counts': [1, 0, 1]}
+    bce = torch.nn.functional.binary_cross_entropy_with_logits
+    t = torch.zeros(4, 3)
+    t[0, 0], t[1, 2] = 0.8, 0.5
+    w = torch.tensor([0.5, 0.5, 0.0, 0.5])
+    expect_cls = float((bce(cls_preds, t, reduction='none').mean(1) * w).sum())
+    pos = torch.tensor([0, 1])
+    sl1 = L.smooth_l1
+    xyzwhl = float(sl1(box_preds[pos, :6] - box_labels[0, pos, :6], 1 / 9).sum() / 2)
+    bins = box_labels[0, pos, 6].long()
+    ce = float(torch.nn.functional.cross_entropy(box_preds[pos, 6:18], bins, reduction='sum') / 2)
+    res_pos = box_preds[pos, 18 + bins]
+    res_fixed = float(sl1(res_pos - box_labels[0, pos, 7], 1.0).sum() / 2)
+    all_bins = box_labels[0, :, 6].long()
+    res_ref = float(sl1(box_preds[torch.arange(4), 18 + all_bins] - box_labels[0, :, 7], 1.0).mean())
+    for ref, res in ((False, res_fixed), (True, res_ref)):
+        head = _head(REFERENCE_RES_LOSS=ref)
+        head.forward_ret_dict = ret
+        tb = {}
+        loss_cls, tb = head.get_center_cls_loss(tb)
+        loss_box, tb = head.get_center_box_loss(tb)
+        assert float(loss_cls) == pytest.approx(expect_cls, rel=1e-5)
+        assert tb['loss_box_xyzwhl'] == pytest.approx(xyzwhl, rel=1e-5)
+        assert tb['loss_box_bin'] == pytest.approx(ce, rel=1e-5)
+        assert tb['loss_box_res'] == pytest.approx(res, rel=1e-5)
+        assert float(loss_box) == pytest.approx(xyzwhl + res + 0.2 * ce, rel=1e-5)
+
+
+def test_head_sa_loss_is_mean_over_layers_with_logits():
+    gen = torch.Generator().manual_seed(1)
+    p1, p2 = torch.randn(1, 3, 3, generator=gen), torch.randn(1, 2, 3, generator=gen)
+    l1, l2 = torch.tensor([[2, 0, 0]]), torch.tensor([[0, 0]])
+    c1, c2 = torch.tensor([[0.5, 0.0, 0.0]]), torch.zeros(1, 2)
+    head = _head()
+    head.forward_ret_dict = {'sa_ins_preds': [None, p1, p2, None], 'sa_cls_labels': [None, l1, l2, None],
+                             'sa_centerness': [None, c1, c2, None], 'center_cls_preds': torch.zeros(1, 3)}
+    loss, tb = head.get_sa_ins_loss({})
+    bce = torch.nn.functional.binary_cross_entropy_with_logits
+    t1 = torch.zeros(3, 3)
+    t1[0, 1] = 0.5
+    e1 = float(bce(p1[0], t1, reduction='none').mean(1).sum() / 1)   # P_1 = 1
+    e2 = float(bce(p2[0], torch.zeros(2, 3), reduction='none').mean(1).sum() / 1)  # P_2 = 0 -> / max(0, 1)
+    assert tb['loss_sa_layer1'] == pytest.approx(e1, rel=1e-5) and tb['loss_sa_layer2'] == pytest.approx(e2, rel=1e-5)
+    assert float(loss) == pytest.approx((e1 + e2) / 2, rel=1e-5)

@@ -57,28 +57,28 @@ def _build(model_cfg, seed=0):
     return M.build_detector(model_cfg, 3, point_cloud_range=PC_RANGE, num_point_features=4, class_names=CLASSES)
 
 
-def _frame(boxes, seed):
-    """N_POINTS points: box surfaces plus ground, intensity column; returns (N, 4) and the (M, 8) boxes."""
+def _frame(boxes, seed, n_points=N_POINTS):
+    """n_points points: box surfaces plus ground, intensity column; returns (N, 4) and the (M, 8) boxes."""
     g = torch.Generator().manual_seed(seed)
     parts = []
     for x, y, z, dx, dy, dz, h, _ in boxes:
-        u = torch.rand(N_POINTS // 8, 3, generator=g) - 0.5
-        u[:, 0] = torch.where(torch.rand(N_POINTS // 8, generator=g) < 0.5, u[:, 0], torch.sign(u[:, 0]) * 0.5)
+        u = torch.rand(n_points // 8, 3, generator=g) - 0.5
+        u[:, 0] = torch.where(torch.rand(n_points // 8, generator=g) < 0.5, u[:, 0], torch.sign(u[:, 0]) * 0.5)
         loc = u * torch.tensor([dx, dy, dz])
         c, s = math.cos(h), math.sin(h)
         parts.append(torch.stack([loc[:, 0] * c - loc[:, 1] * s + x, loc[:, 0] * s + loc[:, 1] * c + y,
                                   loc[:, 2] + z], 1))
-    n = N_POINTS - sum(p.shape[0] for p in parts)
+    n = n_points - sum(p.shape[0] for p in parts)
     parts.append(torch.rand(n, 3, generator=g) * torch.tensor([40.0, 30.0, 0.1]) + torch.tensor([1.0, -15.0, -1.75]))
-    xyz = torch.cat(parts)[torch.randperm(N_POINTS, generator=g)]
-    return torch.cat([xyz, torch.rand(N_POINTS, 1, generator=g)], 1), torch.tensor(boxes).float()
+    xyz = torch.cat(parts)[torch.randperm(n_points, generator=g)]
+    return torch.cat([xyz, torch.rand(n_points, 1, generator=g)], 1), torch.tensor(boxes).float()
 
 
-def _batch(frames):
+def _batch(frames, n_points=N_POINTS):
     pts, gts = [], []
     m = max(len(f) for f in frames)
     for b, boxes in enumerate(frames):
-        p, gt = _frame(boxes, seed=b + 10 * len(boxes))
+        p, gt = _frame(boxes, seed=b + 10 * len(boxes), n_points=n_points)
         pts.append(torch.cat([torch.full((p.shape[0], 1), float(b)), p], 1))
         gts.append(torch.cat([gt, torch.zeros(m - gt.shape[0], 8)]))
     return {'points': torch.cat(pts), 'batch_size': len(frames), 'gt_boxes': torch.stack(gts),
@@ -152,7 +152,23 @@ def test_joint_eval_pseudo_centres(joint_model):
     rest = s.masked_fill(~bd['pdm_bev_mask'], -1).reshape(2, -1).sort(1, descending=True).values[:, 255]
     assert torch.all(chosen.min(1).values >= rest)
     for p in preds:
-        assert p['pred_boxes'].shape[1] == 7 and p['pred_labels'].min() >= 1 if len(p['pred_labels']) else True
+        assert p['pred_boxes'].shape[1] == 7 and p['pred_scores'].shape == p['pred_labels'].shape
+        assert torch.all((p['pred_labels'] >= 1) & (p['pred_labels'] <= 3))
+
+
+def test_joint_short_overfit_lowers_heatmap_loss():
+    """A few Adam steps on one batch: the heatmap branch learns (its focal loss falls several-fold)."""
+    model = _build(_model_section('joint'), seed=3).train()
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    hist = []
+    for _ in range(6):
+        ret, tb, _ = model(_batch(SCENES))
+        opt.zero_grad()
+        ret['loss'].backward()
+        opt.step()
+        hist.append(tb['loss_heatmap'])
+    assert all(math.isfinite(h) for h in hist)
+    assert hist[-1] < 0.3 * hist[0], hist
 
 
 def test_bilinear_bev_sampling_at_cell_centres():
@@ -267,12 +283,35 @@ def test_config_files_build(name, mode):
         assert _count(model) > _count(ia_model) + _count(model.neck)
 
 
+def test_full_size_auxiliary_checkpoint_gives_ia_ssd_boxes():
+    """pdm_ssd_aux.yaml weights -> IA-SSD built from ia_ssd.yaml: identical boxes on a 16384-point frame."""
+    cfg = load_config(os.path.join(CFG_DIR, 'pdm_ssd_aux.yaml'))
+    ia_cfg = load_config(os.path.join(CFG_DIR, 'ia_ssd.yaml'))
+    pdm = M.build_detector(cfg.MODEL, 3, point_cloud_range=PC_RANGE, num_point_features=4, class_names=CLASSES)
+    g = torch.Generator().manual_seed(4)
+    with torch.no_grad():          # non-default BN statistics, so that a wrong mapping could not go unnoticed
+        for mod in pdm.modules():
+            if isinstance(mod, torch.nn.modules.batchnorm._BatchNorm):
+                mod.running_mean.copy_(torch.randn(mod.running_mean.shape, generator=g) * 0.1)
+                mod.running_var.copy_(torch.rand(mod.running_var.shape, generator=g) + 0.5)
+    ia = M.build_detector(ia_cfg.MODEL, 3, point_cloud_range=PC_RANGE, num_point_features=4, class_names=CLASSES)
+    ia.load_state_dict(pdm.ia_ssd_state_dict(), strict=True)
+    bd_a, bd_b = _batch(SCENES[:1], n_points=16384), _batch(SCENES[:1], n_points=16384)
+    with torch.no_grad():
+        pa, _ = pdm.eval()(bd_a)
+        pb, _ = ia.eval()(bd_b)
+    assert len(pb[0]['pred_boxes']) > 0
+    for k in ('pred_boxes', 'pred_scores', 'pred_labels'):
+        assert torch.equal(pa[0][k], pb[0][k]), k
+
+
 @pytest.mark.parametrize('sets,check', [
     (['MODEL.NECK.SH_DEGREE', '2'], lambda m: m.neck.feature_filling.num_sh == 9),
     (['MODEL.NECK.SH_DEGREE', '4'], lambda m: m.neck.feature_filling.num_sh == 25),
     (['MODEL.NECK.FUSION', 'straight'], lambda m: m.neck.num_bev_features == 256
      and m.point_head.cls_center_layers[0].in_features == 512 + 256),
     (['MODEL.NECK.STRUCTURE_SIZE', '3'], lambda m: m.neck.offsets.shape == (9, 2)),
+    (['MODEL.NECK.SCALE_TYPE', 'anisotropic'], lambda m: m.neck.feature_filling.scale_branch[-1].out_features == 3),
     (['MODEL.POINT_HEAD.NUM_PSEUDO_CENTERS', '128'], lambda m: m.point_head.model_cfg.NUM_PSEUDO_CENTERS == 128),
     (['MODEL.NECK.HEATMAP.LOSS_REGION', 'all'], lambda m: m.neck.model_cfg.HEATMAP.LOSS_REGION == 'all'),
     (['MODEL.POINT_HEAD.PEAK_MAXPOOL', 'True'], lambda m: m.point_head.model_cfg.PEAK_MAXPOOL is True),

@@ -4,6 +4,7 @@ import math
 import numpy as np
 import pytest
 import scipy.ndimage
+import scipy.stats
 import scipy.special as sp
 import torch
 
@@ -106,7 +107,14 @@ def _dense_reference(neck, xyz, feats):
         for (b, iy, ix), f in sums.items():
             ft = torch.tensor(f, dtype=torch.float32)[None]
             coef = ff.sh_branch(ft)[0].double().numpy()
-            sigma2 = (torch.nn.functional.softplus(ff.scale_branch(ft)[0, 0]) + ff.scale_eps).item()
+            raw = ff.scale_branch(ft)[0].double()
+            var = (torch.nn.functional.softplus(raw[:2]) + ff.scale_eps).numpy()
+            if ff.scale_type == 'isotropic':
+                cov = np.eye(2) * var[0]
+            else:
+                c, s = math.cos(raw[2].item()), math.sin(raw[2].item())
+                rot = np.array([[c, -s], [s, c]])
+                cov = rot @ np.diag(var) @ rot.T
             for dy in range(-(k // 2), k // 2 + 1):
                 for dx in range(-(k // 2), k // 2 + 1):
                     tx, ty = ix + dx, iy + dy
@@ -116,7 +124,7 @@ def _dense_reference(neck, xyz, feats):
                     norm = math.hypot(mx, my)
                     d = (0.0, 0.0, 1.0) if norm == 0 else (mx / norm, my / norm, 0.0)
                     alpha = float(coef @ _real_sh_scipy(degree, d))
-                    beta = math.exp(-(dx * dx + dy * dy) / (2 * sigma2)) / (2 * math.pi * sigma2)
+                    beta = scipy.stats.multivariate_normal(mean=[0, 0], cov=cov).pdf([dx, dy])
                     if neck.model_cfg.FUSION == 'split':
                         val = alpha * f[:C // 2] + beta * f[C // 2:]
                     else:
@@ -125,10 +133,11 @@ def _dense_reference(neck, xyz, feats):
     return bev
 
 
-@pytest.mark.parametrize('fusion,degree,size', [('split', 3, 5), ('straight', 3, 5), ('split', 2, 3),
-                                                ('straight', 4, 7)])
-def test_fill_and_scatter_equal_dense_loop(fusion, degree, size):
-    neck = _neck(FUSION=fusion, SH_DEGREE=degree, STRUCTURE_SIZE=size, SH_FC=[8], SCALE_FC=[8])
+@pytest.mark.parametrize('fusion,degree,size,scale', [('split', 3, 5, 'isotropic'), ('straight', 3, 5, 'isotropic'),
+                                                      ('split', 2, 3, 'isotropic'), ('straight', 4, 7, 'isotropic'),
+                                                      ('split', 3, 5, 'anisotropic')])
+def test_fill_and_scatter_equal_dense_loop(fusion, degree, size, scale):
+    neck = _neck(FUSION=fusion, SH_DEGREE=degree, STRUCTURE_SIZE=size, SH_FC=[8], SCALE_FC=[8], SCALE_TYPE=scale)
     xyz, feats = _points(2, 10, SMALL_RANGE, seed=7, outside=1)
     xyz[1, 3, :2] = xyz[1, 4, :2]                     # two points in one cell: their features are summed
     out = neck({'f4_xyz': xyz, 'f4_features': feats})
@@ -144,6 +153,14 @@ def test_gaussian_coefficients():
     for i, v in enumerate(s2.tolist()):
         for j, (dx, dy) in enumerate(offs.tolist()):
             assert g[i, j].item() == pytest.approx(math.exp(-(dx * dx + dy * dy) / (2 * v)) / (2 * math.pi * v))
+    # anisotropic: equal variances reduce to the isotropic case whatever the rotation; otherwise scipy's pdf
+    iso = gaussian_coefficients(offs, s2)
+    aniso = gaussian_coefficients(offs, torch.stack([s2, s2], 1), torch.tensor([0.3, -2.0]))
+    torch.testing.assert_close(aniso, iso)
+    var, th = torch.tensor([[2.0, 0.5]]), torch.tensor([0.7])
+    rot = np.array([[math.cos(0.7), -math.sin(0.7)], [math.sin(0.7), math.cos(0.7)]])
+    ref = scipy.stats.multivariate_normal(mean=[0, 0], cov=rot @ np.diag([2.0, 0.5]) @ rot.T).pdf(offs.numpy())
+    np.testing.assert_allclose(gaussian_coefficients(offs, var, th)[0].numpy(), ref, rtol=1e-5)
     # a density: integrates to ~1 over a wide grid when sigma is a few cells
     d = torch.arange(-20, 21)
     grid = torch.stack(torch.meshgrid(d, d, indexing='ij'), -1).reshape(-1, 2)
@@ -161,9 +178,9 @@ def test_variance_is_positive_softplus_plus_eps():
     assert torch.isfinite(out['pdm_bev_features']).all()
 
 
-@pytest.mark.parametrize('fusion', ['split', 'straight'])
-def test_gradients_reach_features_and_both_branches(fusion):
-    neck = _neck(FUSION=fusion).train()
+@pytest.mark.parametrize('fusion,scale', [('split', 'isotropic'), ('straight', 'isotropic'), ('split', 'anisotropic')])
+def test_gradients_reach_features_and_both_branches(fusion, scale):
+    neck = _neck(FUSION=fusion, SCALE_TYPE=scale).train()
     xyz, feats = _points(2, 20, SMALL_RANGE, seed=11)
     feats.requires_grad_(True)
     out = neck({'f4_xyz': xyz, 'f4_features': feats,
@@ -198,6 +215,25 @@ def test_batch_invariance_eval():
     one = neck({'f4_xyz': xyz[1:2], 'f4_features': feats[1:2]})
     for k in ('pdm_bev_features', 'pdm_heatmap', 'pdm_bev_mask', 'pdm_bev_z'):
         torch.testing.assert_close(both[k][1:2], one[k], rtol=1e-5, atol=1e-5)
+
+
+def test_frame_without_points_in_range():
+    """A frame whose F4 points all lie outside the grid: empty mask, zero map, finite heatmap and loss."""
+    neck = _neck().train()
+    xyz, feats = _points(2, 8, SMALL_RANGE, seed=2)
+    xyz[1, :, 0] = -5.0
+    feats.requires_grad_(True)
+    bd = neck({'f4_xyz': xyz, 'f4_features': feats,
+               'gt_boxes': torch.tensor([[[1.0, 0.0, -1.0, 1.6, 0.8, 1.5, 0.0, 1.0]]] * 2)})
+    assert bd['pdm_bev_mask'][0].any() and not bd['pdm_bev_mask'][1].any()
+    assert torch.all(bd['pdm_bev_features'][1] == 0) and torch.isfinite(bd['pdm_heatmap']).all()
+    loss, tb = neck.get_loss(bd)
+    loss.backward()
+    assert torch.isfinite(loss) and torch.all(feats.grad[1] == 0)
+    # frames flagged invalid by the backbone (no points at all) leave the loss
+    bd['frame_valid'] = torch.tensor([False, True])
+    loss_invalid, tb = neck.get_loss(bd)
+    assert tb['heatmap_num_peaks'] == 0 and torch.isfinite(loss_invalid)
 
 
 def test_config_errors():

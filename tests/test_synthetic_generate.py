@@ -149,3 +149,21 @@ def test_bad_arguments(tmp_path):
         generate_dataset(str(tmp_path), 1, -2)
     with pytest.raises(ValueError, match='split'):
         generate_frame(0, 0, split='val')
+    blocker = tmp_path / 'blocked'
+    (blocker / 'training').mkdir(parents=True)
+    (blocker / 'training' / 'velodyne').write_text('a file where the velodyne folder should be')
+    with pytest.raises(RuntimeError, match='training/000000'):
+        generate_dataset(str(blocker), 1, 0)
+
+
+def test_writer_rejects_bad_frames(tmp_path):
+    from pdmssd.datasets.synthetic.writer import frame_id, write_frame
+    fr = generate_frame(0, 0)
+    img = np.zeros((375, 1242, 3), np.uint8)
+    with pytest.raises(ValueError, match='000001.*points'):
+        write_frame(str(tmp_path), '000001', fr.scan.points[:, :3], fr.calib, img, fr.plane, fr.annos)
+    with pytest.raises(ValueError, match='000001.*image'):
+        write_frame(str(tmp_path), '000001', fr.scan.points, fr.calib, img[..., 0], fr.plane, fr.annos)
+    with pytest.raises(ValueError, match='6-digit'):
+        frame_id(10 ** 6)
+    assert frame_id(42) == '000042'

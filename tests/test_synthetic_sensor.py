@@ -143,10 +143,10 @@ def test_occluded_object_gets_fewer_points():
 
 
 def test_object_points_inside_their_box():
-    """>= 95 % of each object's points lie in its box enlarged by 10 cm (range noise 2 cm), and
-    without range noise all of them lie in the exact box (2 mm float32 slack): every primitive
-    of a labelled object stays inside its label."""
-    for noise, grow, need in ((0.02, 0.1, 0.95), (0.0, 0.004, 1.0)):
+    """>= 95 % of each object's points lie in its box grown by 10 cm per side (5 sigma of the 2 cm
+    range noise), and without range noise all of them lie in the exact box (2 mm float32 slack):
+    every primitive of a labelled object stays inside its label."""
+    for noise, grow, need in ((0.02, 0.2, 0.95), (0.0, 0.004, 1.0)):
         for i in range(4):
             fr = generate_frame(5, i, lidar=LidarModel(range_noise=noise))
             p, g = fr.scan.points, fr.scan.group

@@ -102,15 +102,19 @@ def test_train_layout_resume_and_test(toy_yaml, tmp_path):
 def test_eval_all_and_retention(toy_yaml, tmp_path):
     cfg = toy_yaml()
     out = tmp_path / 'output'
-    r = _train(cfg, out, '--max_ckpt_save_num', '2', '--skip_eval')
+    r = _train(cfg, out, '--max_ckpt_save_num', '2', '--eval_after_epoch')
     ckpts = sorted(os.listdir(os.path.join(r['run_dir'], 'ckpt')))
     assert ckpts == ['checkpoint_epoch_2.pth', 'checkpoint_epoch_3.pth']
+    evals = sorted(os.listdir(os.path.join(r['run_dir'], 'eval')))
+    assert evals == ['epoch_1', 'epoch_2', 'epoch_3']             # after every epoch, no extra final pass
+    assert all(os.path.isfile(os.path.join(r['run_dir'], 'eval', e, 'result.pkl')) for e in evals)
     res = test_tool.main(['--cfg_file', cfg, '--eval_all', '--output_dir', str(out), '--workers', '0'])
     assert sorted(k for k in res) == sorted(os.path.join(r['run_dir'], 'ckpt', c) for c in ckpts)
     record = os.path.join(r['run_dir'], 'eval', 'eval_all_default', 'eval_list_test.txt')
     assert open(record).read().split() == ckpts
-    # a second --eval_all finds nothing new
-    assert test_tool.main(['--cfg_file', cfg, '--eval_all', '--output_dir', str(out), '--workers', '0']) == {}
+    # a second --eval_all finds nothing new (and --wait gives up after --max_waiting_mins)
+    assert test_tool.main(['--cfg_file', cfg, '--eval_all', '--output_dir', str(out), '--workers', '0', '--wait',
+                           '--max_waiting_mins', '0.005', '--poll_seconds', '0.1']) == {}
 
 
 def test_stop_on_nan_and_pretrained_other_classes(toy_yaml, tmp_path, caplog):
@@ -136,3 +140,22 @@ def test_bad_invocations_are_explained(toy_yaml, tmp_path, monkeypatch):
         _train(cfg, tmp_path, '--use_amp', '--device', 'cpu')
     with pytest.raises(SystemExit):
         test_tool.main(['--cfg_file', cfg])
+
+
+def test_max_minutes_bound_writes_resumable_checkpoint(toy_yaml, tmp_path):
+    cfg = toy_yaml()
+    r = _train(cfg, tmp_path, '--max_minutes', '0', '--skip_eval')
+    assert r['reason'] == 'max_minutes' and r['state'].it == 0
+    assert os.path.basename(r['last_ckpt']) == 'checkpoint_iter_0.pth'
+    r2 = _train(cfg, tmp_path, '--max_iters', '5', '--skip_eval')      # continues from it
+    assert r2['reason'] == 'max_iters' and [h[0] for h in r2['history']] == list(range(5))
+
+
+def test_command_line_errors_are_one_line(tmp_path):
+    import subprocess
+    import sys
+    proc = subprocess.run([sys.executable, os.path.join(REPO, 'tools', 'train.py'), '--cfg_file',
+                           str(tmp_path / 'missing.yaml'), '--output_dir', str(tmp_path)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1 and proc.stderr.strip().startswith('error: config file not found')
+    assert 'Traceback' not in proc.stderr

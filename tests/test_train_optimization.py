@@ -44,7 +44,6 @@ def _cos(s, e, p):
 
 def test_onecycle_matches_the_fact_sheet_example():
     """1 GPU, 464 it/epoch x 80 epochs: T = 37120, a1 = 14848."""
-    p = nn.Parameter(torch.zeros(1))
     opt = build_optimizer(nn.Sequential(nn.Linear(1, 1)), opt_cfg())
     sch = build_scheduler(opt, opt_cfg(), 464)
     assert isinstance(sch, OneCycle) and sch.total_steps == 37120 and sch.a1 == 14848
@@ -62,7 +61,6 @@ def test_onecycle_matches_the_fact_sheet_example():
             exp = (_cos(0.01, 1e-7, q), _cos(0.85, 0.95, q))
         assert (lr, b1) == (pytest.approx(exp[0], rel=1e-12), pytest.approx(exp[1], rel=1e-12))
     assert sch.values(50000) == sch.values(37120)   # past the end: final values, no cosine wrap-around
-    del p
 
 
 def test_two_param_groups_bn_separate_with_identical_hyper_parameters():
@@ -207,5 +205,22 @@ def test_amp_grad_scaler_path_runs_and_is_checkpointed(tmp_path):
     before = model.box.weight.detach().clone()
     state, _ = tr.train(TrainState(), 3, max_iters=3)
     assert all(math.isfinite(h[1]) for h in tr.history) and not torch.equal(before, model.box.weight)
-    ck = load_checkpoint_file(str(tmp_path / 'checkpoint_iter_3.pth'))
+    ck = load_checkpoint_file(str(tmp_path / 'checkpoint_epoch_1.pth'))   # 3 steps = end of epoch 1
     assert ck['scaler_state']['scale'] > 0
+
+
+def test_amp_overflow_is_left_to_the_scaler_not_the_nan_guard(tmp_path):
+    cfg = toy_cfg()
+    torch.manual_seed(0)
+    ds = ToyTrainDataset(cfg.DATA_CONFIG, TOY_CLASSES, training=True)
+    loader, sampler = build_loader(ds, 4, shuffle=True, seed=3)
+    model = ToyDetector(cfg.MODEL, 2)
+    opt = build_optimizer(model, cfg.OPTIMIZATION)
+    scaler = torch.amp.GradScaler('cpu', init_scale=2.0 ** 40)     # float16 gradients overflow at first
+    guard = NanGuard('stop', logger=LOG)                             # would raise if it saw the overflow
+    tr = Trainer(model, opt, None, loader, sampler, cfg.OPTIMIZATION, toy_to_device, guard, cfg,
+                 str(tmp_path), LOG, progress=False, scaler=scaler)
+    tr.scheduler = build_scheduler(opt, cfg.OPTIMIZATION, tr.steps_per_epoch)
+    tr.train(TrainState(), 3, max_iters=6)
+    stepped = [h[3] for h in tr.history]
+    assert not stepped[0] and scaler.get_scale() < 2.0 ** 40 and guard.skipped_total == 0

@@ -125,7 +125,7 @@ def test_resume_with_dataloader_workers_matches_single_process(tmp_path):
 def test_without_rng_state_resume_diverges(tmp_path):
     """Negative control: the comparison above is sensitive (dropout / subsampling use the restored RNG)."""
     cfg = toy_cfg()
-    n, k = 6, 3
+    n, k = 6, 4
     ref, _ = run_reference(cfg, tmp_path, n)
     torch.manual_seed(123)
     make(cfg, tmp_path / 'run').train(TrainState(), cfg.OPTIMIZATION.NUM_EPOCHS, max_iters=k)
@@ -166,3 +166,18 @@ def test_weights_only_checkpoint_is_not_a_training_checkpoint(tmp_path):
     torch.save({'model_state': tr.model.state_dict()}, os.path.join(tmp_path, 'w.pth'))
     with pytest.raises(ValueError, match='not a training checkpoint.*--pretrained_model'):
         resume(cfg, os.path.join(tmp_path, 'w.pth'), tmp_path)
+
+
+def test_stop_at_epoch_end_reuses_the_epoch_checkpoint_and_resumes_exactly(tmp_path):
+    cfg = toy_cfg()
+    n, k = 9, 3                     # 3 steps per epoch: k is the end of epoch 1
+    ref, _ = run_reference(cfg, tmp_path, n)
+    torch.manual_seed(123)
+    state, reason = make(cfg, tmp_path / 'run').train(TrainState(), cfg.OPTIMIZATION.NUM_EPOCHS, max_iters=k)
+    assert reason == 'max_iters' and (state.epoch, state.batch_in_epoch) == (1, 0)
+    assert sorted(os.listdir(tmp_path / 'run')) == ['checkpoint_epoch_1.pth']   # no duplicate iter checkpoint
+    tr, state = resume(cfg, str(tmp_path / 'run' / 'checkpoint_epoch_1.pth'), tmp_path / 'run')
+    state, reason = tr.train(state, cfg.OPTIMIZATION.NUM_EPOCHS)
+    assert reason == 'done' and state.it == n
+    assert [h[1] for h in tr.history] == [h[1] for h in ref.history[k:]]
+    assert_same_weights(ref.model, tr.model)

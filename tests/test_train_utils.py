@@ -49,9 +49,10 @@ def test_seeded_frames_are_pure_functions_and_leave_caller_rng_alone():
     after = U.get_rng_state()
     assert np.array_equal(x1, x2)                                   # same (frame, seed) -> same augmentation
     assert not np.array_equal(x1, wrapped[(4, 1235)]['points'])      # another seed -> another augmentation
-    assert torch.equal(before['torch'], after['torch']) and before['python'] == after['python'] or \
-        torch.equal(before['python']['internal'], after['python']['internal'])
+    assert torch.equal(before['torch'], after['torch'])                         # caller's streams untouched
+    assert torch.equal(before['python']['internal'], after['python']['internal'])
     assert torch.equal(before['numpy']['keys'], after['numpy']['keys'])
+    assert before['numpy']['pos'] == after['numpy']['pos']
 
 
 def test_reseed_replaces_dataset_generators_or_calls_hook():

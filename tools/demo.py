@@ -14,6 +14,7 @@ LiDAR-only form of :func:`pdmssd.api.prediction_to_kitti_annos`), ``vis/<frame>_
 import argparse
 import json
 import os
+import re
 import sys
 import time
 
@@ -95,6 +96,12 @@ def prediction_to_json(pred, class_names, cfg_file=None, ckpt=None):
     }
 
 
+def dumps_compact(obj):
+    """JSON with one line per box: indented, but lists of numbers (a box, the scores) kept on one line."""
+    text = json.dumps(obj, indent=1)
+    return re.sub(r'\[\s+([-+0-9.eE,\s]+?)\s+\]', lambda m: '[' + ' '.join(m.group(1).split()) + ']', text) + '\n'
+
+
 def format_prediction(pred):
     """Human-readable lines for the console."""
     lines = [f"frame {pred['frame_id']}: {len(pred['boxes'])} detections ({pred['num_points']} points in range)"]
@@ -143,7 +150,7 @@ def main(argv=None):
                 path = os.path.join(args.out_dir, 'json', f'{fid}.json')
                 os.makedirs(os.path.dirname(path), exist_ok=True)
                 with open(path, 'w') as fh:
-                    json.dump(prediction_to_json(pred, det.class_names, args.cfg_file, args.ckpt), fh, indent=1)
+                    fh.write(dumps_compact(prediction_to_json(pred, det.class_names, args.cfg_file, args.ckpt)))
                 outputs['json'] = path
             if args.save_kitti:
                 from pdmssd.datasets.kitti.kitti_label import write_label

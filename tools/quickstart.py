@@ -158,10 +158,11 @@ def make_data(data_dir, args):
     return True
 
 
-def measure_train_step(cfg_file, data_dir, seed):
+def measure_train_step(cfg_file, data_dir, seed, device='cpu', max_timed=3, max_seconds=30.0):
     """Seconds of one training step (data loading included) and steps per epoch, measured on this machine.
 
-    Two steps are run; the second is timed (the first pays one-time costs). Nothing is saved.
+    One warm-up step (it pays one-time costs: allocations, the GT database load), then up to ``max_timed``
+    timed steps (fewer if they take more than ``max_seconds``); returns their median. Nothing is saved.
     """
     import torch
     from pdmssd.config import load_config
@@ -171,20 +172,36 @@ def measure_train_step(cfg_file, data_dir, seed):
     bs = int(cfg.OPTIMIZATION.BATCH_SIZE_PER_GPU)
     dataset, loader, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=bs, root_path=data_dir,
                                           workers=0, training=True, seed=seed)
-    model = build_detector(cfg.MODEL, num_class=len(cfg.CLASS_NAMES), dataset=dataset).train()
+    model = build_detector(cfg.MODEL, num_class=len(cfg.CLASS_NAMES), dataset=dataset).to(device).train()
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     times = []
     it = iter(loader)
-    for _ in range(2):
+    t_start = time.perf_counter()
+    for step in range(1 + max_timed):
+        try:
+            batch = next(it)
+        except StopIteration:
+            it = iter(loader)
+            batch = next(it)
         t = time.perf_counter()
-        batch = next(it)
-        load_data_to_device(batch, 'cpu')
+        load_data_to_device(batch, device)
         loss = model(batch)[0]['loss']
         opt.zero_grad()
         loss.backward()
         opt.step()
-        times.append(time.perf_counter() - t)
-    return times[-1], math.ceil(len(dataset) / bs), bs
+        if torch.device(device).type == 'cuda':
+            torch.cuda.synchronize()
+        if step > 0:
+            times.append(time.perf_counter() - t)
+            if time.perf_counter() - t_start > max_seconds:
+                break
+    times.sort()
+    # Data preparation of a batch is timed apart (next(it) above) and added: the trainer pays it too.
+    t = time.perf_counter()
+    for _ in range(bs):
+        dataset[0]
+    data_s = time.perf_counter() - t
+    return times[len(times) // 2] + data_s, math.ceil(len(dataset) / bs), bs
 
 
 def plan_epochs(step_s, steps_per_epoch, train_s, smoke):
@@ -251,9 +268,11 @@ def main(argv=None):
     summary['data_dir'] = data_dir
 
     with clock.stage('plan', 'measuring one training step on this machine'):
-        step_s, steps_per_epoch, bs = measure_train_step(cfg_file, data_dir, args.seed)
+        step_s, steps_per_epoch, bs = measure_train_step(cfg_file, data_dir, args.seed, args.device)
         # Reserve time for the evaluation (about one forward per val frame) and the pictures.
-        reserve = 25 + args.val_frames * step_s / bs * 0.6 + 3 * (8 + step_s)
+        # Reserve time for tool start-up (train, test), the evaluation (about one forward per val frame) and the
+        # pictures (three demo runs).
+        reserve = 40 + args.val_frames * step_s / bs * 0.6 + 3 * (8 + step_s)
         train_s = max(step_s * 4, clock.left() - reserve)
         epochs = plan_epochs(step_s, steps_per_epoch, train_s, args.smoke)
         print(f'one step (batch {bs}) takes {step_s:.2f} s, {steps_per_epoch} steps per epoch; '

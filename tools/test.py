@@ -188,4 +188,8 @@ def main(argv=None):
 
 
 if __name__ == '__main__':
-    main()
+    from pdmssd.config import ConfigError
+    try:
+        main()
+    except (ConfigError, FileNotFoundError) as err:
+        sys.exit(f'error: {err}')

@@ -227,7 +227,8 @@ def main(argv=None):
         def trainer_state_it():
             return trainer.history[-1][0] + 1 if trainer.history else 0
 
-        eval_fn = (lambda e: evaluate(e, trainer_state_it())) if (args.eval_after_epoch and not args.skip_eval) else None
+        per_epoch_eval = args.eval_after_epoch and not args.skip_eval
+        eval_fn = (lambda e: evaluate(e, trainer_state_it())) if per_epoch_eval else None
         state, reason = trainer.train(state, int(optim_cfg.NUM_EPOCHS), max_iters=args.max_iters,
                                       max_minutes=args.max_minutes, eval_fn=eval_fn)
         logger.info(f'training stopped ({reason}) at {state} after {(time.time() - t0) / 60:.1f} min')
@@ -246,8 +247,12 @@ def main(argv=None):
 
 
 if __name__ == '__main__':
-    from pdmssd.train.nan_guard import NonFiniteLossError as _NFE
+    from pdmssd.config import ConfigError
+    from pdmssd.train.checkpoint import ResumeError
+    from pdmssd.train.nan_guard import NonFiniteLossError
     try:
         main()
-    except _NFE:
-        sys.exit(3)
+    except NonFiniteLossError:
+        sys.exit(3)            # already logged with frame ids and loss terms
+    except (ConfigError, ResumeError, FileNotFoundError) as err:
+        sys.exit(f'error: {err}')

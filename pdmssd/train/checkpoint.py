@@ -28,6 +28,10 @@ import pdmssd
 from pdmssd.config import to_plain
 
 
+class ResumeError(ValueError):
+    """A checkpoint cannot be resumed with the current settings (the message says what differs)."""
+
+
 def config_hash(cfg):
     """sha1 of the resolved config's canonical JSON (first 12 hex digits)."""
     text = json.dumps(to_plain(cfg), sort_keys=True, default=str)
@@ -231,7 +235,7 @@ def restore_training_state(ckpt, model, optimizer, scheduler, *, sampler=None, b
 
     needed = [k for k in ('model_state', 'optimizer_state', 'epoch', 'it') if ckpt.get(k) is None]
     if needed:
-        raise ValueError(f'{source} is not a training checkpoint (missing {needed}); to start a new training '
+        raise ResumeError(f'{source} is not a training checkpoint (missing {needed}); to start a new training '
                          f'from its weights use --pretrained_model instead of --ckpt')
     epoch, it, batch_in_epoch = int(ckpt['epoch']), int(ckpt['it']), int(ckpt.get('batch_in_epoch', 0))
     saved_sig = (ckpt.get('scheduler_state') or {}).get('signature')
@@ -242,14 +246,14 @@ def restore_training_state(ckpt, model, optimizer, scheduler, *, sampler=None, b
                    f'({"; ".join(diffs)}). Resuming would jump to a different point of a different schedule '
                    f'(the cause of OpenPCDet#1317-style accuracy drops).')
             if not allow_schedule_change:
-                raise ValueError(msg + ' Restore NUM_EPOCHS / batch size / LR settings, or pass '
+                raise ResumeError(msg + ' Restore NUM_EPOCHS / batch size / LR settings, or pass '
                                        '--allow_schedule_change to continue with the new schedule.')
             if logger is not None:
                 logger.warning(msg + ' Continuing with the new schedule (--allow_schedule_change).')
     if batch_in_epoch > 0:
         saved_bs, saved_ws = ckpt.get('batch_size_per_gpu'), ckpt.get('world_size', 1)
         if (saved_bs is not None and saved_bs != batch_size) or saved_ws != world_size:
-            raise ValueError(f'{source} was written in the middle of epoch {epoch + 1} with batch/gpu={saved_bs}, '
+            raise ResumeError(f'{source} was written in the middle of epoch {epoch + 1} with batch/gpu={saved_bs}, '
                              f'world_size={saved_ws}; now batch/gpu={batch_size}, world_size={world_size}. '
                              f'A mid-epoch position cannot be mapped to another batch layout: resume with the '
                              f'same settings or from an epoch checkpoint.')

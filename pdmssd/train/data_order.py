@@ -137,5 +137,7 @@ def build_loader(dataset, batch_size, shuffle, seed=0, rank=0, world_size=1, wor
     loader = DataLoader(SeededDataset(dataset), batch_size=batch_size, sampler=sampler, num_workers=workers,
                         collate_fn=collate, pin_memory=pin_memory, drop_last=False, generator=gen,
                         worker_init_fn=functools.partial(worker_init_fn, base_seed=seed, rank=rank),
-                        persistent_workers=False, timeout=0)
+                        # persistent: no worker start-up per epoch; the order still comes from the sampler
+                        # (main process) and the augmentation from the per-frame seeds, so nothing goes stale.
+                        persistent_workers=workers > 0, timeout=0)
     return loader, sampler

@@ -180,8 +180,9 @@ def measure_inference_time(model, make_loader, to_device, device, batch_size=1, 
     if logger is not None:
         lines = [f'inference time on {out["hardware"]} (model = host->device copy + forward incl. '
                  f'post-processing; data = loading + augmentation-free preprocessing + collate):',
-                 f'  batch 1 latency: median {out["latency_bs1_ms_median"]:.1f} ms, p90 {out["latency_bs1_ms_p90"]:.1f} '
-                 f'ms over {out["timed_frames_bs1"]} frames after {warmup} warm-up; data {out["data_bs1_ms_median"]:.1f} ms']
+                 f'  batch 1 latency: median {out["latency_bs1_ms_median"]:.1f} ms, '
+                 f'p90 {out["latency_bs1_ms_p90"]:.1f} ms over {out["timed_frames_bs1"]} frames after {warmup} '
+                 f'warm-up; data {out["data_bs1_ms_median"]:.1f} ms']
         if batch_size > 1:
             lines.append(f'  throughput at batch {batch_size}: {out["throughput_fps_model"]:.1f} frames/s (model), '
                          f'{out["throughput_fps_with_data"]:.1f} frames/s (with data loading in the main process)')

@@ -129,7 +129,10 @@ class Trainer:
         return loss.float().mean() if torch.is_tensor(loss) else loss, tb_dict or {}, disp_dict or {}
 
     def _optimizer_step(self, data_iter, n_micro, it):
-        """Consume ``n_micro`` batches for step ``it``. Returns (loss, tb_dict, stepped, grad_norm, data_s)."""
+        """Consume ``n_micro`` batches for step ``it``.
+
+        Returns (mean loss, mean tb terms, stepped, grad_norm before clipping, data seconds, lr).
+        """
         lr = self.scheduler.step(it)
         self.optimizer.zero_grad(set_to_none=True)
         skip, loss_sum, terms, data_time, grad_norm = False, 0.0, {}, 0.0, None
@@ -169,15 +172,19 @@ class Trainer:
             else:
                 grads = [p.grad.detach().norm() for p in params if p.grad is not None]
                 grad_norm = torch.stack(grads).norm() if grads else torch.zeros(())
-            if self.guard.check_grad_norm(grad_norm, terms, batch, it):
-                if self.scaler is not None:
-                    self.scaler.step(self.optimizer)
-                else:
-                    self.optimizer.step()
+            if self.scaler is not None:
+                # AMP: an inf/NaN gradient is the scaler's normal overflow signal (it skips the step and lowers the
+                # scale), not a diverging model, so it does not go through the NaN guard.
+                scale = self.scaler.get_scale()
+                self.scaler.step(self.optimizer)
+                self.scaler.update()
+                stepped = self.scaler.get_scale() >= scale
+                if stepped:
+                    self.guard.step_ok()
+            elif self.guard.check_grad_norm(grad_norm, terms, batch, it):
+                self.optimizer.step()
                 self.guard.step_ok()
                 stepped = True
-            if self.scaler is not None:
-                self.scaler.update()
         if not stepped:
             self.optimizer.zero_grad(set_to_none=True)
             with torch.no_grad():
@@ -201,6 +208,7 @@ class Trainer:
                 self.tb_log.add_scalar('train/grad_norm', float(grad_norm), it)
             self.tb_log.add_scalar('meta_data/iter_time_s', dt, it)
             self.tb_log.add_scalar('meta_data/data_time_s', data_time, it)
+            self.tb_log.add_scalar('meta_data/peak_memory_mb', _peak_memory_mb(self.device), it)
         if it % self.log_interval == 0:
             gn = f'{float(grad_norm):.3f}' if grad_norm is not None else '-'
             term_str = ' '.join(f'{k}={v:.4g}' for k, v in terms.items())

@@ -1,8 +1,6 @@
 """Camera side of the synthetic KITTI frames: per-frame calibration (the real frame 000008's
 calibration with small jitter), image size, and a simple depth-coloured rendering for image_2.
 """
-import math
-
 import numpy as np
 
 from pdmssd.datasets.kitti.calibration import Calibration
@@ -99,7 +97,3 @@ def render_image(points, calib, image_shape):
             img[v + dv, u + du] = col
     return img
 
-
-def horizon_fov_deg(calib, image_shape):
-    """Half horizontal field of view of image_2 in degrees (about 40.7 for KITTI)."""
-    return math.degrees(math.atan2(image_shape[1] / 2, calib.P2[0, 0]))

@@ -63,6 +63,14 @@ def generate_frame(seed, index, split='training', lidar=None, scene=None, calib=
 
 def _work(job):
     root, split, index, seed, num_columns = job
+    try:
+        return _write_one(root, split, index, seed, num_columns)
+    except Exception as err:  # name the frame: worker tracebacks do not say which job failed
+        raise RuntimeError(f'synthetic frame {split}/{frame_id(index)} (seed {seed}): '
+                           f'{type(err).__name__}: {err}') from err
+
+
+def _write_one(root, split, index, seed, num_columns):
     t0 = time.perf_counter()
     fr = generate_frame(seed, index, split, lidar=LidarModel(num_columns=num_columns))
     img = render_image(fr.scan.points, fr.calib, fr.image_shape)

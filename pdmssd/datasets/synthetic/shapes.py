@@ -16,7 +16,7 @@ from .raycast import BOX, CYLINDER, ELLIPSOID
 
 # (albedo, extra dropout[, gloss exponent]) of the materials used below
 DIFFUSE_GLOSS = 0.3
-GLASS = (0.05, 0.45, 4.0)
+GLASS = (0.05, 0.6, 4.0)
 TYRE = (0.06, 0.05)
 PLATE = (0.95, 0.0)
 LIGHT = (0.75, 0.0)
@@ -135,7 +135,9 @@ def _plates(pr, l, y_half, z, paint):
 def make_car(l, w, h, rng):
     """Car: lower body, glass cabin with a painted roof, four wheels, plates and rear lights."""
     pr = Primitives()
-    paint = (float(rng.uniform(0.15, 0.8)), 0.02, float(rng.uniform(1.5, 5.0)))
+    # dark / metallic paints lose returns: up to 35 % extra dropout (real cars carry about half the
+    # points their geometry allows)
+    paint = (float(rng.uniform(0.15, 0.8)), float(rng.uniform(0.02, 0.35)), float(rng.uniform(1.5, 5.0)))
     r = float(np.clip(0.21 * h, 0.27, 0.38))
     z_belt = float(rng.uniform(0.56, 0.64) * h)
     pr.box((-l / 2 + 0.02, -w / 2 + 0.01, 0.65 * r), (l / 2 - 0.02, w / 2 - 0.01, z_belt), paint)
@@ -153,7 +155,7 @@ def make_car(l, w, h, rng):
 def make_van(l, w, h, rng):
     """Van: tall body box, short hood, glass windscreen, four wheels, plates."""
     pr = Primitives()
-    paint = (float(rng.uniform(0.2, 0.8)), 0.02, float(rng.uniform(1.0, 4.0)))
+    paint = (float(rng.uniform(0.2, 0.8)), float(rng.uniform(0.02, 0.3)), float(rng.uniform(1.0, 4.0)))
     r = float(np.clip(0.16 * h, 0.3, 0.42))
     hood = 0.14 * l
     pr.box((-l / 2 + 0.02, -w / 2 + 0.01, 0.6 * r), (l / 2 - hood, w / 2 - 0.01, h), paint)
@@ -281,7 +283,8 @@ def make_wall(length, depth, height, rng):
     """Building facade (long box) with a few dark window panes and an entrance recess."""
     pr = Primitives()
     mat = (float(rng.uniform(0.15, 0.6)), 0.0)
-    pr.box((-length / 2, -depth / 2, 0.0), (length / 2, depth / 2, height), mat)
+    # the base reaches 1 m into the ground so long facades on a sloped road leave no gap below
+    pr.box((-length / 2, -depth / 2, -1.0), (length / 2, depth / 2, height), mat)
     nwin = int(rng.integers(0, int(length // 3) + 1))
     for _ in range(nwin):
         x = float(rng.uniform(-length / 2 + 1, length / 2 - 1))
@@ -292,7 +295,7 @@ def make_wall(length, depth, height, rng):
 
 def make_fence(length, height, rng):
     pr = Primitives()
-    pr.box((-length / 2, -0.03, 0.0), (length / 2, 0.03, height), (float(rng.uniform(0.2, 0.5)), 0.5))
+    pr.box((-length / 2, -0.03, -0.5), (length / 2, 0.03, height), (float(rng.uniform(0.2, 0.5)), 0.5))
     return pr
 
 

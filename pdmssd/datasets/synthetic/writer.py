@@ -41,7 +41,11 @@ def write_frame(split_dir, fid, points, calib, image, plane, annos=None):
         os.makedirs(os.path.join(split_dir, sub), exist_ok=True)
     pts.astype('<f4').tofile(os.path.join(split_dir, 'velodyne', fid + '.bin'))
     calib.to_file(os.path.join(split_dir, 'calib', fid + '.txt'))
-    Image.fromarray(image, mode='RGB').save(os.path.join(split_dir, 'image_2', fid + '.png'), compress_level=1)
+    img = np.ascontiguousarray(image, dtype=np.uint8)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f'frame {fid}: image must be (H, W, 3) uint8, got {img.shape}')
+    # compress_level=1: ~25 % faster than the default (6) for ~50 % larger files (~75 kB)
+    Image.fromarray(img).save(os.path.join(split_dir, 'image_2', fid + '.png'), compress_level=1)
     write_plane(os.path.join(split_dir, 'planes', fid + '.txt'), plane)
     if annos is not None:
         write_label(os.path.join(split_dir, 'label_2', fid + '.txt'), annos)

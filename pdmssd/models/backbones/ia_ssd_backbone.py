@@ -15,6 +15,12 @@ the same count (the ``sample_points`` processor guarantees it) and are then only
 counts are padded to the largest count by cyclic repetition of their own points (entry j >= n repeats j % n);
 a frame with no point becomes one point at the origin with zero features and is marked invalid in
 ``batch_dict['frame_valid']`` (its points are ignored by the losses and it gets no predictions).
+The padding does not change a frame's result: D-FPS indices past a frame's real count are reset to the sampler's
+cyclic rule (``SAModuleMSG.sample``), and repeated points in a ball only repeat members under the max-pool, so a
+frame gives the same output alone or in a ragged batch (tested).
+
+Padding policy of every sampling stage (npoint > available points): the sampler's result over all points followed by
+cyclic repeats, the rule of ``pdmssd.ops.furthest_point_sample`` / ``topk_indices``, identical on every backend.
 """
 import torch
 import torch.nn as nn
@@ -135,6 +141,9 @@ class IASSD_Backbone(nn.Module):
                 raise ConfigError(f'{here}: LAYER_INPUT={src} must name an existing stack entry in [0, {k}]')
             if ctr != -1 and not 1 <= ctr <= k:
                 raise ConfigError(f'{here}: CTR_INDEX={ctr} must be -1 or an existing stack entry in [1, {k}]')
+            for key in ('RADIUS_LIST', 'NSAMPLE_LIST', 'MLPS', 'AGGREGATION_MLPS', 'CONFIDENCE_MLPS'):
+                if not isinstance(sa[key][k], (list, tuple)):
+                    raise ConfigError(f'{here}: {key} entry must be a list (use [] for none), got {sa[key][k]!r}')
             radii, nsamp, mlps = sa.RADIUS_LIST[k], sa.NSAMPLE_LIST[k], sa.MLPS[k]
             method, npoint = sa.SAMPLE_METHOD_LIST[k], sa.NPOINT_LIST[k]
             if t == 'Vote_Layer':
@@ -144,6 +153,8 @@ class IASSD_Backbone(nn.Module):
                 if not all(isinstance(w, int) for w in mlps):
                     raise ConfigError(f'{here}: MLPS must be a flat list of widths, got {mlps}')
                 continue
+            if not all(isinstance(m, (list, tuple)) for m in mlps):
+                raise ConfigError(f'{here}: MLPS entry must be one list of widths per scale, got {mlps}')
             if len(radii) != len(nsamp) or len(radii) != len(mlps):
                 raise ConfigError(f'{here}: RADIUS_LIST ({len(radii)}), NSAMPLE_LIST ({len(nsamp)}) and MLPS '
                                   f'({len(mlps)}) must have one entry per scale')
@@ -157,9 +168,13 @@ class IASSD_Backbone(nn.Module):
             if npoint == -1:
                 continue
             if not isinstance(npoint, int) or npoint < 1:
-                raise ConfigError(f'{here}: NPOINT_LIST entry must be a positive int or -1, got {npoint!r}')
+                hint = ' (IA-SSD writes [[4096]]; here each entry is a plain int: 4096)' \
+                    if isinstance(npoint, list) else ''
+                raise ConfigError(f'{here}: NPOINT_LIST entry must be a positive int or -1, got {npoint!r}{hint}')
             if method not in SAMPLE_METHODS:
-                raise ConfigError(f'{here}: SAMPLE_METHOD {method!r} is not one of {list(SAMPLE_METHODS)}')
+                hint = " (IA-SSD writes [['D-FPS']]; here each entry is a plain string)" \
+                    if isinstance(method, list) else ''
+                raise ConfigError(f'{here}: SAMPLE_METHOD {method!r} is not one of {list(SAMPLE_METHODS)}{hint}')
             if method == 'ctr_aware' and (src == 0 or not sa.CONFIDENCE_MLPS[src - 1]):
                 raise ConfigError(f"{here}: 'ctr_aware' sampling from stack entry {src} needs CONFIDENCE_MLPS on "
                                   f'layer {src - 1}, which produced it')
@@ -172,11 +187,15 @@ class IASSD_Backbone(nn.Module):
 
     # ------------------------------------------------------------------------------------------- input
     def split_points(self, batch_dict):
-        """batch_dict['points'] (sum N, 4 + C) -> xyz (B, N, 3), features (B, C_used, N) or None, frame_valid (B,)."""
+        """batch_dict['points'] (sum N, 4 + C) -> xyz (B, N, 3), features (B, C_used, N) or None, frame_valid (B,),
+        and n_valid (B,) real point counts when frames were padded (None when all frames have the same count)."""
         points = batch_dict['points']
         B = int(batch_dict['batch_size'])
         frame_ids = batch_dict.get('frame_id', None)
-        if not isinstance(points, torch.Tensor) or points.dim() != 2 or points.shape[1] < 4:
+        if not isinstance(points, torch.Tensor):
+            raise ValueError(f"IASSD_Backbone: batch_dict['points'] is a {type(points).__name__}, not a tensor; call "
+                             'pdmssd.models.load_data_to_device(batch_dict, device) before the model')
+        if points.dim() != 2 or points.shape[1] < 4:
             shape = tuple(points.shape) if hasattr(points, 'shape') else type(points).__name__
             raise ValueError(f"IASSD_Backbone: batch_dict['points'] must be a (sum N, 1+3+C) tensor with the frame "
                              f'index in column 0, got {shape}')
@@ -197,10 +216,12 @@ class IASSD_Backbone(nn.Module):
         data = points[:, 1:4 + self.in_feature_channels]
         counts = torch.bincount(bidx, minlength=B)
         sorted_ok = points.shape[0] == 0 or bool((bidx[1:] >= bidx[:-1]).all())
+        n_valid = None
         if sorted_ok and B > 0 and bool((counts == counts[0]).all()) and int(counts[0]) > 0:
             per = data.view(B, int(counts[0]), -1)
             valid = torch.ones(B, dtype=torch.bool, device=points.device)
         else:
+            n_valid = torch.clamp(counts, min=1)
             n_max = max(int(counts.max()) if B else 0, 1)
             per = data.new_zeros((B, n_max, data.shape[1]))
             for b in range(B):
@@ -210,7 +231,7 @@ class IASSD_Backbone(nn.Module):
             valid = counts > 0
         xyz = per[..., :3].contiguous()
         feats = per[..., 3:].transpose(1, 2).contiguous() if self.in_feature_channels > 0 else None
-        return xyz, feats, valid
+        return xyz, feats, valid, n_valid
 
     # ------------------------------------------------------------------------------------------- stages
     def _run_sa(self, k, batch_dict, centers=None):
@@ -220,8 +241,10 @@ class IASSD_Backbone(nn.Module):
         ctr = self.ctr_index[k]
         ctr_xyz = centers if centers is not None else (xyz_stack[ctr] if ctr != -1 else None)
         src_logits = preds[src - 1] if src > 0 else None
+        # Only the input cloud (entry 0) is padded; every later entry has the same size for all frames.
+        n_valid = batch_dict.get('input_point_counts') if src == 0 else None
         new_xyz, new_feat, cls = self.layers[k](xyz_stack[src], feat_stack[src], ctr_xyz=ctr_xyz,
-                                                cls_logits=src_logits)
+                                                cls_logits=src_logits, n_valid=n_valid)
         xyz_stack.append(new_xyz)
         feat_stack.append(new_feat)
         preds.append(cls)
@@ -230,8 +253,9 @@ class IASSD_Backbone(nn.Module):
         """Layers before the vote layer. Adds ``encoder_xyz`` (list of (B, N_j, 3)), ``encoder_features`` (list of
         (B, C_j, N_j) or None), ``sa_ins_preds`` (per layer (B, N_k, num_class) logits or None) and
         ``frame_valid`` (B,)."""
-        xyz, feats, valid = self.split_points(batch_dict)
+        xyz, feats, valid, n_valid = self.split_points(batch_dict)
         batch_dict['frame_valid'] = valid
+        batch_dict['input_point_counts'] = n_valid
         batch_dict['encoder_xyz'] = [xyz]
         batch_dict['encoder_features'] = [feats]
         batch_dict['sa_ins_preds'] = []

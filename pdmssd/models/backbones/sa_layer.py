@@ -74,29 +74,41 @@ class SAModuleMSG(nn.Module):
             body, c = shared_mlp(out, confidence_mlp, dims=1)
             self.confidence = nn.Sequential(*body, nn.Conv1d(c, num_class, kernel_size=1, bias=True))
 
-    def sample(self, xyz, cls_logits=None):
-        """Query-centre indices (B, npoint) into the source points."""
+    def sample(self, xyz, cls_logits=None, n_valid=None):
+        """Query-centre indices (B, npoint) into the source points.
+
+        ``n_valid`` (B,) long: real points per frame when the frames were padded to a common N by cyclic repetition
+        of their own points. D-FPS over such a padded frame picks its real points first (a repeat ties with its
+        original, which has the lower index), so only the entries past n_valid differ from an unpadded run; they are
+        reset to the cyclic rule (entry j repeats entry j % n_valid), which makes the result batch-independent."""
         B, N, _ = xyz.shape
         if self.npoint == -1:
             return torch.arange(N, device=xyz.device).expand(B, N)
         if self.sample_method == 'D-FPS':
-            return ops.furthest_point_sample(xyz.detach().contiguous(), self.npoint)
+            idx = ops.furthest_point_sample(xyz.detach().contiguous(), self.npoint)
+            if n_valid is not None:
+                short = (n_valid < self.npoint).nonzero().flatten().tolist()
+                j = torch.arange(self.npoint, device=idx.device)
+                for b in short:
+                    idx[b] = idx[b, j % max(int(n_valid[b]), 1)]
+            return idx
         if cls_logits is None:
             raise ValueError("SAModuleMSG: 'ctr_aware' sampling needs the class logits of the source points; the "
                              "layer that produced them must have CONFIDENCE_MLPS")
         return ops.topk_indices(ctr_aware_scores(cls_logits.detach()).contiguous(), self.npoint)
 
-    def forward(self, xyz, features, ctr_xyz=None, cls_logits=None):
+    def forward(self, xyz, features, ctr_xyz=None, cls_logits=None, n_valid=None):
         """
         Args:
             xyz: (B, N, 3) source points; features: (B, C, N) or None (C = 0).
             ctr_xyz: (B, M, 3) query centres given from outside (CTR_INDEX); sampling is skipped.
             cls_logits: (B, N, num_class) source-point logits for 'ctr_aware' sampling.
+            n_valid: (B,) real points per frame of a cyclically padded input (see :meth:`sample`).
         Returns:
             new_xyz (B, M, 3), new_features (B, C_out, M), cls_preds (B, M, num_class) or None.
         """
         if ctr_xyz is None:
-            idx = self.sample(xyz, cls_logits)
+            idx = self.sample(xyz, cls_logits, n_valid)
             new_xyz = gather_xyz(xyz, idx)
         else:
             idx, new_xyz = None, ctr_xyz

@@ -28,7 +28,7 @@ class Detector3DTemplate(nn.Module):
         super().__init__()
         self.model_cfg = resolve_keys(model_cfg, self.CONFIG_KEYS, where='MODEL')
         self.num_class = num_class
-        self.dataset = dataset
+        # The dataset is only read here (not stored), so deep-copying or pickling the model never copies it.
         if dataset is not None:
             self.class_names = list(dataset.class_names)
             n_feat = int(dataset.num_point_features)

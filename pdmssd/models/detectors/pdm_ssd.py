@@ -18,8 +18,11 @@ from pdmssd.registry import DETECTORS, HEADS, NECKS
 
 @DETECTORS.register('PDMSSD')
 class PDMSSD(IASSD):
-    """PDM-SSD. Training returns ``({'loss'}, tb_dict, disp_dict)`` (tb_dict adds ``loss_heatmap``); eval returns
-    ``(pred_dicts, recall_dict)``."""
+    """PDM-SSD: IA-SSD backbone, PDM neck and hybrid head; MODEL.NECK.MODE selects joint or auxiliary learning.
+
+    Training returns ``({'loss'}, tb_dict, disp_dict)`` (IA-SSD's terms plus ``loss_heatmap``); eval returns
+    ``(pred_dicts, recall_dict)``.
+    """
     MODULE_TOPOLOGY = ['backbone_3d', 'neck', 'point_head']
     CONFIG_KEYS = {
         **IASSD.CONFIG_KEYS,
@@ -73,7 +76,6 @@ class PDMSSD(IASSD):
             loss, tb_dict = head.get_loss()
             loss_hm, tb_dict = self.neck.get_loss(batch_dict, tb_dict)
             loss = loss + loss_hm
-            tb_dict['loss'] = float(loss.detach())
             return {'loss': loss}, tb_dict, {}
         return self.post_processing(batch_dict)
 

@@ -145,10 +145,18 @@ class IASSD_Head(nn.Module):
 
     # ------------------------------------------------------------------------------------------- targets
     def assign_targets(self, batch_dict):
-        """All training targets. Returns a dict of ``vote_*``, ``center_*`` and ``sa_*`` labels (see below)."""
+        """All training targets (coordinates detached).
+
+        Returns a dict: ``vote_cls_labels`` (B, Nv) and ``vote_center_targets`` (B, Nv, 3) on the seeds;
+        ``center_cls_labels`` / ``center_box_labels`` / ``center_gt_boxes`` / ``center_centerness`` on the centres
+        (:meth:`assign_center_targets`); ``sa_cls_labels`` / ``sa_centerness`` (per layer, None where the layer has no
+        logits) and ``gt_class_counts`` (GT boxes per class in the batch)."""
         gt_boxes = batch_dict.get('gt_boxes', None)
         if gt_boxes is None:
             raise ValueError("IASSD_Head: training needs batch_dict['gt_boxes'] (B, M, 8)")
+        if not isinstance(gt_boxes, torch.Tensor):
+            raise ValueError(f"IASSD_Head: batch_dict['gt_boxes'] is a {type(gt_boxes).__name__}, not a tensor; call "
+                             'pdmssd.models.load_data_to_device(batch_dict, device) before the model')
         if gt_boxes.dim() != 3 or gt_boxes.shape[-1] != 8:
             raise ValueError(f"IASSD_Head: batch_dict['gt_boxes'] must be (B, M, 8) = box + 1-based class id, "
                              f'got {tuple(gt_boxes.shape)}')

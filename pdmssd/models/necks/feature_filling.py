@@ -2,7 +2,8 @@
 
 For a dilation centre c with feature f_c and an offset delta of the structuring element:
   alpha(delta) = sum_i k_i(f_c) Y_i(d(delta))              (angle coefficient, real SH, paper Eq. 12)
-  beta(delta)  = exp(-|delta|^2 / (2 s^2)) / (2 pi s^2)     (scale coefficient, isotropic Gaussian, Eq. 13-14)
+  beta(delta)  = exp(-|delta|^2 / (2 s^2)) / (2 pi s^2)     (scale coefficient, isotropic Gaussian, Eq. 13-14;
+                 option: anisotropic N(delta; 0, R diag(sx^2, sy^2) R^T), the paper's "future work")
   split fusion:    alpha * f_c[:C/2] + beta * f_c[C/2:]     (C_bev = C/2, paper Fig. 6a, default)
   straight fusion: (alpha + beta) * f_c                     (C_bev = C, paper Table 6 ablation)
 Every contribution landing in one cell is added (height compression, Fig. 6b) with a differentiable scatter-add.
@@ -16,18 +17,28 @@ import torch.nn.functional as F
 from pdmssd.models.model_utils.spherical_harmonics import num_sh_coefficients, offset_directions, real_sh_basis
 
 
-def gaussian_coefficients(offsets, sigma2):
-    """Isotropic 2-D Gaussian density N(delta; 0, sigma^2 I) at each offset.
+def gaussian_coefficients(offsets, sigma2, theta=None):
+    """2-D Gaussian density N(delta; 0, Sigma) at each offset.
 
     Args:
         offsets: (K2, 2) offsets in cells.
-        sigma2: (M,) variances in cells^2 (> 0).
+        sigma2: (M,) isotropic variances (Sigma = sigma2 I), or (M, 2) principal variances (sx^2, sy^2) of an
+            anisotropic Gaussian rotated by ``theta``; cells^2, > 0.
+        theta: (M,) rotation in rad of the principal axes (anisotropic only).
     Returns:
         (M, K2) densities.
     """
-    d2 = (offsets.float() ** 2).sum(-1)                                            # (K2,)
-    s2 = sigma2[:, None]
-    return torch.exp(-d2[None] / (2 * s2)) / (2 * math.pi * s2)
+    off = offsets.to(sigma2.dtype)
+    if sigma2.dim() == 1:
+        d2 = (off ** 2).sum(-1)                                                    # (K2,)
+        s2 = sigma2[:, None]
+        return torch.exp(-d2[None] / (2 * s2)) / (2 * math.pi * s2)
+    c, s = torch.cos(theta)[:, None], torch.sin(theta)[:, None]
+    u = c * off[None, :, 0] + s * off[None, :, 1]                                  # along the first axis
+    v = -s * off[None, :, 0] + c * off[None, :, 1]
+    sx2, sy2 = sigma2[:, :1], sigma2[:, 1:]
+    q = u * u / sx2 + v * v / sy2
+    return torch.exp(-0.5 * q) / (2 * math.pi * torch.sqrt(sx2 * sy2))
 
 
 def _mlp(in_channels, hidden, out_channels):
@@ -52,11 +63,15 @@ class FeatureFilling(nn.Module):
         sh_fc, scale_fc: hidden widths of the two branches.
         fusion: 'split' or 'straight'.
         scale_eps: epsilon added to softplus for the variance (cells^2).
+        scale_type: 'isotropic' (one variance per centre, the paper) or 'anisotropic' (two variances + a rotation).
     """
 
     def __init__(self, in_channels, offsets, cell_size, sh_degree=3, sh_fc=(128,), scale_fc=(128,),
-                 fusion='split', scale_eps=1e-2):
+                 fusion='split', scale_eps=1e-2, scale_type='isotropic'):
         super().__init__()
+        if scale_type not in ('isotropic', 'anisotropic'):
+            raise ValueError(f"MODEL.NECK.SCALE_TYPE must be 'isotropic' or 'anisotropic', got {scale_type!r}")
+        self.scale_type = scale_type
         if fusion not in ('split', 'straight'):
             raise ValueError(f"MODEL.NECK.FUSION must be 'split' or 'straight', got {fusion!r}")
         if fusion == 'split' and in_channels % 2:
@@ -67,7 +82,7 @@ class FeatureFilling(nn.Module):
         self.scale_eps = float(scale_eps)
         self.num_sh = num_sh_coefficients(sh_degree)
         self.sh_branch = _mlp(in_channels, list(sh_fc), self.num_sh)
-        self.scale_branch = _mlp(in_channels, list(scale_fc), 1)
+        self.scale_branch = _mlp(in_channels, list(scale_fc), 1 if scale_type == 'isotropic' else 3)
         metric = offsets.float() * torch.tensor(cell_size, dtype=torch.float32)
         self.register_buffer('offsets', offsets.clone(), persistent=False)
         self.register_buffer('sh_basis', real_sh_basis(offset_directions(metric), sh_degree), persistent=False)
@@ -78,13 +93,17 @@ class FeatureFilling(nn.Module):
         Args:
             cell_features: (M, C).
         Returns:
-            alpha (M, K2), beta (M, K2), sigma2 (M,).
+            alpha (M, K2), beta (M, K2), scale dict: ``sigma2`` (M,) or (M, 2) in cells^2 [, ``theta`` (M,)].
         """
         sh = self.sh_branch(cell_features)                                          # (M, n_sh)
         alpha = sh @ self.sh_basis.t().to(sh.dtype)                                 # (M, K2)
-        sigma2 = F.softplus(self.scale_branch(cell_features)[:, 0]) + self.scale_eps
-        beta = gaussian_coefficients(self.offsets, sigma2)
-        return alpha, beta, sigma2
+        raw = self.scale_branch(cell_features)
+        if self.scale_type == 'isotropic':
+            scale = {'sigma2': F.softplus(raw[:, 0]) + self.scale_eps}
+        else:
+            scale = {'sigma2': F.softplus(raw[:, :2]) + self.scale_eps, 'theta': raw[:, 2]}
+        beta = gaussian_coefficients(self.offsets, scale['sigma2'], scale.get('theta'))
+        return alpha, beta, scale
 
     def forward(self, cell_features, target, valid, num_total_cells, cell_z=None):
         """Fill and compress.
@@ -97,9 +116,9 @@ class FeatureFilling(nn.Module):
         Returns:
             dict: ``bev`` (B*H*W, C_bev) summed contributions, ``count`` (B*H*W,) contributions per cell,
             ``z`` (B*H*W,) mean z of the contributing centres (0 where none; only with ``cell_z``),
-            ``alpha``/``beta`` (M, K2), ``sigma2`` (M,).
+            ``alpha``/``beta`` (M, K2), ``sigma2`` (M,) or (M, 2) [, ``theta`` (M,)].
         """
-        alpha, beta, sigma2 = self.coefficients(cell_features)
+        alpha, beta, scale = self.coefficients(cell_features)
         f = cell_features
         if self.fusion == 'split':
             half = self.out_channels
@@ -109,7 +128,7 @@ class FeatureFilling(nn.Module):
         tgt = target[valid]
         bev = f.new_zeros(num_total_cells, self.out_channels).index_add_(0, tgt, contrib[valid])
         count = f.new_zeros(num_total_cells).index_add_(0, tgt, torch.ones_like(tgt, dtype=f.dtype))
-        out = {'bev': bev, 'count': count, 'alpha': alpha, 'beta': beta, 'sigma2': sigma2}
+        out = {'bev': bev, 'count': count, 'alpha': alpha, 'beta': beta, **scale}
         if cell_z is not None:
             zs = cell_z.detach()[:, None].expand_as(target)[valid]
             out['z'] = f.new_zeros(num_total_cells).index_add_(0, tgt, zs.to(f.dtype)) / count.clamp_min(1)

@@ -12,7 +12,8 @@ It writes (H = cells along y = 200, W = cells along x = 176 for KITTI at 0.4 m):
     pdm_occupancy     (B, H, W) bool    occupancy of the dilation centres (before dilation)
     pdm_bev_z         (B, H, W)         mean z of the centres reaching a cell (frame's mean F4 z elsewhere)
     pdm_heatmap       (B, num_class, H, W) raw heatmap logits
-    pdm_cells         dict of the sparse centres: batch, index (M,), alpha/beta (M, k*k), sigma2 (M,)
+    pdm_cells         dict of the sparse centres: batch, index (M,), alpha/beta (M, k*k), sigma2 (M,) or (M, 2)
+                      and theta (M,) (anisotropic scale) or None
 
 ``get_loss(batch_dict)`` adds the CenterNet focal loss against the sparse GT heatmap (needs ``gt_boxes``).
 """
@@ -32,6 +33,16 @@ PDM_MODES = ('joint', 'auxiliary')
 
 @NECKS.register('PDMNeck')
 class PDMNeck(nn.Module):
+    """Point Dilation Mechanism neck: F4 points -> filled BEV map (B, C_bev, H, W), dilated mask, class heatmap.
+
+    Args:
+        model_cfg: MODEL.NECK config (``CONFIG_KEYS``).
+        input_channels: C of the F4 features (256 for IA-SSD).
+        num_class: heatmap channels.
+        point_cloud_range: the dataset's range; with CELL_SIZE it defines the grid.
+    Attributes:
+        mode ('joint' / 'auxiliary'), grid (:class:`BEVGrid`), num_bev_features (C_bev).
+    """
     INPUT_XYZ_KEY = 'f4_xyz'
     INPUT_FEATURES_KEY = 'f4_features'
 
@@ -42,19 +53,22 @@ class PDMNeck(nn.Module):
         'CELL_SIZE': Key([0.4, 0.4], 'BEV cell size [sx, sy] in metres; with the dataset POINT_CLOUD_RANGE '
                          'it gives the grid (KITTI: 176 x 200)'),
         'STRUCTURE_SIZE': Key(5, 'side k of the all-ones k x k structuring element of the dilation (odd)'),
-        'SH_DEGREE': Key(3, 'degree L of the real SH angle basis; (L+1)^2 coefficients (paper Table 5: 2/3/4)',
+        'SH_DEGREE': Key(3, 'degree L of the real SH angle basis; (L+1)^2 coefficients (paper Table 5: 2/3/4).',
                          choices=[0, 1, 2, 3, 4]),
         'SH_FC': Key([128], 'hidden widths of the SH coefficient branch (Linear+ReLU) on the centre features'),
         'SCALE_FC': Key([128], 'hidden widths of the Gaussian variance branch (Linear+ReLU)'),
         'SCALE_EPS': Key(0.01, 'variance = softplus(s) + SCALE_EPS, in cells^2'),
+        'SCALE_TYPE': Key('isotropic', "Gaussian of the scale coefficient: 'isotropic' sigma^2 I (paper Eq. 13-14) or "
+                          "'anisotropic' R diag(sx^2, sy^2) R^T with a learned rotation (the paper's future work).",
+                          choices=['isotropic', 'anisotropic']),
         'FUSION': Key('split', "coefficient fusion: 'split' = alpha*f[:C/2] + beta*f[C/2:] (C_bev = C/2); "
-                      "'straight' = (alpha+beta)*f (C_bev = C, paper Table 6)", choices=['split', 'straight']),
+                      "'straight' = (alpha+beta)*f (C_bev = C, paper Table 6).", choices=['split', 'straight']),
         'HEATMAP': Key(schema={
             'NUM_FILTERS': Key([64, 64], 'widths of the 3x3 Conv+BN+ReLU layers before the class conv'),
             'INIT_STD': Key(0.01, 'std of the normal init of the heatmap conv weights'),
             'BIAS_INIT': Key(-2.19, 'initial bias of the class conv (sigmoid 0.1)'),
             'LOSS_REGION': Key('occupied', "cells entering the heatmap loss and carrying targets: 'occupied' = "
-                               "the dilated mask (paper's sparse heatmap), 'all' = every cell",
+                               "the dilated mask (paper's sparse heatmap), 'all' = every cell.",
                                choices=['occupied', 'all']),
             'MIN_OVERLAP': Key(0.1, 'CenterNet Gaussian radius: minimum IoU overlap'),
             'MIN_RADIUS': Key(2, 'minimum Gaussian radius in cells'),
@@ -75,7 +89,8 @@ class PDMNeck(nn.Module):
         self.register_buffer('offsets', structuring_offsets(cfg.STRUCTURE_SIZE), persistent=False)
         self.feature_filling = FeatureFilling(input_channels, self.offsets, self.grid.cell_size,
                                               sh_degree=cfg.SH_DEGREE, sh_fc=cfg.SH_FC, scale_fc=cfg.SCALE_FC,
-                                              fusion=cfg.FUSION, scale_eps=cfg.SCALE_EPS)
+                                              fusion=cfg.FUSION, scale_eps=cfg.SCALE_EPS,
+                                              scale_type=cfg.SCALE_TYPE)
         self.num_bev_features = self.feature_filling.out_channels
         hm = cfg.HEATMAP
         self.heatmap_branch = HeatmapBranch(self.num_bev_features, hm.NUM_FILTERS, num_class,
@@ -114,7 +129,7 @@ class PDMNeck(nn.Module):
             'pdm_bev_z': bev_z,
             'pdm_heatmap': self.heatmap_branch(bev),
             'pdm_cells': {'batch': cells['cell_batch'], 'index': cells['cell_index'], 'alpha': filled['alpha'],
-                          'beta': filled['beta'], 'sigma2': filled['sigma2']},
+                          'beta': filled['beta'], 'sigma2': filled['sigma2'], 'theta': filled.get('theta')},
         })
         return batch_dict
 

@@ -1,0 +1,78 @@
+"""Backend selection: import without the compiled extension, PDMSSD_OPS_BACKEND, one log line."""
+import os
+import subprocess
+import sys
+
+import pytest
+
+import pdmssd.ops as ops
+
+SCRIPT = r'''
+import logging, sys
+records = []
+class H(logging.Handler):
+    def emit(self, r):
+        records.append((r.levelname, r.getMessage()))
+logging.getLogger('pdmssd').addHandler(H())
+logging.getLogger('pdmssd').setLevel(logging.DEBUG)
+if sys.argv[1] == 'hide_ext':
+    sys.modules['pdmssd.ops._ext'] = None  # what a missing or unloadable .so looks like
+import torch
+import pdmssd.ops as ops
+idx = ops.furthest_point_sample(torch.rand(1, 50, 3), 10)
+bq = ops.ball_query(0.5, 4, torch.rand(1, 50, 3), torch.rand(1, 5, 3))
+print(ops.BACKEND, len(records), records[0][0] if records else None, repr(records[0][1]) if records else None)
+'''
+
+
+def run(mode, env_backend=None):
+    env = dict(os.environ)
+    env.pop('PDMSSD_OPS_BACKEND', None)
+    if env_backend is not None:
+        env['PDMSSD_OPS_BACKEND'] = env_backend
+    r = subprocess.run([sys.executable, '-c', SCRIPT, mode], env=env, capture_output=True, text=True, timeout=120)
+    return r
+
+
+def test_import_without_extension_falls_back_with_one_warning():
+    r = run('hide_ext')
+    assert r.returncode == 0, r.stderr
+    backend, n, level, msg = r.stdout.split(' ', 3)
+    assert backend == 'torch' and n == '1' and level == 'WARNING'
+    assert 'backend: torch' in msg and 'not available' in msg
+
+
+def test_env_forces_torch():
+    r = run('normal', 'torch')
+    assert r.returncode == 0, r.stderr
+    backend, n, level, msg = r.stdout.split(' ', 3)
+    assert backend == 'torch' and n == '1' and 'forced by PDMSSD_OPS_BACKEND=torch' in msg
+
+
+def test_env_ext_without_extension_is_an_error():
+    r = run('hide_ext', 'ext')
+    assert r.returncode != 0 and 'PDMSSD_OPS_BACKEND=ext' in r.stderr
+
+
+def test_invalid_env_value():
+    r = run('normal', 'cuda')
+    assert r.returncode != 0 and "PDMSSD_OPS_BACKEND='cuda'" in r.stderr
+
+
+def test_default_backend_reports_itself():
+    r = run('normal')
+    assert r.returncode == 0, r.stderr
+    backend, n, _, msg = r.stdout.split(' ', 3)
+    assert n == '1' and f'backend: {backend}' in msg
+    assert backend == ('ext' if 'ext' in ops.available_backends() else 'torch')
+
+
+def test_set_backend_api():
+    assert ops.BACKEND in ops.available_backends()
+    with pytest.raises(ValueError, match="'ext' or 'torch'"):
+        ops.set_backend('gpu')
+    with ops.use_backend('torch'):
+        assert ops.BACKEND == 'torch'
+    if 'ext' in ops.available_backends():
+        ext = ops._backend.state.ext
+        assert ext.has_cuda() in (True, False) and isinstance(ext.cuda_arch_list(), str)
