@@ -151,7 +151,7 @@ def test_grouping_backends_identical_float32():
 
 def test_grouping_errors_and_empty(backend):
     f = torch.rand(2, 4, 10)
-    with pytest.raises(ValueError, match=r"'idx' holds indices in \[0, 10\] but must lie in \[0, 10\)"):
+    with pytest.raises(ValueError, match=r"'idx' holds indices in \[10, 10\] but must lie in \[0, 10\)"):
         ops.grouping_operation(f, torch.full((2, 3, 2), 10))
     with pytest.raises(ValueError, match="'idx'"):
         ops.gather_operation(f, torch.full((2, 3), -1))
