@@ -103,7 +103,7 @@ def test_points_in_boxes_random(backend):
     assert got.dtype == torch.long and got.shape == (2, 1500)
     for b in range(2):
         assert np.array_equal(got[b].numpy(), pib_np(pts[b].numpy(), boxes[b].numpy()))
-    assert (got >= 0).sum() > 200 and (got == -1).sum() > 200
+    assert (got >= 0).sum() > 100 and (got == -1).sum() > 1000
     f32 = ops.points_in_boxes(pts.float(), boxes.float())
     assert (f32 != got).float().mean() < 1e-3  # float32 differs only at rounding-close boundaries
 

@@ -156,6 +156,26 @@ def test_joint_eval_pseudo_centres(joint_model):
         assert torch.all((p['pred_labels'] >= 1) & (p['pred_labels'] <= 3))
 
 
+def test_pseudo_centres_with_few_covered_cells(joint_model):
+    """Fewer covered cells than K: the best covered cells repeat; a frame with none repeats its votes."""
+    head, grid = joint_model.point_head, joint_model.neck.grid
+    g = torch.Generator().manual_seed(0)
+    mask = torch.zeros(2, grid.H, grid.W, dtype=torch.bool)
+    cells = torch.randperm(grid.num_cells, generator=g)[:10]
+    mask.view(2, -1)[0, cells] = True
+    bd = {'vote_xyz': torch.rand(2, 256, 3, generator=g) * 10, 'pdm_bev_mask': mask,
+          'pdm_heatmap': torch.randn(2, 3, grid.H, grid.W, generator=g),
+          'pdm_bev_z': torch.rand(2, grid.H, grid.W, generator=g)}
+    centers = head.build_centers(bd)
+    assert centers.shape == (2, 512, 3) and bd['pdm_pseudo_unique'].sum(1).tolist() == [10, 0]
+    ix, iy, inside = grid.cell_of(bd['pdm_pseudo_centers'][0, :, :2])
+    picked = iy * grid.W + ix
+    assert inside.all() and set(picked.tolist()) == set(cells.tolist())
+    order = torch.sigmoid(bd['pdm_heatmap'][0]).amax(0).reshape(-1)[cells].argsort(descending=True)
+    assert picked[:10].tolist() == cells[order].tolist() and picked[10:20].tolist() == picked[:10].tolist()
+    torch.testing.assert_close(bd['pdm_pseudo_centers'][1], bd['vote_xyz'][1])
+
+
 def test_joint_short_overfit_lowers_heatmap_loss():
     """A few Adam steps on one batch: the heatmap branch learns (its focal loss falls several-fold)."""
     model = _build(_model_section('joint'), seed=3).train()

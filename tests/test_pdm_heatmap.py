@@ -120,16 +120,25 @@ def test_peaks_covered_only_ties_and_maxpool():
     s[0, 1, 0, 4] = 0.95                      # not covered
     covered = torch.ones(1, 4, 5, dtype=torch.bool)
     covered[0, 0, 4] = False
-    idx, score = heatmap_peaks(s, 4, covered)
+    idx, score, eligible = heatmap_peaks(s, 4, covered)
     assert idx.tolist() == [[6, 7, 19, 0]] and score[0, :3].tolist() == pytest.approx([0.9, 0.8, 0.7])
-    idx, _ = heatmap_peaks(s, 3, covered, maxpool_nms=True)
+    assert eligible.all()
+    idx, _, _ = heatmap_peaks(s, 3, covered, maxpool_nms=True)
     # 7 (0.8) is suppressed by its 0.9 neighbour; the uncovered 0.95 at cell 4 suppresses nothing, so cell 9
     # (all-zero covered neighbourhood) is the first remaining local maximum
     assert idx.tolist() == [[6, 19, 9]]
-    # fewer covered cells than k: the uncovered ones follow by index, with score -1
+    # fewer covered cells than k: excluded cells follow by index with score -1, or the covered picks repeat
     covered[:] = False
     covered[0, 1, 1] = True
-    idx, score = heatmap_peaks(s, 3, covered)
-    assert idx.tolist() == [[6, 0, 1]] and score[0, 1:].tolist() == [-1, -1]
+    covered[0, 3, 4] = True
+    idx, score, eligible = heatmap_peaks(s, 5, covered)
+    assert idx.tolist() == [[6, 19, 0, 1, 2]] and score[0, 2:].tolist() == [-1, -1, -1]
+    assert eligible.tolist() == [[True, True, False, False, False]]
+    idx, score, eligible = heatmap_peaks(s, 5, covered, repeat_fill=True)
+    assert idx.tolist() == [[6, 19, 6, 19, 6]] and score[0].tolist() == pytest.approx([0.9, 0.7, 0.9, 0.7, 0.9])
+    assert eligible.tolist() == [[True, True, False, False, False]]
+    covered[:] = False                                     # nothing eligible: the index rule, all flagged
+    idx, _, eligible = heatmap_peaks(s, 2, covered, repeat_fill=True)
+    assert idx.tolist() == [[0, 1]] and not eligible.any()
     with pytest.raises(ValueError, match='exceeds'):
         heatmap_peaks(s, 21)

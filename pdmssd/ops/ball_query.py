@@ -33,18 +33,105 @@ def _first_k(mask, nsample):
 
 
 def _ball_query_torch(r2, nsample, xyz, new_xyz):
+    """Brute force in chunks of centres (kept as the simplest statement of the semantics)."""
     B, N, _ = xyz.shape
     M = new_xyz.shape[1]
     per_row = max(1, N) * (xyz.element_size() + 8 + 2)
     step = max(1, _CHUNK_BYTES // (per_row * max(1, B)))
     idx_parts, cnt_parts = [], []
     for s in range(0, M, step):
-        c = new_xyz[:, s:s + step]
-        mask = _sqdist(xyz, c) < r2
+        mask = _sqdist(xyz, new_xyz[:, s:s + step]) < r2
         i, n = _first_k(mask, nsample)
         idx_parts.append(i)
         cnt_parts.append(n)
     return torch.cat(idx_parts, 1), torch.cat(cnt_parts, 1)
+
+
+_OFFSETS = torch.stack(torch.meshgrid(*[torch.arange(-1, 2)] * 3, indexing='ij'), -1).reshape(27, 3)
+_CAND_BUDGET = 1 << 20  # candidate (centre, point) pairs per chunk
+
+
+def _ball_query_grid_torch(r2, radius, nsample, xyz, new_xyz):
+    """Exact ball query on a uniform grid in pure torch (same answer as the brute force).
+
+    Cells are >= radius * (1 + 1e-4) wide, so all neighbours lie in the 27 cells around a centre. Points
+    are sorted by (frame, cell, index); each centre's candidates are gathered from its 27 cell ranges,
+    tested with the same arithmetic as the kernels, and the hits sorted by (centre, index) give the first
+    nsample per centre."""
+    B, N, _ = xyz.shape
+    M = new_xyz.shape[1]
+    dev = xyz.device
+    lo = xyz.amin(1).double()                                          # (B, 3)
+    ext = xyz.amax(1).double() - lo
+    cell = max(radius * (1.0 + 1e-4), 1e-12)
+    max_cells = 2.0 * N + 4096.0
+    while True:
+        total = float((torch.floor(ext / cell) + 1).prod(1).max())
+        if total <= max_cells:
+            break
+        cell *= max(1.05, (total / max_cells) ** (1.0 / 3.0))
+    dims = (torch.floor(ext / cell) + 1).long()                       # (B, 3)
+    pc = torch.minimum(((xyz.double() - lo[:, None]) / cell).floor().long().clamp(min=0), dims[:, None] - 1)
+    ncell = dims.prod(1)
+    off = torch.cumsum(ncell, 0) - ncell                               # first key of each frame
+    key = ((pc[..., 2] * dims[:, None, 1] + pc[..., 1]) * dims[:, None, 0] + pc[..., 0] + off[:, None])
+    skey, order = torch.sort(key.reshape(-1), stable=True)             # by (frame, cell, index)
+    spts = xyz.reshape(-1, 3)[order]
+    sidx = order % N
+    qf = ((new_xyz.double() - lo[:, None]) / cell).floor()
+    qc = torch.maximum(torch.minimum(qf, dims[:, None].double()), torch.full_like(qf, -1.0)).long()
+    nb = qc[:, :, None, :] + _OFFSETS.to(dev)                          # (B, M, 27, 3)
+    dd = dims[:, None, None, :]
+    valid = ((nb >= 0) & (nb < dd)).all(-1)
+    nkey = (nb[..., 2] * dd[..., 1] + nb[..., 1]) * dd[..., 0] + nb[..., 0] + off[:, None, None]
+    nkey = torch.where(valid, nkey, torch.full_like(nkey, -1)).reshape(-1)
+    start = torch.searchsorted(skey, nkey)
+    cnt = torch.where(valid.reshape(-1), torch.searchsorted(skey, nkey, right=True) - start,
+                      torch.zeros_like(start)).reshape(B * M, 27)
+    centres = new_xyz.reshape(-1, 3)
+    per_q = cnt.sum(1)
+    idx = torch.zeros((B * M, nsample), dtype=torch.long, device=dev)
+    count = torch.zeros(B * M, dtype=torch.long, device=dev)
+    q0 = 0
+    csum = torch.cumsum(per_q, 0).tolist()
+    while q0 < B * M:
+        base = csum[q0 - 1] if q0 else 0
+        q1 = q0 + 1
+        # grow the chunk while it stays within the candidate budget
+        lo_i, hi_i = q0 + 1, B * M
+        while lo_i < hi_i:
+            mid = (lo_i + hi_i + 1) // 2
+            if csum[mid - 1] - base <= _CAND_BUDGET:
+                lo_i = mid
+            else:
+                hi_i = mid - 1
+        q1 = max(q1, lo_i)
+        c = cnt[q0:q1].reshape(-1)
+        seg = torch.repeat_interleave(torch.arange(c.numel(), device=dev), c)
+        first = torch.cumsum(c, 0) - c
+        pos = start.reshape(B * M, 27)[q0:q1].reshape(-1)[seg] + (torch.arange(seg.numel(), device=dev) - first[seg])
+        qid = seg // 27                                                # local centre id in the chunk
+        d = None
+        for a in range(3):
+            t = spts[pos, a] - centres[q0 + qid, a]
+            t = t * t
+            d = t if d is None else d + t
+        hit = d < r2
+        hq, hp = qid[hit], sidx[pos[hit]]
+        hk, _ = torch.sort(hq * N + hp)                               # by (centre, index)
+        hq, hp = hk // N, hk % N
+        nq = q1 - q0
+        n_hits = torch.bincount(hq, minlength=nq)
+        rank = torch.arange(hk.numel(), device=dev) - (torch.cumsum(n_hits, 0) - n_hits)[hq]
+        take = rank < nsample
+        block = torch.zeros((nq, nsample), dtype=torch.long, device=dev)
+        block[hq[take], rank[take]] = hp[take]
+        kept = n_hits.clamp(max=nsample)
+        slot = torch.arange(nsample, device=dev)
+        idx[q0:q1] = torch.where(slot < kept[:, None], block, block[:, :1])
+        count[q0:q1] = kept
+        q0 = q1
+    return idx.view(B, M, nsample), count.view(B, M)
 
 
 def ball_query(radius, nsample, xyz, new_xyz, return_count=False):
@@ -88,5 +175,5 @@ def ball_query(radius, nsample, xyz, new_xyz, return_count=False):
     if _backend.use_ext(op, xyz):
         idx, count = _backend.state.ext.ball_query(float(r2), nsample, xyz.contiguous(), new_xyz.contiguous())
     else:
-        idx, count = _ball_query_torch(r2.to(xyz.device), nsample, xyz, new_xyz)
+        idx, count = _ball_query_grid_torch(r2.to(xyz.device), radius, nsample, xyz, new_xyz)
     return (idx, count) if return_count else idx

@@ -183,10 +183,11 @@ def _along(rng, fwd=(3.0, 72.0), back=(-45.0, 3.0), p_fwd=0.75):
     return float(rng.uniform(lo, hi))
 
 
-def _place(scene, placer, rng, name, builder_args, sampler, margin, tries=25):
-    """Sample a pose with ``sampler(rng, l, w) -> (s, u, yaw_rel)`` until it fits, then add."""
+def _place(scene, placer, rng, size, sampler, margin, tries=25):
+    """Sample a pose with ``sampler(rng, l, w) -> (s, u, yaw_rel)`` until it fits; returns
+    (xy, yaw) or None after ``tries`` rejections."""
     g = scene.ground
-    l, w, h = builder_args
+    l, w, _ = size
     for _ in range(tries):
         s_c, u, yaw_rel = sampler(rng, l, w)
         xy = g.to_xy(s_c, u)
@@ -200,7 +201,7 @@ def _place(scene, placer, rng, name, builder_args, sampler, margin, tries=25):
 
 def _add_labelled(scene, placer, rng, name, sampler, margin):
     size = shapes.sample_size(name, rng)
-    pose = _place(scene, placer, rng, name, size, sampler, margin)
+    pose = _place(scene, placer, rng, size, sampler, margin)
     if pose is None:
         return None
     local = shapes.CLASS_BUILDERS[name](*size, rng)

@@ -64,7 +64,7 @@ class PDM_HybridHead(IASSD_Head):
         bev_grid: the neck's BEVGrid (joint mode).
     Reads (joint): ``vote_xyz`` (B, Nv, 3), ``pdm_heatmap`` (B, num_class, H, W), ``pdm_bev_mask`` (B, H, W),
     ``pdm_bev_z`` (B, H, W), ``pdm_bev_features`` (B, C_bev, H, W). Writes ``pdm_pseudo_centers`` (B, K, 3),
-    ``pdm_pseudo_scores`` (B, K) and ``pdm_num_votes``.
+    ``pdm_pseudo_scores`` (B, K), ``pdm_pseudo_unique`` (B, K) (False for repeated fill) and ``pdm_num_votes``.
     """
     CONFIG_KEYS = {
         **IASSD_Head.CONFIG_KEYS,
@@ -109,13 +109,23 @@ class PDM_HybridHead(IASSD_Head):
         grid = self.bev_grid
         with torch.no_grad():  # cell choice is discrete; the BEV features reach the head via sample_bev instead
             scores = torch.sigmoid(batch_dict['pdm_heatmap'].detach())
-            idx, top = heatmap_peaks(scores, self.model_cfg.NUM_PSEUDO_CENTERS, covered=batch_dict['pdm_bev_mask'],
-                                     maxpool_nms=self.model_cfg.PEAK_MAXPOOL)
+            # With instance-aware sampling the 256 F4 points gather on few objects, so a frame can have fewer
+            # covered cells than K: the best covered cells are then repeated (duplicates die in NMS) instead of
+            # placing centres on empty cells far from any point.
+            idx, top, eligible = heatmap_peaks(scores, self.model_cfg.NUM_PSEUDO_CENTERS,
+                                               covered=batch_dict['pdm_bev_mask'],
+                                               maxpool_nms=self.model_cfg.PEAK_MAXPOOL, repeat_fill=True)
             xy = grid.cell_centers(idx)                                            # (B, K, 2)
             z = torch.gather(batch_dict['pdm_bev_z'].reshape(idx.shape[0], -1), 1, idx)
             pseudo = torch.cat([xy, z[..., None]], dim=-1).to(votes.dtype)
+            # a frame without any covered cell (no F4 point in range) repeats its votes
+            empty = ~eligible.any(dim=1)
+            if bool(empty.any()):
+                j = torch.arange(pseudo.shape[1], device=votes.device) % votes.shape[1]
+                pseudo[empty] = votes.detach()[empty][:, j]
         batch_dict['pdm_pseudo_centers'] = pseudo
         batch_dict['pdm_pseudo_scores'] = top
+        batch_dict['pdm_pseudo_unique'] = eligible
         return torch.cat([votes, pseudo], dim=1)
 
     def get_center_features(self, batch_dict):

@@ -115,18 +115,20 @@ def centernet_focal_loss(logits, target, region=None, alpha=2.0, beta=4.0):
     return loss, num_pos.detach()
 
 
-def heatmap_peaks(scores, k, covered=None, maxpool_nms=False):
+def heatmap_peaks(scores, k, covered=None, maxpool_nms=False, repeat_fill=False):
     """Top-k BEV cells of a heatmap, per frame.
 
     Args:
         scores: (B, C, H, W) probabilities (sigmoid of the heatmap).
         k: cells to return per frame (must be <= H*W).
-        covered: optional (B, H, W) bool: only these cells compete; if a frame has fewer than k covered
-            cells, the rest of its k picks are uncovered cells (score -1, ties -> lowest cell index).
-        maxpool_nms: keep only 3x3 local maxima of the class-max score first (others score -1).
+        covered: optional (B, H, W) bool: only these cells compete.
+        maxpool_nms: keep only 3x3 local maxima (among the competing cells) of the class-max score first.
+        repeat_fill: what fills a frame with fewer than k eligible cells. False: the excluded cells by index
+            (score -1, ties -> lowest cell index). True: the frame's eligible picks again, cyclically (best first),
+            so that no pick lands on an arbitrary empty cell; a frame with no eligible cell keeps the False rule.
     Returns:
-        (cell index (B, k) long into H*W with index = iy*W + ix, score (B, k) of the class-max probability,
-         -1 for cells that were excluded).
+        cell index (B, k) long into H*W (iy*W + ix); score (B, k) class-max probability of the cell (-1 for an
+        excluded cell); eligible (B, k) bool, False for the fill (repeated or excluded cells).
     """
     B, _, H, W = scores.shape
     if k > H * W:
@@ -141,7 +143,14 @@ def heatmap_peaks(scores, k, covered=None, maxpool_nms=False):
     s = s.reshape(B, H * W)
     # stable descending sort: ties (notably the -1 fill) resolve to the lowest cell index, deterministically
     order = torch.sort(s, dim=1, descending=True, stable=True).indices[:, :k]
-    return order, torch.gather(s, 1, order)
+    top = torch.gather(s, 1, order)
+    eligible = top >= 0
+    if repeat_fill:
+        n = eligible.sum(dim=1, keepdim=True)                                     # (B, 1) eligible picks
+        j = torch.arange(k, device=s.device)[None].expand(B, k)
+        src = torch.where((j < n) | (n == 0), j, j % n.clamp_min(1))
+        order, top = torch.gather(order, 1, src), torch.gather(top, 1, src)
+    return order, top, eligible
 
 
 __all__ = ['gaussian_radius', 'draw_heatmap_targets', 'centernet_focal_loss', 'heatmap_peaks']
