@@ -37,7 +37,10 @@ def _want_cuda(torch, cuda_home):
 
 def _arch_list(cpp_extension):
     """'sm_80;sm_90;compute_90' from the -gencode flags torch will use (honours TORCH_CUDA_ARCH_LIST)."""
-    flags = ' '.join(cpp_extension._get_cuda_arch_flags())
+    try:
+        flags = ' '.join(cpp_extension._get_cuda_arch_flags())  # a private torch helper: it may move
+    except Exception:  # noqa: BLE001 - only used to label the build and the arch check
+        return ''
     return ';'.join(sorted(set(re.findall(r'code=\[?((?:sm|compute)_\d+)', flags)) |
                            set(re.findall(r',((?:sm|compute)_\d+)\]', flags))))
 
@@ -62,7 +65,7 @@ def _extensions():
     archs = _arch_list(cpp_extension) if cuda else ''
     with open(os.path.join(gen, 'pdmssd_build_info.h'), 'w') as fh:
         fh.write(f'#pragma once\n#define PDMSSD_CUDA_ARCHS "{archs}"\n')
-    cxx = ['-O3', '-std=c++17', '-ffp-contract=off', '-Wno-c++20-extensions']
+    cxx = ['-O3', '-std=c++20', '-ffp-contract=off']  # torch >= 2.13 headers need C++20
     link = []
     if sys.platform.startswith('linux'):
         cxx.append('-fopenmp')  # at::parallel_for is OpenMP-backed; resolves to torch's own libgomp at load
@@ -71,7 +74,7 @@ def _extensions():
                 extra_link_args=link)
     if cuda:
         sources += sorted(glob.glob(os.path.join('csrc', 'cuda', '*.cu')))
-        nvcc = ['-O3', '--fmad=false', '-std=c++17']  # --fmad=false: same arithmetic as the CPU kernels
+        nvcc = ['-O3', '--fmad=false']  # --fmad=false: same arithmetic as the CPU kernels; torch adds -std=c++20
         ext = cpp_extension.CUDAExtension(sources=sources, define_macros=[('PDMSSD_WITH_CUDA', None)],
                                           extra_compile_args={'cxx': cxx, 'nvcc': nvcc}, **args)
         print(f'pdmssd: building pdmssd.ops._ext with CUDA kernels for {archs}')

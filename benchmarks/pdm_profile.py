@@ -99,21 +99,26 @@ def main():
     if args.latency <= 0:
         return
     print(f'\n## CPU latency, batch 1, 16384 points: {args.latency} interleaved frames after 1 warm-up')
-    times = {n: [] for n in models}
+    print('(wall = time.perf_counter; cpu = process CPU time of all threads, less sensitive to other load)')
+    wall, cpu = {n: [] for n in models}, {n: [] for n in models}
     with torch.no_grad():
         for r in range(args.latency + 1):
             bd = frame(100 + r)
             for n, m in models.items():
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 m(dict(bd))
                 if r:
-                    times[n].append(time.perf_counter() - t0)
-    base = statistics.median(times['IA-SSD'])
-    for n, ts in times.items():
-        med = statistics.median(ts)
-        print(f'{n:12s} median {1000 * med:8.1f} ms  (min {1000 * min(ts):8.1f})  {med / base:.2f}x IA-SSD')
-    a, j = statistics.median(times['PDM-SSD(A)']), statistics.median(times['PDM-SSD(J)'])
-    print(f'J / A = {j / a:.2f} (paper: 84 / 68 FPS = {84 / 68:.2f});  A / IA-SSD = {a / base:.2f} (paper: 1.00)')
+                    wall[n].append(time.perf_counter() - t0)
+                    cpu[n].append(time.process_time() - c0)
+    med = {n: (statistics.median(wall[n]), statistics.median(cpu[n])) for n in models}
+    base = med['IA-SSD']
+    for n in models:
+        w, c = med[n]
+        print(f'{n:12s} wall median {1000 * w:8.1f} ms (min {1000 * min(wall[n]):8.1f})  {w / base[0]:.2f}x   '
+              f'cpu median {1000 * c:8.1f} ms  {c / base[1]:.2f}x')
+    a, j = med['PDM-SSD(A)'], med['PDM-SSD(J)']
+    print(f'J / A = {j[0] / a[0]:.2f} wall, {j[1] / a[1]:.2f} cpu (paper: 84 / 68 FPS = {84 / 68:.2f});  '
+          f'A / IA-SSD = {a[0] / base[0]:.2f} wall, {a[1] / base[1]:.2f} cpu (paper: 1.00)')
 
 
 if __name__ == '__main__':

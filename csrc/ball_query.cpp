@@ -138,6 +138,8 @@ std::tuple<at::Tensor, at::Tensor> ball_query_cpu(double r2, int64_t nsample, co
   AT_DISPATCH_FLOATING_TYPES(xyz.scalar_type(), "ball_query_cpu", [&] {
     const scalar_t* p = xyz.data_ptr<scalar_t>();
     const scalar_t* q = new_xyz.data_ptr<scalar_t>();
+    check_finite(p, B * N * 3, "ball_query", "xyz");
+    check_finite(q, B * M * 3, "ball_query", "new_xyz");
     const scalar_t r2t = scalar_t(r2);  // exact: r2 was squared in scalar_t by the caller
     const double radius = std::sqrt(r2) * (1.0 + 1e-7);
     for (int64_t b = 0; b < B; ++b) {

@@ -238,6 +238,7 @@ at::Tensor fps_cpu(const at::Tensor& xyz, int64_t npoint) {
   int64_t* o = out.data_ptr<int64_t>();
   AT_DISPATCH_FLOATING_TYPES(xyz.scalar_type(), "fps_cpu", [&] {
     const scalar_t* p = xyz.data_ptr<scalar_t>();
+    check_finite(p, B * N * 3, "furthest_point_sample", "xyz");
     // One frame per task: the steps of one frame are sequential (a barrier per step costs more than it saves).
     at::parallel_for(0, B, 1, [&](int64_t b0, int64_t b1) {
       for (int64_t b = b0; b < b1; ++b) {

@@ -12,6 +12,16 @@
 
 #define PDMSSD_CHECK_INPUT(x) TORCH_CHECK((x).is_contiguous(), #x " must be contiguous")
 
+// NaN/Inf check done here, sequentially, rather than with a torch op in the Python wrapper: a parallel torch
+// op leaves OpenMP workers spinning, which slows the single-threaded kernels that follow by up to 10x on a
+// busy 2-core machine. Raises Python ValueError.
+template <typename T>
+inline void check_finite(const T* p, int64_t n, const char* op, const char* arg) {
+  bool ok = true;
+  for (int64_t i = 0; i < n; ++i) ok &= (p[i] - p[i]) == (p[i] - p[i]);  // false for NaN and +-Inf
+  TORCH_CHECK_VALUE(ok, op, ": argument '", arg, "' contains NaN or Inf");
+}
+
 // ---- CPU ----
 at::Tensor fps_cpu(const at::Tensor& xyz, int64_t npoint);
 std::tuple<at::Tensor, at::Tensor> ball_query_cpu(double r2, int64_t nsample, const at::Tensor& xyz,

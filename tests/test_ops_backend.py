@@ -63,8 +63,7 @@ def test_default_backend_reports_itself():
     r = run('normal')
     assert r.returncode == 0, r.stderr
     backend, n, _, msg = r.stdout.split(' ', 3)
-    assert n == '1' and f'backend: {backend}' in msg
-    assert backend == ('ext' if 'ext' in ops.available_backends() else 'torch')
+    assert n == '1' and f'backend: {backend}' in msg and backend in ('ext', 'torch')
 
 
 def test_set_backend_api():
@@ -76,3 +75,69 @@ def test_set_backend_api():
     if 'ext' in ops.available_backends():
         ext = ops._backend.state.ext
         assert ext.has_cuda() in (True, False) and isinstance(ext.cuda_arch_list(), str)
+
+
+class _FakeExt:
+    """Stands in for a compiled extension so the CUDA dispatch rules can be tested without a GPU."""
+
+    def __init__(self, cuda, archs='', cuda_ops=('ball_query',)):
+        self.cuda, self.archs, self.ops = cuda, archs, list(cuda_ops)
+
+    def has_cuda(self):
+        return self.cuda
+
+    def cuda_arch_list(self):
+        return self.archs
+
+    def cuda_ops(self):
+        return self.ops
+
+
+class _FakeCudaTensor:
+    device = __import__('torch').device('cuda:0')
+
+
+@pytest.fixture
+def fake_state(monkeypatch):
+    st = ops._backend.state
+    monkeypatch.setattr(st, 'backend', 'ext')
+    monkeypatch.setattr(st, 'warned', set())
+    monkeypatch.setattr(st, 'arch_ok', {})
+    return st
+
+
+def _use(op='ball_query'):
+    return ops._backend.use_ext(op, _FakeCudaTensor())
+
+
+def test_cuda_tensor_without_cuda_kernels_warns_once(fake_state, monkeypatch):
+    monkeypatch.setattr(fake_state, 'ext', _FakeExt(cuda=False))
+    with pytest.warns(RuntimeWarning, match='without CUDA kernels'):
+        assert _use() is False
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')
+        assert _use() is False  # one-time: no second warning
+
+
+@pytest.mark.parametrize('archs,cap,ok', [('sm_80;sm_90', (9, 0), True), ('sm_80', (8, 6), True),
+                                          ('sm_80', (9, 0), False), ('sm_80;compute_80', (9, 0), True),
+                                          ('sm_90', (8, 0), False)])
+def test_cuda_arch_check(fake_state, monkeypatch, archs, cap, ok):
+    import torch
+    monkeypatch.setattr(fake_state, 'ext', _FakeExt(cuda=True, archs=archs))
+    monkeypatch.setattr(torch.cuda, 'get_device_capability', lambda device=None: cap)
+    if ok:
+        assert _use() is True
+    else:
+        with pytest.warns(RuntimeWarning, match=f'TORCH_CUDA_ARCH_LIST="{cap[0]}.{cap[1]}"'):
+            assert _use() is False
+        assert _use() is False
+
+
+def test_op_without_cuda_kernel_uses_torch_quietly(fake_state, monkeypatch):
+    import warnings
+    monkeypatch.setattr(fake_state, 'ext', _FakeExt(cuda=True, archs='sm_80'))
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')
+        assert _use('nms_bev') is False

@@ -196,6 +196,21 @@ def test_gradients_reach_features_and_both_branches(fusion, scale):
     assert neck.heatmap_branch.out.weight.grad.abs().sum() > 0
 
 
+def test_filling_gradcheck():
+    """Analytic gradients of the fill + scatter-add w.r.t. the centre features equal finite differences."""
+    from pdmssd.models.necks.feature_filling import FeatureFilling
+    from pdmssd.models.necks.point_dilation import structuring_offsets
+    torch.manual_seed(0)
+    for fusion, scale in (('split', 'isotropic'), ('straight', 'anisotropic')):
+        ff = FeatureFilling(6, structuring_offsets(3), (0.4, 0.4), sh_degree=2, sh_fc=[5], scale_fc=[5],
+                            fusion=fusion, scale_type=scale).double()
+        feats = torch.randn(3, 6, dtype=torch.float64, requires_grad=True)
+        target = torch.tensor([[0, 1, 2, 3, 4, 5, 6, 7, 8], [4, 5, 6, 7, 8, 9, 10, 11, 12], [0, 0, 3, 3, 3, 2, 2, 1, 1]])
+        valid = torch.ones_like(target, dtype=torch.bool)
+        valid[2, :3] = False
+        assert torch.autograd.gradcheck(lambda f: ff(f, target, valid, 13)['bev'], (feats,))
+
+
 def test_pseudo_centre_z_is_mean_of_contributing_centres():
     neck = _neck(STRUCTURE_SIZE=3)
     xyz = torch.tensor([[[0.2, -1.4, 1.0], [0.6, -1.4, 3.0], [3.8, 1.4, -2.0]]])   # cells (0,0), (1,0), (9,7)

@@ -16,7 +16,7 @@ _spec.loader.exec_module(qs)
 
 def test_defaults_and_smoke_arguments():
     a = qs.parse_args([])
-    assert (a.minutes, a.train_frames, a.val_frames, a.smoke) == (12.0, 120, 24, False)
+    assert (a.minutes, a.train_frames, a.val_frames, a.smoke) == (12.0, 80, 16, False)
     assert a.cfg_file.endswith(os.path.join('cfgs', 'kitti_models', 'pdm_ssd_cpu.yaml')) and os.path.isfile(a.cfg_file)
     s = qs.parse_args(['--smoke'])
     assert (s.minutes, s.train_frames, s.val_frames) == (1.5, 4, 2)

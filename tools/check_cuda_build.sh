@@ -20,6 +20,14 @@ say() { printf '[check_cuda_build] %s\n' "$*"; }
 if ! command -v nvcc >/dev/null 2>&1 && [ -z "${CUDA_HOME:-}" ]; then
   say "FAIL: nvcc not found (install the CUDA toolkit or set CUDA_HOME)"; exit 1
 fi
+# torch guesses CUDA_HOME from the nvcc on PATH (/usr/local/bin/nvcc -> /usr/local, which has no lib64):
+# point it at the toolkit that holds the runtime library instead.
+if [ -z "${CUDA_HOME:-}" ]; then
+  for cand in "$(dirname "$(dirname "$(readlink -f "$(command -v nvcc)")")")" /usr/local/cuda; do
+    if [ -e "$cand/lib64/libcudart.so" ] || [ -e "$cand/lib/libcudart.so" ]; then export CUDA_HOME="$cand"; break; fi
+  done
+fi
+say "CUDA_HOME=${CUDA_HOME:-<torch default>}"
 [ -x "$VENV/bin/python" ] || { say "creating venv $VENV"; python3 -m venv "$VENV"; }
 if ! "$VENV/bin/python" -c "import torch, sys; sys.exit(0 if torch.__version__.startswith('$TORCH_VERSION') else 1)" \
      2>/dev/null; then
@@ -30,14 +38,23 @@ fi
 say "torch: $("$VENV/bin/python" -c 'import torch; print(torch.__version__, "CUDA", torch.version.cuda)')"
 say "nvcc:  $(nvcc --version | tail -n 2 | head -n 1)"
 
+# A minimal CUDA toolkit (nvcc + runtime only) lacks the cuBLAS/cuSPARSE headers that some torch headers
+# include; torch's pip CUDA wheels ship them: add those include folders to nvcc's search path.
+NV_INC=$("$VENV/bin/python" -c "
+import glob, os, site
+dirs = {os.path.dirname(h) for sp in site.getsitepackages()
+        for h in glob.glob(os.path.join(sp, 'nvidia', '*', 'include', '*.h'))}
+print(' '.join('-I' + d for d in sorted(dirs)))")
+export NVCC_APPEND_FLAGS="${NVCC_APPEND_FLAGS:-} $NV_INC"
+
 WORK=$(mktemp -d /tmp/pdmssd_cuda_build.XXXXXX)
 trap 'rm -rf "$WORK"' EXIT
 # Sources only: no compiled objects of the working tree travel into the copy.
 tar -C "$REPO" --exclude='*.so' --exclude='build' --exclude='*.egg-info' --exclude='__pycache__' \
     -cf - setup.py csrc pdmssd | tar -C "$WORK" -xf -
 say "building in $WORK with FORCE_CUDA=1 TORCH_CUDA_ARCH_LIST=\"$ARCHS\""
-(cd "$WORK" && FORCE_CUDA=1 TORCH_CUDA_ARCH_LIST="$ARCHS" MAX_JOBS=${MAX_JOBS:-2} \
-   "$VENV/bin/python" setup.py -q build_ext --inplace) > "$WORK/build.log" 2>&1 || {
+(cd "$WORK" && FORCE_CUDA=1 TORCH_CUDA_ARCH_LIST="$ARCHS" \
+   "$VENV/bin/python" setup.py -q build_ext --inplace -j "${MAX_JOBS:-2}") > "$WORK/build.log" 2>&1 || {
   tail -n 60 "$WORK/build.log"; say "FAIL: the CUDA build failed (log above)"; exit 1; }
 grep -E '^pdmssd:' "$WORK/build.log" || true
 

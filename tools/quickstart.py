@@ -30,7 +30,7 @@ DEFAULT_CFG = os.path.join(REPO, 'cfgs', 'kitti_models', 'pdm_ssd_cpu.yaml')
 REAL_FRAME_ROOT = os.path.join(REPO, 'tests', 'data', 'kitti')
 REAL_FRAME = '000008'
 HEADLINE_KEYS = ('Car_3d/moderate_R40', 'Pedestrian_3d/moderate_R40', 'Cyclist_3d/moderate_R40',
-                 'Car_bev/moderate_R40', 'Car_3d/moderate_R40_loose')
+                 'Car_bev/moderate_R40', 'Car_3d/moderate_R40_loose', 'Car_bev/moderate_R40_loose')
 
 
 def parse_args(argv=None):
@@ -41,20 +41,22 @@ def parse_args(argv=None):
                    help='total time budget in minutes, data generation included (default 12; --smoke: 1.5)')
     p.add_argument('--smoke', action='store_true', help='tiny version of every stage (~1-2 min), used by the tests')
     p.add_argument('--cfg_file', default=DEFAULT_CFG, help='model config to train (default: pdm_ssd_cpu.yaml)')
-    p.add_argument('--train_frames', type=int, default=None, help='synthetic training frames (default 120; smoke 4)')
-    p.add_argument('--val_frames', type=int, default=None, help='synthetic val frames (default 24; smoke 2)')
+    p.add_argument('--train_frames', type=int, default=None, help='synthetic training frames (default 80; smoke 4)')
+    p.add_argument('--val_frames', type=int, default=None, help='synthetic val frames (default 16; smoke 2)')
     p.add_argument('--workers', type=int, default=2, help='processes for data generation / info threads')
     p.add_argument('--seed', type=int, default=0, help='seed of the data and of training')
     p.add_argument('--device', default='cpu', help="'cpu' or 'cuda'")
-    p.add_argument('--vis_thresh', type=float, default=0.2, help='pictures draw predictions with at least this score')
+    p.add_argument('--vis_thresh', type=float, default=0.1,
+                   help="pictures draw predictions with at least this score (0.1 = the model's SCORE_THRESH: a "
+                        "few minutes of training give low scores)")
     p.add_argument('--regenerate', action='store_true', help='rebuild the dataset even if an identical one exists')
     args = p.parse_args(argv)
     if args.minutes is None:
         args.minutes = 1.5 if args.smoke else 12.0
     if args.train_frames is None:
-        args.train_frames = 4 if args.smoke else 120
+        args.train_frames = 4 if args.smoke else 80
     if args.val_frames is None:
-        args.val_frames = 2 if args.smoke else 24
+        args.val_frames = 2 if args.smoke else 16
     if args.minutes <= 0 or args.train_frames < 2 or args.val_frames < 1:
         p.error('--minutes must be > 0, --train_frames >= 2 and --val_frames >= 1')
     return args

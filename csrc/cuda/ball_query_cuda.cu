@@ -1,6 +1,7 @@
 // Ball query on the GPU: one thread per centre scans the points in index order (the reference semantics:
 // first nsample with d^2 < r^2, pad with the first hit, empty ball -> 0) and also reports the hit count.
-#include <ATen/cuda/CUDAContext.h>
+#include <c10/cuda/CUDAException.h>
+#include <c10/cuda/CUDAStream.h>
 #include <c10/cuda/CUDAGuard.h>
 
 #include "ops.h"
@@ -39,7 +40,7 @@ std::tuple<at::Tensor, at::Tensor> ball_query_cuda(double r2, int64_t nsample, c
   auto cnt = at::empty({B, M}, xyz.options().dtype(at::kLong));
   const int threads = 256;
   const int64_t blocks = (B * M + threads - 1) / threads;
-  auto stream = at::cuda::getCurrentCUDAStream();
+  auto stream = c10::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES(xyz.scalar_type(), "ball_query_cuda", [&] {
     ball_query_kernel<scalar_t><<<blocks, threads, 0, stream>>>(
         xyz.data_ptr<scalar_t>(), new_xyz.data_ptr<scalar_t>(), B, N, M, scalar_t(r2), nsample,

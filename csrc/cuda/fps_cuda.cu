@@ -1,7 +1,8 @@
 // D-FPS on the GPU: one block per frame; each thread owns a strided slice of the points and its running
 // min distances; a block reduction picks (max distance, lowest index) per step, the same tie rule and the
 // same arithmetic (built with --fmad=false) as the CPU kernel.
-#include <ATen/cuda/CUDAContext.h>
+#include <c10/cuda/CUDAException.h>
+#include <c10/cuda/CUDAStream.h>
 #include <c10/cuda/CUDAGuard.h>
 
 #include "ops.h"
@@ -70,7 +71,7 @@ at::Tensor fps_cuda(const at::Tensor& xyz, int64_t npoint) {
   TORCH_CHECK(npoint >= 1 && npoint <= N, "fps_cuda: need 1 <= npoint <= N");
   auto out = at::empty({B, npoint}, xyz.options().dtype(at::kLong));
   auto mind = at::empty({B, N}, xyz.options());
-  auto stream = at::cuda::getCurrentCUDAStream();
+  auto stream = c10::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES(xyz.scalar_type(), "fps_cuda", [&] {
     fps_kernel<scalar_t><<<B, kThreads, 0, stream>>>(xyz.data_ptr<scalar_t>(), mind.data_ptr<scalar_t>(), N,
                                                       npoint, out.data_ptr<int64_t>());

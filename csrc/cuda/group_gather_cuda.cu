@@ -1,7 +1,8 @@
 // Gather along the point axis on the GPU and its backward (atomic scatter-add: the summation order, and so
 // the last bits of a gradient that collects several contributions, may vary between runs).
 #include <ATen/cuda/Atomic.cuh>
-#include <ATen/cuda/CUDAContext.h>
+#include <c10/cuda/CUDAException.h>
+#include <c10/cuda/CUDAStream.h>
 #include <c10/cuda/CUDAGuard.h>
 
 #include "ops.h"
@@ -36,7 +37,7 @@ at::Tensor gather_forward_cuda(const at::Tensor& features, const at::Tensor& idx
   auto out = at::empty({B, C, L}, features.options());
   const int threads = 256;
   const int64_t blocks = (B * C * L + threads - 1) / threads;
-  auto stream = at::cuda::getCurrentCUDAStream();
+  auto stream = c10::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, features.scalar_type(), "gather_forward_cuda", [&] {
     gather_fwd_kernel<scalar_t><<<blocks, threads, 0, stream>>>(features.data_ptr<scalar_t>(),
                                                                  idx.data_ptr<int64_t>(), B, C, N, L,
@@ -54,7 +55,7 @@ at::Tensor gather_backward_cuda(const at::Tensor& grad_out, const at::Tensor& id
   auto grad = at::zeros({B, C, n}, grad_out.options());
   const int threads = 256;
   const int64_t blocks = (B * C * L + threads - 1) / threads;
-  auto stream = at::cuda::getCurrentCUDAStream();
+  auto stream = c10::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, grad_out.scalar_type(), "gather_backward_cuda", [&] {
     gather_bwd_kernel<scalar_t><<<blocks, threads, 0, stream>>>(grad_out.data_ptr<scalar_t>(),
                                                                  idx.data_ptr<int64_t>(), B, C, n, L,

@@ -1,6 +1,7 @@
 // Point-in-box (IA-SSD rule) on the GPU: one thread per point, boxes in ascending order (lowest wins).
 // Box parameters are precomputed by the Python wrapper, as for the CPU kernel.
-#include <ATen/cuda/CUDAContext.h>
+#include <c10/cuda/CUDAException.h>
+#include <c10/cuda/CUDAStream.h>
 #include <c10/cuda/CUDAGuard.h>
 
 #include "ops.h"
@@ -39,7 +40,7 @@ at::Tensor points_in_boxes_cuda(const at::Tensor& points, const at::Tensor& para
   auto out = at::empty({B, N}, points.options().dtype(at::kLong));
   const int threads = 256;
   const int64_t blocks = (B * N + threads - 1) / threads;
-  auto stream = at::cuda::getCurrentCUDAStream();
+  auto stream = c10::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES(points.scalar_type(), "points_in_boxes_cuda", [&] {
     points_in_boxes_kernel<scalar_t><<<blocks, threads, 0, stream>>>(
         points.data_ptr<scalar_t>(), params.data_ptr<scalar_t>(), B, N, M, out.data_ptr<int64_t>());

@@ -32,7 +32,7 @@ def _load():
         raise ValueError(f"PDMSSD_OPS_BACKEND={requested!r} is not one of {_VALID}")
     try:
         state.ext = importlib.import_module('pdmssd.ops._ext')  # compiled by setup.py
-    except ImportError as err:  # missing .so, or an ABI mismatch after a torch upgrade
+    except (ImportError, OSError) as err:  # missing .so, an ABI mismatch after a torch upgrade, a missing lib
         state.ext_error = f'{type(err).__name__}: {err}'
     if requested == 'torch':
         state.backend = 'torch'
@@ -93,6 +93,8 @@ def _cuda_arch_ok(device):
     major, minor = torch.cuda.get_device_capability(device)
     cap = major * 10 + minor
     archs = state.ext.cuda_arch_list()  # e.g. 'sm_80;sm_90;compute_90'
+    if not archs:  # unknown at build time: let the kernel launch decide
+        return True
     for tok in filter(None, archs.split(';')):
         kind, _, num = tok.partition('_')
         num = int(num)
@@ -118,8 +120,10 @@ def use_ext(op, tensor):
                                  'the pure-torch ops on the GPU (slower). Rebuild with FORCE_CUDA=1 and '
                                  'TORCH_CUDA_ARCH_LIST set for your GPU.')
             return False
-        if op not in ext.cuda_ops():
-            _warn_once('nocuda:' + op, f'pdmssd.ops.{op}: no CUDA kernel, using the pure-torch op on the GPU')
+        if op not in ext.cuda_ops():  # by design (small ops): torch on the GPU is the implementation
+            if 'info:' + op not in state.warned:
+                state.warned.add('info:' + op)
+                logger.info('pdmssd.ops.%s: no CUDA kernel by design, using the torch op on the GPU', op)
             return False
         dev = str(tensor.device)
         if dev not in state.arch_ok:

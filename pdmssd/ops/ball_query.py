@@ -5,6 +5,7 @@ from pdmssd.ops import _backend
 from pdmssd.ops._validate import FLOATS, check_batch, check_finite, check_int, check_same, check_tensor
 
 _CHUNK_BYTES = 8 << 20  # torch temporaries stay well below the 32 MiB where these VMs page-fault afresh
+_BRUTE_MAX_PAIRS = 1 << 18
 
 
 def _sqdist(xyz, centres):
@@ -33,7 +34,7 @@ def _first_k(mask, nsample):
 
 
 def _ball_query_torch(r2, nsample, xyz, new_xyz):
-    """Brute force in chunks of centres (kept as the simplest statement of the semantics)."""
+    """Brute force in chunks of centres: the plainest form of the rule, used for small inputs."""
     B, N, _ = xyz.shape
     M = new_xyz.shape[1]
     per_row = max(1, N) * (xyz.element_size() + 8 + 2)
@@ -168,12 +169,18 @@ def ball_query(radius, nsample, xyz, new_xyz, return_count=False):
         idx = torch.zeros((B, M, nsample), dtype=torch.long, device=xyz.device)
         count = torch.zeros((B, M), dtype=torch.long, device=xyz.device)
         return (idx, count) if return_count else idx
-    check_finite(op, 'xyz', xyz)
-    check_finite(op, 'new_xyz', new_xyz)
     r = torch.tensor(radius, dtype=xyz.dtype)
     r2 = r * r  # squared in the input dtype, exactly as the kernels do
-    if _backend.use_ext(op, xyz):
+    ext = _backend.use_ext(op, xyz)
+    if not (ext and xyz.device.type == 'cpu'):  # the CPU kernel checks for NaN/Inf itself
+        check_finite(op, 'xyz', xyz)
+        check_finite(op, 'new_xyz', new_xyz)
+    if ext:
         idx, count = _backend.state.ext.ball_query(float(r2), nsample, xyz.contiguous(), new_xyz.contiguous())
     else:
-        idx, count = _ball_query_grid_torch(r2.to(xyz.device), radius, nsample, xyz, new_xyz)
+        r2 = r2.to(xyz.device)
+        if B * N * M <= _BRUTE_MAX_PAIRS:  # tiny inputs: the grid's setup costs more than it saves
+            idx, count = _ball_query_torch(r2, nsample, xyz, new_xyz)
+        else:
+            idx, count = _ball_query_grid_torch(r2, radius, nsample, xyz, new_xyz)
     return (idx, count) if return_count else idx

@@ -23,17 +23,23 @@ def _pad_cyclic(idx, total):
 def _fps_torch(xyz, npoint):
     """Reference loop, vectorised over the batch. Same arithmetic as the C++ kernel:
     d = (dx*dx + dy*dy) + dz*dz in the input dtype (separate torch ops, so no FMA contraction);
-    torch.argmax returns the first (lowest) index of the maximum, which is the tie rule."""
+    torch.argmax returns the first (lowest) index of the maximum, which is the tie rule.
+    The loop is bound by per-op overhead: every op writes into a preallocated buffer, and works on
+    (B, N) rows, which for B <= 2 and N <= 16384 stay under torch's parallel grain (a parallel region
+    per op costs far more than it saves on a busy 2-core machine)."""
     B, N, _ = xyz.shape
-    x, y, z = (xyz[..., i].contiguous() for i in range(3))  # SoA: each step streams 3 contiguous rows
+    x, y, z = (xyz[..., a].contiguous() for a in range(3))  # structure of arrays
+    xt = torch.stack([x, y, z], 1)                           # (B, 3, N) to fetch the new sample at once
     mind = torch.full((B, N), FPS_INIT, dtype=xyz.dtype, device=xyz.device)
-    out = torch.zeros((B, npoint), dtype=torch.long, device=xyz.device)
-    ar = torch.arange(B, device=xyz.device)
-    cur = torch.zeros(B, dtype=torch.long, device=xyz.device)
+    out = torch.zeros((npoint, B), dtype=torch.long, device=xyz.device)
+    cur = torch.zeros((B, 1), dtype=torch.long, device=xyz.device)
+    gidx = cur[:, None, :].expand(B, 3, 1)                   # a view: follows every write into cur
+    p = torch.empty((B, 3, 1), dtype=xyz.dtype, device=xyz.device)
+    px, py, pz = p[:, 0], p[:, 1], p[:, 2]
     d = torch.empty_like(mind)
     t = torch.empty_like(mind)
     for j in range(1, npoint):
-        px, py, pz = x[ar, cur, None], y[ar, cur, None], z[ar, cur, None]
+        torch.gather(xt, 2, gidx, out=p)
         torch.sub(x, px, out=t)
         torch.mul(t, t, out=d)
         torch.sub(y, py, out=t)
@@ -43,9 +49,9 @@ def _fps_torch(xyz, npoint):
         t.mul_(t)
         d.add_(t)
         torch.minimum(mind, d, out=mind)
-        cur = torch.argmax(mind, dim=1)
-        out[:, j] = cur
-    return out
+        torch.argmax(mind, dim=1, keepdim=True, out=cur)
+        out[j].copy_(cur[:, 0])
+    return out.t().contiguous()
 
 
 def furthest_point_sample(xyz, npoint):
@@ -72,9 +78,11 @@ def furthest_point_sample(xyz, npoint):
     if N == 0:
         raise ValueError(f'{op}: cannot sample {npoint} points from an empty cloud (xyz has N = 0 points); '
                          'filter empty frames before the backbone')
-    check_finite(op, 'xyz', xyz)
     steps = min(N, npoint)
-    if _backend.use_ext(op, xyz):
+    ext = _backend.use_ext(op, xyz)
+    if not (ext and xyz.device.type == 'cpu'):  # the CPU kernel checks for NaN/Inf itself
+        check_finite(op, 'xyz', xyz)
+    if ext:
         idx = _backend.state.ext.furthest_point_sample(xyz.contiguous(), steps)
     else:
         idx = _fps_torch(xyz, steps)

@@ -29,7 +29,8 @@ def draw_points_bev(ax, points, pc_range=None, max_points=60000, color_by='heigh
     else:
         c, vmin, vmax = points[:, 2], -2.5, 1.0
     uv = to_uv(points[:, :2])
-    ax.scatter(uv[:, 0], uv[:, 1], s=0.4, c=c, cmap='Greys', vmin=vmin - (vmax - vmin) * 0.6, vmax=vmax,
+    size = 1.0 if len(points) < 30000 else 0.4          # sparse clouds: bigger dots stay visible
+    ax.scatter(uv[:, 0], uv[:, 1], s=size, c=c, cmap='Greys', vmin=vmin - (vmax - vmin) * 0.6, vmax=vmax,
                linewidths=0, rasterized=True)
 
 

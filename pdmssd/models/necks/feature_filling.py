@@ -6,7 +6,8 @@ For a dilation centre c with feature f_c and an offset delta of the structuring 
                  option: anisotropic N(delta; 0, R diag(sx^2, sy^2) R^T), the paper's "future work")
   split fusion:    alpha * f_c[:C/2] + beta * f_c[C/2:]     (C_bev = C/2, paper Fig. 6a, default)
   straight fusion: (alpha + beta) * f_c                     (C_bev = C, paper Table 6 ablation)
-Every contribution landing in one cell is added (height compression, Fig. 6b) with a differentiable scatter-add.
+Every contribution landing in one cell is added (height compression, Fig. 6b) with a differentiable scatter-add
+(``index_put_(accumulate=True)``).
 """
 import math
 
@@ -125,11 +126,18 @@ class FeatureFilling(nn.Module):
             contrib = alpha[..., None] * f[:, None, :half] + beta[..., None] * f[:, None, half:]
         else:
             contrib = (alpha + beta)[..., None] * f[:, None, :]
-        tgt = target[valid]
-        bev = f.new_zeros(num_total_cells, self.out_channels).index_add_(0, tgt, contrib[valid])
-        count = f.new_zeros(num_total_cells).index_add_(0, tgt, torch.ones_like(tgt, dtype=f.dtype))
+        # Pairs whose target lies outside the grid go to one extra dump row (index num_total_cells), which is cut
+        # off afterwards: cheaper than boolean-masking the (M, K2, C) contributions.
+        tgt = (torch.where(valid, target, torch.full_like(target, num_total_cells)).reshape(-1),)
+        n = num_total_cells + 1
+        # index_put_(accumulate=True) is a differentiable scatter-add; on CPU it is ~5x faster than index_add_
+        # for these shapes (measured: 24 vs 124 ms for 6400 x 128 contributions into 35200 cells).
+        bev = f.new_zeros(n, self.out_channels).index_put_(tgt, contrib.reshape(-1, self.out_channels),
+                                                           accumulate=True)[:num_total_cells]
+        count = f.new_zeros(n).index_put_(tgt, valid.reshape(-1).to(f.dtype), accumulate=True)[:num_total_cells]
         out = {'bev': bev, 'count': count, 'alpha': alpha, 'beta': beta, **scale}
         if cell_z is not None:
-            zs = cell_z.detach()[:, None].expand_as(target)[valid]
-            out['z'] = f.new_zeros(num_total_cells).index_add_(0, tgt, zs.to(f.dtype)) / count.clamp_min(1)
+            zs = cell_z.detach().to(f.dtype)[:, None].expand_as(target).reshape(-1)
+            zsum = f.new_zeros(n).index_put_(tgt, zs, accumulate=True)[:num_total_cells]
+            out['z'] = zsum / count.clamp_min(1)
         return out

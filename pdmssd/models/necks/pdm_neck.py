@@ -117,7 +117,9 @@ class PDMNeck(nn.Module):
         target, valid = dilate_cells(grid, cells['cell_batch'], cells['cell_index'], self.offsets)
         filled = self.feature_filling(cells['cell_features'], target, valid, B * grid.num_cells,
                                       cell_z=cells['cell_z'])
-        bev = filled['bev'].view(B, grid.H, grid.W, -1).permute(0, 3, 1, 2).contiguous()
+        # (B*H*W, C) -> (B, C, H, W) as a view: that is the channels_last layout, which the convolutions take
+        # without a copy
+        bev = filled['bev'].view(B, grid.H, grid.W, -1).permute(0, 3, 1, 2)
         mask = (filled['count'] > 0).view(B, grid.H, grid.W)
         # pseudo-centre height: mean z of the contributing centres; the frame's mean F4 z where none reaches
         frame_z = xyz[..., 2].detach().mean(dim=1)

@@ -97,9 +97,10 @@ def project_points(grid, xyz, features):
     key = (batch * grid.num_cells + iy * grid.W + ix)[inside]
     uniq, inverse = torch.unique(key, sorted=True, return_inverse=True)
     M, C = uniq.numel(), features.shape[-1]
-    feats = features.new_zeros(M, C).index_add_(0, inverse, features[inside])
-    count = xyz.new_zeros(M).index_add_(0, inverse, torch.ones_like(inverse, dtype=xyz.dtype))
-    zsum = xyz.new_zeros(M).index_add_(0, inverse, xyz[..., 2][inside].detach())
+    idx = (inverse,)
+    feats = features.new_zeros(M, C).index_put_(idx, features[inside], accumulate=True)   # differentiable sum
+    count = xyz.new_zeros(M).index_put_(idx, torch.ones_like(inverse, dtype=xyz.dtype), accumulate=True)
+    zsum = xyz.new_zeros(M).index_put_(idx, xyz[..., 2][inside].detach(), accumulate=True)
     point_cell = torch.full((B, N), -1, dtype=torch.long, device=xyz.device)
     point_cell[inside] = inverse
     return {
