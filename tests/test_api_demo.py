@@ -15,6 +15,7 @@ from pdmssd.utils.point_io import write_pcd
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 KITTI = os.path.join(REPO, 'tests', 'data', 'kitti')
+pytestmark = pytest.mark.filterwarnings("ignore:Detector. no checkpoint given")
 
 
 def _load(name, path):

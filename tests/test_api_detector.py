@@ -140,8 +140,10 @@ def test_pdm_maps_from_the_batch(det, cloud):
     np.testing.assert_array_equal(pred['boxes'], det.predict(cloud, frame_id='000008')['boxes'])  # GT is inert
     maps = det.pdm_maps(batch)
     h, w = det.model.neck.grid.H, det.model.neck.grid.W
-    assert set(maps) == {'coverage', 'centres', 'pred_heatmap', 'gt_heatmap'}
-    for v in maps.values():
+    assert set(maps) == {'coverage', 'centres', 'pred_heatmap', 'gt_heatmap', 'votes', 'pseudo_centers'}
+    assert maps['votes'].shape == (64, 3) and maps['pseudo_centers'].shape == (64, 3)     # tiny config: 64 + 64
+    for key in ('coverage', 'centres', 'pred_heatmap', 'gt_heatmap'):
+        v = maps[key]
         assert v.shape == (h, w) and v.min() >= 0 and v.max() <= 1
     assert (maps['centres'] <= maps['coverage']).all()          # every centre is covered by its own dilation
     assert maps['coverage'].sum() > maps['centres'].sum()

@@ -191,6 +191,42 @@ def test_joint_short_overfit_lowers_heatmap_loss():
     assert hist[-1] < 0.3 * hist[0], hist
 
 
+def _kitti_000008():
+    """Real KITTI frame 000008 (tests/data): points in the range (N, 4) and the LiDAR GT boxes of Car/Ped/Cyc."""
+    import numpy as np
+    from pdmssd.datasets.kitti.calibration import Calibration
+    from pdmssd.datasets.kitti.kitti_label import read_label
+    from pdmssd.utils.box_utils import boxes3d_kitti_camera_to_lidar
+    root = os.path.join(ROOT, 'tests', 'data', 'kitti', 'training')
+    pts = np.fromfile(os.path.join(root, 'velodyne', '000008.bin'), dtype=np.float32).reshape(-1, 4)
+    keep = (pts[:, 0] >= 0) & (pts[:, 0] <= 70.4) & (np.abs(pts[:, 1]) <= 40)
+    annos = read_label(os.path.join(root, 'label_2', '000008.txt'))
+    calib = Calibration.from_file(os.path.join(root, 'calib', '000008.txt'))
+    cls = np.array([CLASSES.index(n) + 1 if n in CLASSES else 0 for n in annos['name']])
+    cam = np.concatenate([annos['location'], annos['dimensions'], annos['rotation_y'][:, None]], 1)[cls > 0]
+    boxes = boxes3d_kitti_camera_to_lidar(cam, calib)
+    return torch.from_numpy(pts[keep]), torch.from_numpy(np.concatenate([boxes, cls[cls > 0, None]], 1)).float()
+
+
+def test_real_kitti_frame_joint_training_step(joint_model):
+    """Frame 000008: one GT peak per car on the Car channel, and a finite joint-mode training step."""
+    pts, gt = _kitti_000008()
+    assert gt.shape == (6, 8) and torch.all(gt[:, 7] == 1)
+    from pdmssd.models.model_utils.centernet_utils import draw_heatmap_targets
+    hm = draw_heatmap_targets(gt[None], 3, (200, 176), PC_RANGE, (0.4, 0.4))
+    assert (hm[0, 0] == 1).sum() == 6 and (hm[0, 1:] > 0).sum() == 0
+    g = torch.Generator().manual_seed(0)
+    pts = pts[torch.randperm(pts.shape[0], generator=g)[:N_POINTS]]
+    bd = {'points': torch.cat([torch.zeros(N_POINTS, 1), pts], 1), 'batch_size': 1, 'gt_boxes': gt[None],
+          'frame_id': ['000008']}
+    model = joint_model.train()
+    ret, tb, _ = model(bd)
+    model.zero_grad()
+    ret['loss'].backward()
+    assert math.isfinite(tb['loss_heatmap']) and torch.isfinite(ret['loss'])
+    assert bd['centers_xyz'].shape == (1, 512, 3) and bd['pdm_bev_mask'].sum() >= bd['pdm_occupancy'].sum()
+
+
 def test_bilinear_bev_sampling_at_cell_centres():
     grid = BEVGrid(PC_RANGE, [0.4, 0.4])
     bev = torch.randn(1, 2, 200, 176)

@@ -4,7 +4,8 @@
 2. space covered by BEV grid cells after point dilation (dilated occupancy; the dilation centres,
    i.e. cells holding an F4 point, darker),
 3. ground-truth heatmap (sparse: only covered cells carry targets),
-4. predicted heatmap (sigmoid, max over classes).
+4. predicted heatmap (sigmoid, max over classes), with the votes (white) and, in joint mode, the pseudo
+   centres taken from the heatmap's top-K cells (cyan): the two centre sets of the hybrid head.
 
 Grids are (H, W) = (ny, nx) arrays over the x-y extent of the point-cloud range, row j = y cell,
 column i = x cell (the PDM neck's layout, docs/batch_dict.md); they are drawn in the BEV convention
@@ -85,11 +86,26 @@ def save_pdm_figure(path, maps, points=None, gt_boxes=None, pred_boxes=None, pre
             setup_bev_axes(ax, pc_range, name + ': not available')
             continue
         im = draw_grid_map(ax, grid, pc_range, name, cmap=cmap, vmax=vmax, gt_boxes=gt_boxes)
+        if k == 2:
+            _draw_centres(ax, maps.get('votes'), maps.get('pseudo_centers'))
         if k > 0:       # heatmaps: a colour bar, so that a weak (untrained) prediction reads as weak
             cax = ax.inset_axes([0.86, 0.55, 0.025, 0.4])
             fig.colorbar(im, cax=cax)
             cax.tick_params(labelsize=6, colors='white')
     return save_png(fig, path)
+
+
+def _draw_centres(ax, votes, pseudo):
+    from pdmssd.vis.common import to_uv
+    handles = []
+    for pts, color, label in ((votes, 'white', 'votes'), (pseudo, '#00e5ff', 'pseudo centres')):
+        if pts is None or len(pts) == 0:
+            continue
+        uv = to_uv(np.asarray(pts)[:, :2])
+        handles.append(ax.scatter(uv[:, 0], uv[:, 1], s=4, c=color, marker='o', linewidths=0,
+                                  label=f'{label} ({len(uv)})'))
+    if handles:
+        ax.legend(handles=handles, loc='lower left', fontsize=6, framealpha=0.6)
 
 
 # ----------------------------------------------------------------------------------------- batch_dict
@@ -100,6 +116,7 @@ def pdm_maps_from_batch(batch_dict, index=0, keys=None):
         keys: override of the key names ``{'coverage', 'centres', 'pred_heatmap', 'gt_heatmap'}``.
     Returns:
         dict of (H, W) float32 numpy arrays (``gt_heatmap``/``centres`` absent when the batch has none),
+        plus ``votes`` (Nv, 3) and ``pseudo_centers`` (K, 3) when present,
         or None when the batch holds no PDM neck output (e.g. IA-SSD, or PDM-SSD in auxiliary mode at
         inference, whose neck does not run).
     """
@@ -115,6 +132,10 @@ def pdm_maps_from_batch(batch_dict, index=0, keys=None):
         out['centres'] = as_numpy(batch_dict[names['centres']])[index].astype(np.float32)
     if names['gt_heatmap'] in batch_dict and batch_dict[names['gt_heatmap']] is not None:
         out['gt_heatmap'] = as_numpy(batch_dict[names['gt_heatmap']])[index].max(axis=0).astype(np.float32)
+    if names['votes'] in batch_dict:
+        out['votes'] = as_numpy(batch_dict[names['votes']])[index].astype(np.float32)
+    if names['pseudo_centers'] in batch_dict:
+        out['pseudo_centers'] = as_numpy(batch_dict[names['pseudo_centers']])[index].astype(np.float32)
     return out
 
 
@@ -124,4 +145,6 @@ PDM_BATCH_KEYS = {
     'centres': 'pdm_occupancy',            # (B, H, W) bool, cells holding an F4 point
     'pred_heatmap': 'pdm_heatmap',         # (B, num_class, H, W) logits
     'gt_heatmap': 'pdm_heatmap_target',    # (B, num_class, H, W) in [0, 1]; written by pdmssd.api, not the neck
+    'votes': 'vote_xyz',                   # (B, Nv, 3) votes of the IA-SSD vote layer
+    'pseudo_centers': 'pdm_pseudo_centers',  # (B, K, 3) joint mode: top-K heatmap cells
 }

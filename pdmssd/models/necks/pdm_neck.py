@@ -111,7 +111,7 @@ class PDMNeck(nn.Module):
 
     def forward(self, batch_dict):
         xyz, feats = self._inputs(batch_dict)
-        B, N, _ = xyz.shape
+        B = xyz.shape[0]
         grid = self.grid
         cells = project_points(grid, xyz, feats.transpose(1, 2))
         target, valid = dilate_cells(grid, cells['cell_batch'], cells['cell_index'], self.offsets)
