@@ -176,7 +176,11 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--quick', action='store_true', help='batch 1 only, fewer repeats')
     ap.add_argument('--only', choices=['fps', 'ball_query'], help='run one op only')
+    ap.add_argument('--threads', type=int, default=None,
+                    help='torch/OpenMP threads for everything (default: torch default, i.e. all cores)')
     args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     args.batches = (1,) if args.quick else (1, 2)
     args.repeat = 3 if args.quick else 9
     args.torch_repeat = 1 if args.quick else 3

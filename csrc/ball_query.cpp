@@ -1,9 +1,13 @@
 // Ball query on the CPU with a uniform grid (exact; same answer as scanning all points in index order).
 //
-// Cells are at least the radius wide (times 1 + 1e-4, so rounding in the cell coordinate can never move
-// a neighbour two cells away), so every neighbour of a centre lies in the 3x3x3 cells around it.
-// A counting sort fills the cells in ascending point index; the nsample smallest hit indices over the
-// 27 cells, in ascending order, are exactly "the first nsample points in index order with d^2 < r^2".
+// A counting sort puts the points into cells (x fastest), each cell in ascending point index. A centre q
+// scans, per axis, the cells overlapping [q - r', q + r'] with r' = r (1 + 1e-6): the cell coordinate
+// floor((v - lo) / cell) is monotonic in v under IEEE rounding, so no neighbour is missed. Cells are at
+// least r wide (3 per axis at most) and grown for sparse clouds, so a small radius scans 1-2 cells per
+// axis. The x-adjacent cells of a row are contiguous, so a centre reads at most 9 runs.
+// The nsample smallest hit indices, in ascending order, are exactly "the first nsample points in index
+// order with d^2 < r^2". Balls much fuller than nsample switch to a per-cell scan that stops a cell at
+// its first index above the current nsample-th smallest hit.
 #include "ops.h"
 
 #include <ATen/Parallel.h>
@@ -14,10 +18,12 @@
 
 namespace {
 
+constexpr int64_t kCentresPerTask = 8192;
+
 template <typename T>
 struct Grid {
   double lo[3];
-  double inv;       // 1 / cell size
+  double inv;  // 1 / cell size
   int64_t dim[3];
   std::vector<int64_t> start;  // cell c holds sorted positions [start[c], start[c+1])
   std::vector<T> x, y, z;      // coordinates in cell order
@@ -25,18 +31,15 @@ struct Grid {
 
   Grid(const T* p, int64_t N, double radius) {
     double hi[3];
-    for (int a = 0; a < 3; ++a) {
-      lo[a] = p[a];
-      hi[a] = p[a];
-    }
+    for (int a = 0; a < 3; ++a) lo[a] = hi[a] = p[a];
     for (int64_t i = 1; i < N; ++i) {
       for (int a = 0; a < 3; ++a) {
         lo[a] = std::min(lo[a], double(p[3 * i + a]));
         hi[a] = std::max(hi[a], double(p[3 * i + a]));
       }
     }
-    double cell = std::max(radius * (1.0 + 1e-4), 1e-12);
-    // Cap the cell count at ~2 per point (+ slack) so huge, sparse extents cannot exhaust memory.
+    double cell = std::max(radius, 1e-9);
+    // At most ~2 cells per point (+ slack): sparse clouds get coarser cells, bounded memory and set-up.
     const double max_cells = 2.0 * double(N) + 4096.0;
     for (;;) {
       double total = 1.0;
@@ -51,9 +54,7 @@ struct Grid {
     start.assign(cells + 1, 0);
     for (int64_t i = 0; i < N; ++i) {
       int64_t c[3];
-      for (int a = 0; a < 3; ++a) {
-        c[a] = std::min(dim[a] - 1, std::max<int64_t>(0, int64_t((double(p[3 * i + a]) - lo[a]) * inv)));
-      }
+      for (int a = 0; a < 3; ++a) c[a] = coord(a, double(p[3 * i + a]));
       cid[i] = (c[2] * dim[1] + c[1]) * dim[0] + c[0];
       ++start[cid[i] + 1];
     }
@@ -72,54 +73,98 @@ struct Grid {
     }
   }
 
-  // Range of cell coordinates [c0, c1] along axis a that can hold neighbours of q; empty if c0 > c1.
-  inline void span(int a, double q, int64_t& c0, int64_t& c1) const {
-    const double f = std::floor((q - lo[a]) * inv);
-    const double lim = double(dim[a]);
-    c0 = int64_t(std::max(-1.0, std::min(lim, f))) - 1;  // clamped before the cast: far centres stay in range
-    c1 = c0 + 2;
-    c0 = std::max<int64_t>(c0, 0);
-    c1 = std::min<int64_t>(c1, dim[a] - 1);
+  // Cell coordinate of v along axis a, clamped to the grid. Truncation of a non-negative value is floor;
+  // no std::floor call (a libm call on baseline x86-64, which made up much of the query time).
+  inline int64_t coord(int a, double v) const {
+    const double t = (v - lo[a]) * inv;
+    if (!(t > 0.0)) return 0;
+    const double top = double(dim[a] - 1);
+    return t >= top ? dim[a] - 1 : int64_t(t);
+  }
+
+  // Cells [c0, c1] along axis a overlapping [q - r, q + r]; c0 > c1 if none.
+  inline void span(int a, double q, double r, int64_t& c0, int64_t& c1) const {
+    if ((q + r - lo[a]) * inv < 0.0 || (q - r - lo[a]) * inv >= double(dim[a])) {
+      c0 = 1;
+      c1 = 0;
+      return;
+    }
+    c0 = coord(a, q - r);
+    c1 = coord(a, q + r);
   }
 };
 
 template <typename T>
-void query_one(const Grid<T>& g, T r2, int64_t nsample, T qx, T qy, T qz, std::vector<int64_t>& heap,
-               int64_t* out, int64_t* count) {
-  // heap: max-heap of the nsample smallest hit indices so far. Each cell lists its points in ascending
-  // index, so once the heap is full a cell is abandoned at its first index above the heap's maximum:
-  // dense balls cost about nsample candidates per cell, not the whole cell.
-  heap.clear();
-  const size_t cap = size_t(nsample);
+inline bool inside(const Grid<T>& g, int64_t k, T qx, T qy, T qz, T r2) {
+  const T dx = g.x[k] - qx, dy = g.y[k] - qy, dz = g.z[k] - qz;
+  return dx * dx + dy * dy + dz * dz < r2;
+}
+
+template <typename T>
+void query_one(const Grid<T>& g, T r2, double reach, int64_t nsample, T qx, T qy, T qz,
+               std::vector<int64_t>& hits, int64_t* out, int64_t* count) {
+  hits.clear();
   int64_t x0, x1, y0, y1, z0, z1;
-  g.span(0, qx, x0, x1);
-  g.span(1, qy, y0, y1);
-  g.span(2, qz, z0, z1);
-  for (int64_t cz = z0; cz <= z1; ++cz) {
-    for (int64_t cy = y0; cy <= y1; ++cy) {
-      const int64_t row = (cz * g.dim[1] + cy) * g.dim[0];
-      for (int64_t cx = x0; cx <= x1; ++cx) {
-        const int64_t e = g.start[row + cx + 1];
-        for (int64_t k = g.start[row + cx]; k < e; ++k) {
-          const int64_t id = g.id[k];
-          if (heap.size() == cap && id > heap.front()) break;
-          const T dx = g.x[k] - qx, dy = g.y[k] - qy, dz = g.z[k] - qz;
-          if (!(dx * dx + dy * dy + dz * dz < r2)) continue;
-          if (heap.size() == cap) {
-            std::pop_heap(heap.begin(), heap.end());
-            heap.back() = id;
-          } else {
-            heap.push_back(id);
-          }
-          std::push_heap(heap.begin(), heap.end());
-        }
+  g.span(0, qx, reach, x0, x1);
+  g.span(1, qy, reach, y0, y1);
+  g.span(2, qz, reach, z0, z1);
+  if (x0 <= x1 && y0 <= y1 && z0 <= z1) {
+    int64_t candidates = 0;
+    for (int64_t cz = z0; cz <= z1; ++cz) {
+      for (int64_t cy = y0; cy <= y1; ++cy) {
+        const int64_t row = (cz * g.dim[1] + cy) * g.dim[0];
+        candidates += g.start[row + x1 + 1] - g.start[row + x0];
       }
     }
+    if (candidates <= 8 * nsample) {
+      // Typical ball: test every candidate of the <= 9 contiguous x-runs, then keep the smallest indices.
+      // Branch-free collection (write, then advance on a hit): hits are unpredictable by nature.
+      hits.resize(size_t(candidates));
+      int64_t n = 0;
+      for (int64_t cz = z0; cz <= z1; ++cz) {
+        for (int64_t cy = y0; cy <= y1; ++cy) {
+          const int64_t row = (cz * g.dim[1] + cy) * g.dim[0];
+          const int64_t e = g.start[row + x1 + 1];
+          for (int64_t k = g.start[row + x0]; k < e; ++k) {
+            hits[n] = g.id[k];
+            n += inside(g, k, qx, qy, qz, r2) ? 1 : 0;
+          }
+        }
+      }
+      hits.resize(size_t(n));
+      if (n > nsample) std::nth_element(hits.begin(), hits.begin() + nsample, hits.end());
+      hits.resize(std::min(n, nsample));
+      std::sort(hits.begin(), hits.end());
+    } else {
+      // Full ball: max-heap of the nsample smallest hits; a cell (index-sorted) is left at its first
+      // index above the heap's maximum once the heap is full.
+      const size_t cap = size_t(nsample);
+      for (int64_t cz = z0; cz <= z1; ++cz) {
+        for (int64_t cy = y0; cy <= y1; ++cy) {
+          const int64_t row = (cz * g.dim[1] + cy) * g.dim[0];
+          for (int64_t cx = x0; cx <= x1; ++cx) {
+            const int64_t e = g.start[row + cx + 1];
+            for (int64_t k = g.start[row + cx]; k < e; ++k) {
+              const int64_t id = g.id[k];
+              if (hits.size() == cap && id > hits.front()) break;
+              if (!inside(g, k, qx, qy, qz, r2)) continue;
+              if (hits.size() == cap) {
+                std::pop_heap(hits.begin(), hits.end());
+                hits.back() = id;
+              } else {
+                hits.push_back(id);
+              }
+              std::push_heap(hits.begin(), hits.end());
+            }
+          }
+        }
+      }
+      std::sort_heap(hits.begin(), hits.end());
+    }
   }
-  std::sort_heap(heap.begin(), heap.end());
-  const int64_t keep = int64_t(heap.size());
-  for (int64_t j = 0; j < keep; ++j) out[j] = heap[j];
-  const int64_t pad = keep ? heap[0] : 0;  // empty slots repeat the first hit; an empty ball is all 0
+  const int64_t keep = int64_t(hits.size());
+  for (int64_t j = 0; j < keep; ++j) out[j] = hits[j];
+  const int64_t pad = keep ? hits[0] : 0;  // empty slots repeat the first hit; an empty ball is all 0
   for (int64_t j = keep; j < nsample; ++j) out[j] = pad;
   *count = keep;
 }
@@ -141,15 +186,20 @@ std::tuple<at::Tensor, at::Tensor> ball_query_cpu(double r2, int64_t nsample, co
     check_finite(p, B * N * 3, "ball_query", "xyz");
     check_finite(q, B * M * 3, "ball_query", "new_xyz");
     const scalar_t r2t = scalar_t(r2);  // exact: r2 was squared in scalar_t by the caller
-    const double radius = std::sqrt(r2) * (1.0 + 1e-7);
+    // A hit's true coordinate difference exceeds sqrt(r2) by at most a few roundings (~2.5e-7 relative
+    // in float32): a 1e-6 margin covers it.
+    const double reach = std::sqrt(r2) * (1.0 + 1e-6) + 1e-30;
     for (int64_t b = 0; b < B; ++b) {
-      const Grid<scalar_t> g(p + b * N * 3, N, radius);
+      const Grid<scalar_t> g(p + b * N * 3, N, reach);
       const scalar_t* qb = q + b * M * 3;
-      at::parallel_for(0, M, 256, [&](int64_t m0, int64_t m1) {
+      // ~0.15 us per centre: IA-SSD's <= 4096 centres per frame run in one task. A parallel region saves at
+      // most ~0.3 ms there, and on a busy machine a late OpenMP worker stalls it for a scheduler tick
+      // (measured with 256-centre tasks: 0.7 ms -> 8 ms; with 2048: no clear gain, occasional 3-6 ms).
+      at::parallel_for(0, M, kCentresPerTask, [&](int64_t m0, int64_t m1) {
         std::vector<int64_t> hits;
-        hits.reserve(256);
+        hits.reserve(8 * nsample + 16);
         for (int64_t m = m0; m < m1; ++m) {
-          query_one<scalar_t>(g, r2t, nsample, qb[3 * m], qb[3 * m + 1], qb[3 * m + 2], hits,
+          query_one<scalar_t>(g, r2t, reach, nsample, qb[3 * m], qb[3 * m + 1], qb[3 * m + 2], hits,
                               po + (b * M + m) * nsample, pc + b * M + m);
         }
       });

@@ -38,8 +38,9 @@ def clouds(dtype):
     lat = np.stack([g[rng.permutation(len(g))] for _ in range(2)]).astype(float)  # integer lattice: ties
     dup = uni[:, :1200].copy()
     dup[:, 600:] = dup[:, :600]  # every point twice
+    small = lat[:, :300] * 0.5   # below the kd-tree threshold: the brute-force kernel, ties, N < npoint
     return {k: torch.as_tensor(v, dtype=dtype) for k, v in
-            dict(uniform=uni, clustered=clu, lattice=lat, duplicates=dup).items()}
+            dict(uniform=uni, clustered=clu, lattice=lat, duplicates=dup, small_lattice=small).items()}
 
 
 @pytest.mark.parametrize('dtype', [torch.float32, torch.float64])

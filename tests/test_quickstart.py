@@ -26,8 +26,8 @@ def test_defaults_and_smoke_arguments():
 
 
 def test_epoch_plan_fits_the_budget():
-    # 1.5 s per step, 60 steps per epoch, 8 minutes -> 5 complete epochs (480 s / 90 s)
-    assert qs.plan_epochs(1.5, 60, 480, smoke=False) == 5
+    # 1.5 s per step, 60 steps per epoch, 8 minutes planned at 80 % -> 4 complete epochs (384 s / 90 s)
+    assert qs.plan_epochs(1.5, 60, 480, smoke=False) == 4
     assert qs.plan_epochs(30.0, 60, 480, smoke=False) == 1        # too slow: one (truncated) epoch, never 0
     assert qs.plan_epochs(1.5, 60, 480, smoke=True) == 2
 

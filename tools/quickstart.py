@@ -160,11 +160,13 @@ def make_data(data_dir, args):
     return True
 
 
-def measure_train_step(cfg_file, data_dir, seed, device='cpu', max_timed=3, max_seconds=30.0):
+def measure_train_step(cfg_file, data_dir, seed, device='cpu', max_timed=8, max_seconds=20.0):
     """Seconds of one training step (data loading included) and steps per epoch, measured on this machine.
 
     One warm-up step (it pays one-time costs: allocations, the GT database load), then up to ``max_timed``
-    timed steps (fewer if they take more than ``max_seconds``); returns their median. Nothing is saved.
+    timed steps (fewer if they take more than ``max_seconds``); returns their lower quartile, so that a burst of
+    load from other programs during the measurement does not halve the training (if the machine stays slow,
+    ``--max_minutes`` still bounds the run). Nothing is saved.
     """
     import torch
     from pdmssd.config import load_config
@@ -198,19 +200,22 @@ def measure_train_step(cfg_file, data_dir, seed, device='cpu', max_timed=3, max_
             if time.perf_counter() - t_start > max_seconds:
                 break
     times.sort()
-    # Data preparation of a batch is timed apart (next(it) above) and added: the trainer pays it too.
+    # Data preparation of a batch is excluded above (next(it)); time it apart and add it: the trainer pays it too.
     t = time.perf_counter()
     for _ in range(bs):
         dataset[0]
     data_s = time.perf_counter() - t
-    return times[len(times) // 2] + data_s, math.ceil(len(dataset) / bs), bs
+    return times[len(times) // 4] + data_s, math.ceil(len(dataset) / bs), bs
+
+
+PLAN_MARGIN = 0.8   # plan the schedule for 80 % of the training time: other programs may slow the machine later
 
 
 def plan_epochs(step_s, steps_per_epoch, train_s, smoke):
-    """Epochs whose complete schedule fits ``train_s`` (at least 1; smoke: 2)."""
+    """Epochs whose complete schedule fits ``PLAN_MARGIN * train_s`` (at least 1; smoke: 2)."""
     if smoke:
         return 2
-    return max(1, int(train_s / (step_s * steps_per_epoch)))
+    return max(1, int(PLAN_MARGIN * train_s / (step_s * steps_per_epoch)))
 
 
 def summarize_history(history):
@@ -270,7 +275,8 @@ def main(argv=None):
     summary['data_dir'] = data_dir
 
     with clock.stage('plan', 'measuring one training step on this machine'):
-        step_s, steps_per_epoch, bs = measure_train_step(cfg_file, data_dir, args.seed, args.device)
+        step_s, steps_per_epoch, bs = measure_train_step(cfg_file, data_dir, args.seed, args.device,
+                                                         max_timed=2 if args.smoke else 8)
         # Reserve time for the evaluation (about one forward per val frame) and the pictures.
         # Reserve time for tool start-up (train, test), the evaluation (about one forward per val frame) and the
         # pictures (three demo runs).
@@ -294,7 +300,7 @@ def main(argv=None):
         res = load_tool('train').main([
             '--cfg_file', cfg_file, '--data_path', data_dir, '--output_dir', train_root, '--extra_tag', 'quickstart',
             '--epochs', str(epochs), '--workers', '0', '--seed', str(args.seed), '--device', args.device,
-            '--skip_eval', '--max_minutes', f'{max(train_s * 1.15, 30) / 60:.3f}', '--ckpt_save_interval', '1',
+            '--skip_eval', '--max_minutes', f'{max(train_s, 30) / 60:.3f}', '--ckpt_save_interval', '1',
             '--max_ckpt_save_num', '2'])
     ckpt = res['last_ckpt']
     if ckpt is None:

@@ -31,9 +31,7 @@ def _gather_flat(op, features, flat):
     """features (B, C, N), flat (B, L) int64 -> (B, C, L)."""
     B, C, N = features.shape
     L = flat.shape[1]
-    if B == 0 or C == 0 or L == 0:
-        return features.new_zeros((B, C, L)) + features.sum() * 0  # keeps the autograd graph connected
-    if _backend.use_ext(op, features):
+    if B and C and L and _backend.use_ext(op, features):  # empty: torch.gather, no kernel launch
         return _GatherExt.apply(features, flat.contiguous())
     return torch.gather(features, 2, flat[:, None, :].expand(B, C, L))
 
