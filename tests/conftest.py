@@ -28,3 +28,23 @@ def repo_root():
 @pytest.fixture
 def test_data_dir():
     return TEST_DATA
+
+
+def load_tool(name):
+    """Import ``tools/<name>.py`` as a module (the tools are scripts, not package modules)."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(f'pdmssd_tool_{name}', os.path.join(REPO_ROOT, 'tools', f'{name}.py'))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope='session')
+def kitti_frame_root(tmp_path_factory):
+    """A writable copy of the bundled KITTI frame 000008 with infos and the GT database created."""
+    import shutil
+    root = tmp_path_factory.mktemp('kitti_frame') / 'kitti'
+    shutil.copytree(os.path.join(TEST_DATA, 'kitti'), root)
+    assert load_tool('create_kitti_infos').main(['--data-path', str(root), '--workers', '1']) == 0
+    assert (root / 'kitti_infos_train.pkl').is_file() and (root / 'kitti_dbinfos_train.pkl').is_file()
+    return str(root)

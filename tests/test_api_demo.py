@@ -1,5 +1,4 @@
 """tools/demo.py on a .bin inside a KITTI layout (calib, image, labels found) and on a raw .pcd."""
-import importlib.util
 import json
 import os
 import shutil
@@ -12,22 +11,15 @@ from PIL import Image
 
 from pdmssd.datasets.kitti.kitti_label import read_label
 from pdmssd.utils.point_io import write_pcd
+from conftest import load_tool
+from test_api_detector import write_tiny_config
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 KITTI = os.path.join(REPO, 'tests', 'data', 'kitti')
 pytestmark = pytest.mark.filterwarnings("ignore:Detector. no checkpoint given")
 
 
-def _load(name, path):
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-demo = _load('pdmssd_demo_tool', os.path.join(REPO, 'tools', 'demo.py'))
-write_tiny_config = _load('pdmssd_test_api_detector', os.path.join(REPO, 'tests', 'test_api_detector.py')
-                          ).write_tiny_config
+demo = load_tool('demo')
 
 
 @pytest.fixture(scope='module')

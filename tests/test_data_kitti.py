@@ -13,6 +13,7 @@ from pdmssd.datasets.kitti.kitti_infos import (create_kitti_infos, get_frame_inf
                                                load_infos)
 from pdmssd.datasets.kitti.kitti_label import read_label
 from pdmssd.utils import box_utils
+from conftest import load_tool
 
 KITTI = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'data', 'kitti')
 TRAIN = os.path.join(KITTI, 'training')
@@ -273,17 +274,8 @@ def test_dontcare_only_and_empty_labels(tmp_path):
         get_frame_info(str(root), 'training', '000008')
 
 
-def _load_tool(name):
-    import importlib.util
-    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'tools', f'{name}.py')
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_create_kitti_infos_cli(tmp_path, capsys):
-    tool = _load_tool('create_kitti_infos')
+    tool = load_tool('create_kitti_infos')
     root = tmp_path / 'k'
     shutil.copytree(KITTI, root)
     assert tool.main(['--data-path', str(root), '--workers', '2']) == 0

@@ -1,5 +1,4 @@
 """Submission files, folder evaluation CLI, and LiDAR-prediction -> annos conversion."""
-import importlib.util
 import json
 import os
 import shutil
@@ -14,6 +13,7 @@ from pdmssd.datasets.kitti.eval.submission import (lidar_predictions_to_annos, r
                                                    read_split, write_predictions)
 from pdmssd.datasets.kitti.eval.synthetic_annos import make_dataset
 from pdmssd.datasets.kitti.kitti_label import empty_annos, read_label
+from conftest import load_tool
 
 DATA = os.path.join(os.path.dirname(__file__), 'data', 'eval')
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -97,9 +97,7 @@ def test_cli_folder_evaluation(tmp_path):
     assert d['num_gt']['Car']['moderate'] == 8
     assert d['metrics']['Car_3d/moderate_R40'] == 7.5
     # a missing label file is an error naming the frame (in-process: saves a second interpreter start)
-    spec = importlib.util.spec_from_file_location('kitti_eval_cli', os.path.join(REPO, 'tools', 'kitti_eval.py'))
-    cli = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(cli)
+    cli = load_tool('kitti_eval')
     split.write_text('000008\n000123\n')
     with pytest.raises(FileNotFoundError, match='000123'):
         cli.main(['--label-dir', str(lab), '--pred-dir', str(tmp_path / 'pred'), '--split-file', str(split)])
@@ -114,9 +112,7 @@ def test_cli_with_infos_and_score_thresh(tmp_path, capsys):
     with open(tmp_path / 'infos.pkl', 'wb') as f:
         pickle.dump(infos, f)
     write_predictions(tmp_path / 'pred', dt, ids)
-    spec = importlib.util.spec_from_file_location('kitti_eval_cli', os.path.join(REPO, 'tools', 'kitti_eval.py'))
-    cli = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(cli)
+    cli = load_tool('kitti_eval')
     assert cli.main(['--infos', str(tmp_path / 'infos.pkl'), '--pred-dir', str(tmp_path / 'pred'),
                      '--classes', 'Car', '--json', str(tmp_path / 'a.json')]) == 0
     out = capsys.readouterr().out

@@ -305,8 +305,9 @@ def test_encode_vote_aggregate_split_and_extra_centres():
         bb.aggregate(part, torch.cat([part['vote_xyz'], extra], 1))
         assert part['centers_features'].shape == (2 * 64, 512)
         assert part['centers'].shape == (128, 4)
+        # equal up to float summation order: with 2 threads the conv GEMMs block differently for 64 vs 32 centres
         assert torch.allclose(part['centers_features'].view(2, 64, 512)[:, :32],
-                              full['centers_features'].view(2, 32, 512))
+                              full['centers_features'].view(2, 32, 512), rtol=1e-4, atol=1e-5)
     assert torch.allclose(full['centers_origin'][:, 1:], full['vote_seeds'].reshape(-1, 3))
     off, lim = full['vote_offsets'], torch.tensor([3., 3., 2.])
     assert torch.allclose(full['vote_xyz'] - full['vote_seeds'], torch.maximum(torch.minimum(off, lim), -lim),

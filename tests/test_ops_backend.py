@@ -141,3 +141,14 @@ def test_op_without_cuda_kernel_uses_torch_quietly(fake_state, monkeypatch):
     with warnings.catch_warnings():
         warnings.simplefilter('error')
         assert _use('nms_bev') is False
+
+
+def test_import_without_torch_first_loads_the_extension():
+    """The extension links against libc10/libtorch: pdmssd.ops must import torch before loading it."""
+    import importlib.util
+    have_so = importlib.util.find_spec('pdmssd.ops._ext') is not None
+    env = {k: v for k, v in os.environ.items() if k != 'PDMSSD_OPS_BACKEND'}
+    r = subprocess.run([sys.executable, '-c', 'import pdmssd.ops as o; print(o.BACKEND)'], env=env,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == ('ext' if have_so else 'torch'), r.stderr

@@ -149,3 +149,14 @@ def test_topk_edge_cases(backend):
         ops.topk_indices(torch.rand(5), 1)
     s = torch.rand(4, 3)[:, [2, 0, 1]].t()  # non-contiguous
     assert np.array_equal(ops.topk_indices(s, 2)[1].numpy(), topk_numpy(s[1].numpy(), 2))
+
+
+def test_fps_degenerate_clouds(backend):
+    """All points equal, far-apart points (distances above the 1e10 start value) and a line."""
+    rng = np.random.default_rng(3)
+    cases = [np.ones((1100, 3)), rng.uniform(0, 1e6, size=(1100, 3)),
+             np.stack([np.arange(1100.0), np.zeros(1100), np.zeros(1100)], 1)]
+    for pts in cases:
+        xyz = torch.as_tensor(pts[None], dtype=torch.float32)
+        got = ops.furthest_point_sample(xyz, 300)
+        assert np.array_equal(got[0].numpy(), fps_numpy(xyz[0].numpy(), 300))

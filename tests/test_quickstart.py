@@ -1,5 +1,4 @@
 """tools/quickstart.py: the planning helpers, and the whole pipeline end to end in --smoke form (~1 min)."""
-import importlib.util
 import json
 import os
 import subprocess
@@ -8,10 +7,10 @@ import sys
 import pytest
 from PIL import Image
 
+from conftest import load_tool
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-_spec = importlib.util.spec_from_file_location('pdmssd_quickstart', os.path.join(REPO, 'tools', 'quickstart.py'))
-qs = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(qs)
+qs = load_tool('quickstart')
 
 
 def test_defaults_and_smoke_arguments():

@@ -6,9 +6,7 @@ GT sampling, flip / rotation / scaling, point sampling) produces a batch of 2, t
 The config reference in docs/ is checked to be current.
 """
 import glob
-import importlib.util
 import os
-import shutil
 
 import numpy as np
 import pytest
@@ -17,24 +15,15 @@ import torch
 from pdmssd.config import load_config
 from pdmssd.datasets import build_dataloader
 from pdmssd.models import build_detector, load_data_to_device
+from conftest import load_tool
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CONFIGS = sorted(glob.glob(os.path.join(REPO, 'cfgs', 'kitti_models', '*.yaml')))
 
 
-def _tool(name):
-    spec = importlib.util.spec_from_file_location(f'_{name}_for_cfg_tests', os.path.join(REPO, 'tools', f'{name}.py'))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 @pytest.fixture(scope='module')
-def kitti_root(tmp_path_factory):
-    root = tmp_path_factory.mktemp('cfgs') / 'kitti'
-    shutil.copytree(os.path.join(REPO, 'tests', 'data', 'kitti'), root)
-    assert _tool('create_kitti_infos').main(['--data-path', str(root), '--workers', '1']) in (None, 0)
-    return str(root)
+def kitti_root(kitti_frame_root):
+    return kitti_frame_root
 
 
 def _load(path, kitti_root):
@@ -82,4 +71,4 @@ def test_config_trains_and_predicts(path, kitti_root):
 
 
 def test_config_reference_is_current():
-    assert _tool('config_reference').main(['--check']) == 0, 'run: python tools/config_reference.py'
+    assert load_tool('config_reference').main(['--check']) == 0, 'run: python tools/config_reference.py'

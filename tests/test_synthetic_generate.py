@@ -1,6 +1,5 @@
 """tools/make_synthetic_kitti.py: KITTI on-disk layout, file formats, determinism, worker independence."""
 import filecmp
-import importlib.util
 import os
 
 import numpy as np
@@ -11,17 +10,14 @@ from pdmssd.datasets.kitti.calibration import Calibration
 from pdmssd.datasets.kitti.kitti_label import read_label
 from pdmssd.datasets.synthetic.camera import IMAGE_SHAPES
 from pdmssd.datasets.synthetic.generate import generate_dataset, generate_frame
+from conftest import load_tool
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CALIB_KEYS = ['P0', 'P1', 'P2', 'P3', 'R0_rect', 'Tr_velo_to_cam', 'Tr_imu_to_velo']
 
 
 def _tool():
-    spec = importlib.util.spec_from_file_location('make_synthetic_kitti',
-                                                  os.path.join(REPO, 'tools', 'make_synthetic_kitti.py'))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_tool('make_synthetic_kitti')
 
 
 @pytest.fixture(scope='module')

@@ -5,33 +5,23 @@ iterations take seconds. Checks: train -> mid-epoch checkpoint -> resume gives b
 uninterrupted run (GT sampling, flip, rotation, scaling and point sampling all active), then the KITTI metric and
 KITTI-format txt files from tools/test.py.
 """
-import importlib.util
 import os
 import pickle
-import shutil
 
 import pytest
 import torch
 
+from conftest import load_tool
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-FRAME_DIR = os.path.join(REPO, 'tests', 'data', 'kitti')
 
 
-def _load_tool(name):
-    spec = importlib.util.spec_from_file_location(f'{name}_tool_real', os.path.join(REPO, 'tools', f'{name}.py'))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+_load_tool = load_tool
 
 
 @pytest.fixture(scope='module')
-def kitti_root(tmp_path_factory):
-    root = tmp_path_factory.mktemp('kitti') / 'kitti'
-    shutil.copytree(FRAME_DIR, root)
-    infos = _load_tool('create_kitti_infos')
-    infos.main(['--data-path', str(root), '--workers', '1'])
-    assert (root / 'kitti_infos_train.pkl').is_file() and (root / 'kitti_dbinfos_train.pkl').is_file()
-    return str(root)
+def kitti_root(kitti_frame_root):
+    return kitti_frame_root
 
 
 SMALL = ['DATA_CONFIG.DATA_PROCESSOR.1.NUM_POINTS', "{'train': 1024, 'test': 1024}",

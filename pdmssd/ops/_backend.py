@@ -10,6 +10,8 @@ import logging
 import os
 import warnings
 
+import torch  # before the extension: it loads libc10 / libtorch, which the extension links against
+
 logger = logging.getLogger('pdmssd')
 
 _VALID = ('auto', 'ext', 'torch')
@@ -89,7 +91,6 @@ def _warn_once(key, message):
 
 def _cuda_arch_ok(device):
     """True if the extension holds SASS or PTX usable on this GPU (else 'no kernel image' at launch)."""
-    import torch
     major, minor = torch.cuda.get_device_capability(device)
     cap = major * 10 + minor
     archs = state.ext.cuda_arch_list()  # e.g. 'sm_80;sm_90;compute_90'
@@ -129,7 +130,6 @@ def use_ext(op, tensor):
         if dev not in state.arch_ok:
             state.arch_ok[dev] = _cuda_arch_ok(tensor.device)
             if not state.arch_ok[dev]:
-                import torch
                 cap = '.'.join(map(str, torch.cuda.get_device_capability(tensor.device)))
                 _warn_once('arch:' + dev, f'pdmssd.ops: the extension was compiled for {ext.cuda_arch_list()} but '
                                           f'this GPU is sm {cap} ("no kernel image is available"); using the '

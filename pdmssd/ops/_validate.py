@@ -24,8 +24,8 @@ def check_same(op, names, tensors, what=('device', 'dtype')):
     for n, t in zip(names[1:], tensors[1:]):
         for attr in what:
             if getattr(t, attr) != getattr(first, attr):
-                raise ValueError(f'{op}: argument {n!r} is on {attr} {getattr(t, attr)} but {names[0]!r} is on '
-                                 f'{getattr(first, attr)}')
+                raise ValueError(f'{op}: argument {n!r} has {attr} {getattr(t, attr)} but {names[0]!r} has '
+                                 f'{attr} {getattr(first, attr)}')
 
 
 def check_batch(op, names, tensors):

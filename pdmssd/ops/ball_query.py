@@ -48,7 +48,8 @@ def _ball_query_torch(r2, nsample, xyz, new_xyz):
     return torch.cat(idx_parts, 1), torch.cat(cnt_parts, 1)
 
 
-_OFFSETS = torch.stack(torch.meshgrid(*[torch.arange(-1, 2)] * 3, indexing='ij'), -1).reshape(27, 3)
+_OFFSETS_YZ = torch.stack(torch.meshgrid(*[torch.arange(-1, 2)] * 2, indexing='ij'), -1).reshape(9, 2)
+_NRUN = 9
 _CAND_BUDGET = 1 << 20  # candidate (centre, point) pairs per chunk
 
 
@@ -56,9 +57,9 @@ def _ball_query_grid_torch(r2, radius, nsample, xyz, new_xyz):
     """Exact ball query on a uniform grid in pure torch (same answer as the brute force).
 
     Cells are >= radius * (1 + 1e-4) wide, so all neighbours lie in the 27 cells around a centre. Points
-    are sorted by (frame, cell, index); each centre's candidates are gathered from its 27 cell ranges,
-    tested with the same arithmetic as the kernels, and the hits sorted by (centre, index) give the first
-    nsample per centre."""
+    are sorted by (frame, cell, index) and counted per cell; each centre's candidates are gathered from
+    9 contiguous ranges (3 x-adjacent cells each), tested with the same arithmetic as the kernels, and
+    the hits sorted by (centre, index) give the first nsample per centre."""
     B, N, _ = xyz.shape
     M = new_xyz.shape[1]
     dev = xyz.device
@@ -81,14 +82,20 @@ def _ball_query_grid_torch(r2, radius, nsample, xyz, new_xyz):
     sidx = order % N
     qf = ((new_xyz.double() - lo[:, None]) / cell).floor()
     qc = torch.maximum(torch.minimum(qf, dims[:, None].double()), torch.full_like(qf, -1.0)).long()
-    nb = qc[:, :, None, :] + _OFFSETS.to(dev)                          # (B, M, 27, 3)
+    # The 3 x-adjacent cells of a (y, z) row are contiguous in key order: 9 ranges per centre, not 27.
+    nb = qc[:, :, None, 1:] + _OFFSETS_YZ.to(dev)                      # (B, M, 9, 2) (y, z)
     dd = dims[:, None, None, :]
-    valid = ((nb >= 0) & (nb < dd)).all(-1)
-    nkey = (nb[..., 2] * dd[..., 1] + nb[..., 1]) * dd[..., 0] + nb[..., 0] + off[:, None, None]
-    nkey = torch.where(valid, nkey, torch.full_like(nkey, -1)).reshape(-1)
-    start = torch.searchsorted(skey, nkey)
-    cnt = torch.where(valid.reshape(-1), torch.searchsorted(skey, nkey, right=True) - start,
-                      torch.zeros_like(start)).reshape(B * M, 27)
+    valid = ((nb >= 0) & (nb < dd[..., 1:])).all(-1)
+    x0 = torch.minimum((qc[..., 0] - 1).clamp(min=0), dims[:, None, 0] - 1)[..., None]
+    x1 = torch.minimum((qc[..., 0] + 1).clamp(min=0), dims[:, None, 0] - 1)[..., None]
+    row = (nb[..., 1] * dd[..., 1] + nb[..., 0]) * dd[..., 0] + off[:, None, None]
+    k0 = torch.where(valid, row + x0, torch.zeros_like(row)).reshape(-1)
+    k1 = torch.where(valid, row + x1, torch.zeros_like(row)).reshape(-1)
+    per_cell = torch.bincount(skey, minlength=int(ncell.sum()))       # dense cell table: O(1) lookups
+    first_of_cell = torch.cumsum(per_cell, 0) - per_cell
+    start = first_of_cell[k0]
+    cnt = torch.where(valid.reshape(-1), first_of_cell[k1] + per_cell[k1] - start,
+                      torch.zeros_like(start)).reshape(B * M, _NRUN)
     centres = new_xyz.reshape(-1, 3)
     per_q = cnt.sum(1)
     idx = torch.zeros((B * M, nsample), dtype=torch.long, device=dev)
@@ -110,8 +117,9 @@ def _ball_query_grid_torch(r2, radius, nsample, xyz, new_xyz):
         c = cnt[q0:q1].reshape(-1)
         seg = torch.repeat_interleave(torch.arange(c.numel(), device=dev), c)
         first = torch.cumsum(c, 0) - c
-        pos = start.reshape(B * M, 27)[q0:q1].reshape(-1)[seg] + (torch.arange(seg.numel(), device=dev) - first[seg])
-        qid = seg // 27                                                # local centre id in the chunk
+        pos = (start.reshape(B * M, _NRUN)[q0:q1].reshape(-1)[seg] +
+               (torch.arange(seg.numel(), device=dev) - first[seg]))
+        qid = seg // _NRUN                                                # local centre id in the chunk
         d = None
         for a in range(3):
             t = spts[pos, a] - centres[q0 + qid, a]
