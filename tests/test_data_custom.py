@@ -220,3 +220,15 @@ def test_items_never_modify_infos(custom_root):
         ds[i]
     for b, info in zip(before, ds.infos):
         np.testing.assert_array_equal(b, info['annos']['gt_boxes_lidar'])
+
+
+def test_create_custom_infos_cli(custom_root, tmp_path, capsys):
+    from conftest import load_tool
+    tool = load_tool('create_custom_infos')
+    assert tool.main(['--data-path', str(custom_root), '--save-path', str(tmp_path), '--workers', '1',
+                      '--splits', 'train']) == 0
+    out = capsys.readouterr().out
+    assert (tmp_path / 'custom_infos_train.pkl').is_file() and 'custom_infos_train.pkl' in out
+    with pytest.raises(SystemExit):
+        tool.main(['--data-path', str(custom_root), '--num-features', '2'])
+    assert tool.main(['--data-path', str(tmp_path), '--splits', 'nosuchsplit']) == 1

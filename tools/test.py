@@ -84,11 +84,7 @@ def main(argv=None):
     from pdmssd.utils import common_utils
 
     cfg = load_config(args.cfg_file, args.set_cfgs)
-    if args.launcher == 'pytorch':
-        rank, world, _, device = dist_utils.init_dist_pytorch(args.dist_backend, args.dist_timeout)
-    else:
-        rank, world = 0, 1
-        device = torch.device(args.device or ('cuda' if torch.cuda.is_available() else 'cpu'))
+    rank, world, device = train_tool.init_device(args)
     per_gpu = int(cfg.OPTIMIZATION.BATCH_SIZE_PER_GPU) if args.batch_size is None else args.batch_size // world
     if per_gpu < 1:
         raise SystemExit(f'--batch_size {args.batch_size} is smaller than the number of processes ({world})')

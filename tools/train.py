@@ -87,6 +87,16 @@ def run_dir(args, cfg_file=None):
     return os.path.join(os.path.abspath(args.output_dir), name, args.extra_tag)
 
 
+def init_device(args):
+    """(rank, world size, device): torchrun's process group with --launcher pytorch, else one process."""
+    import torch
+    from pdmssd.train import dist as dist_utils
+    if args.launcher == 'pytorch':
+        rank, world, _, device = dist_utils.init_dist_pytorch(args.dist_backend, args.dist_timeout)
+        return rank, world, device
+    return 0, 1, torch.device(args.device or ('cuda' if torch.cuda.is_available() else 'cpu'))
+
+
 def setup(args):
     """Config, distributed init, seeding, output folders, logger. Returns a dict of the pieces."""
     import torch
@@ -95,11 +105,7 @@ def setup(args):
     from pdmssd.utils import common_utils
 
     cfg = load_config(args.cfg_file, args.set_cfgs)
-    if args.launcher == 'pytorch':
-        rank, world, _, device = dist_utils.init_dist_pytorch(args.dist_backend, args.dist_timeout)
-    else:
-        rank, world = 0, 1
-        device = torch.device(args.device or ('cuda' if torch.cuda.is_available() else 'cpu'))
+    rank, world, device = init_device(args)
     if args.batch_size is not None:
         if args.batch_size % world:
             raise SystemExit(f'--batch_size {args.batch_size} is the total batch; it must be divisible by the '
