@@ -24,6 +24,8 @@ def render():
         out.append(f'\n## {reg_name} (selected by `{reg.name_key}`)\n')
         for name in reg.keys():
             cls = reg.get(name)
+            if not cls.__module__.startswith('pdmssd.'):
+                continue                      # registered by user code or tests, not part of the package
             keys = getattr(cls, 'CONFIG_KEYS', None)
             doc = (cls.__doc__ or '').strip().splitlines()
             out.append(f'### `{name}`\n\n{doc[0] if doc else ""}\n')
