@@ -1,11 +1,13 @@
 """Ball query: the first ``nsample`` source points (in index order) within a radius of each centre."""
+import bisect
+
 import torch
 
 from pdmssd.ops import _backend
 from pdmssd.ops._validate import FLOATS, check_batch, check_finite, check_int, check_same, check_tensor
 
 _CHUNK_BYTES = 8 << 20  # torch temporaries stay well below the 32 MiB where these VMs page-fault afresh
-_BRUTE_MAX_PAIRS = 1 << 18
+_BRUTE_MAX_PAIRS = 1 << 16  # below this the brute force beats the grid's fixed op count
 
 
 def _sqdist(xyz, centres):
@@ -48,25 +50,33 @@ def _ball_query_torch(r2, nsample, xyz, new_xyz):
     return torch.cat(idx_parts, 1), torch.cat(cnt_parts, 1)
 
 
-_OFFSETS_YZ = torch.stack(torch.meshgrid(*[torch.arange(-1, 2)] * 2, indexing='ij'), -1).reshape(9, 2)
+_ROW_OFFSETS = torch.stack(torch.meshgrid(*[torch.arange(3)] * 2, indexing='ij'), -1).reshape(9, 2)
 _NRUN = 9
-_CAND_BUDGET = 1 << 20  # candidate (centre, point) pairs per chunk
+_CAND_BUDGET = 1 << 19  # candidate (centre, point) pairs per chunk: ~30 bytes each, ~16 MB of temporaries
+_CELLS_PER_POINT = 8.0  # dense cell table size per frame: cells are coarsened beyond this
 
 
 def _ball_query_grid_torch(r2, radius, nsample, xyz, new_xyz):
     """Exact ball query on a uniform grid in pure torch (same answer as the brute force).
 
-    Cells are >= radius * (1 + 1e-4) wide, so all neighbours lie in the 27 cells around a centre. Points
-    are sorted by (frame, cell, index) and counted per cell; each centre's candidates are gathered from
-    9 contiguous ranges (3 x-adjacent cells each), tested with the same arithmetic as the kernels, and
-    the hits sorted by (centre, index) give the first nsample per centre."""
+    r' = radius * (1 + 1e-4) plus 1e-12 of the coordinates' magnitude bounds |dx|, |dy|, |dz| of every
+    hit despite the rounding of the distance (input dtype) and of the cell coordinates (float64). Cells
+    are >= r' wide, so [q - r', q + r'] overlaps at most 3 cells per axis. Points are sorted by (frame,
+    cell, index) and counted per cell (a dense table of <= _CELLS_PER_POINT cells per point: cells are
+    coarsened for sparse clouds). Each centre's candidates are the <= 9 contiguous key ranges of its
+    (y, z) rows, each spanning exactly the x cells that overlap [q - r', q + r']. The candidates are
+    tested with the kernels' arithmetic, and the hits, sorted by (centre, index), give the first
+    nsample per centre."""
     B, N, _ = xyz.shape
     M = new_xyz.shape[1]
     dev = xyz.device
     lo = xyz.amin(1).double()                                          # (B, 3)
     ext = xyz.amax(1).double() - lo
-    cell = max(radius * (1.0 + 1e-4), 1e-12)
-    max_cells = 2.0 * N + 4096.0
+    qd = new_xyz.double() - lo[:, None]                               # centres relative to the grid origin
+    scale = float(torch.maximum(qd.abs().amax(), ext.amax()) + lo.abs().amax())
+    reach = radius * (1.0 + 1e-4) + 1e-12 * scale
+    cell = max(reach, 1e-12)
+    max_cells = _CELLS_PER_POINT * N + 4096.0  # per frame: a dense cell table, O(1) range lookups
     while True:
         total = float((torch.floor(ext / cell) + 1).prod(1).max())
         if total <= max_cells:
@@ -78,66 +88,66 @@ def _ball_query_grid_torch(r2, radius, nsample, xyz, new_xyz):
     off = torch.cumsum(ncell, 0) - ncell                               # first key of each frame
     key = ((pc[..., 2] * dims[:, None, 1] + pc[..., 1]) * dims[:, None, 0] + pc[..., 0] + off[:, None])
     skey, order = torch.sort(key.reshape(-1), stable=True)             # by (frame, cell, index)
-    spts = xyz.reshape(-1, 3)[order]
+    flat = xyz.reshape(-1, 3)
+    sx, sy, sz = (flat[:, a].index_select(0, order) for a in range(3))  # sorted points, one column each
     sidx = order % N
-    qf = ((new_xyz.double() - lo[:, None]) / cell).floor()
-    qc = torch.maximum(torch.minimum(qf, dims[:, None].double()), torch.full_like(qf, -1.0)).long()
-    # The 3 x-adjacent cells of a (y, z) row are contiguous in key order: 9 ranges per centre, not 27.
-    nb = qc[:, :, None, 1:] + _OFFSETS_YZ.to(dev)                      # (B, M, 9, 2) (y, z)
-    dd = dims[:, None, None, :]
-    valid = ((nb >= 0) & (nb < dd[..., 1:])).all(-1)
-    x0 = torch.minimum((qc[..., 0] - 1).clamp(min=0), dims[:, None, 0] - 1)[..., None]
-    x1 = torch.minimum((qc[..., 0] + 1).clamp(min=0), dims[:, None, 0] - 1)[..., None]
-    row = (nb[..., 1] * dd[..., 1] + nb[..., 0]) * dd[..., 0] + off[:, None, None]
-    k0 = torch.where(valid, row + x0, torch.zeros_like(row)).reshape(-1)
-    k1 = torch.where(valid, row + x1, torch.zeros_like(row)).reshape(-1)
-    per_cell = torch.bincount(skey, minlength=int(ncell.sum()))       # dense cell table: O(1) lookups
-    first_of_cell = torch.cumsum(per_cell, 0) - per_cell
-    start = first_of_cell[k0]
-    cnt = torch.where(valid.reshape(-1), first_of_cell[k1] + per_cell[k1] - start,
-                      torch.zeros_like(start)).reshape(B * M, _NRUN)
-    centres = new_xyz.reshape(-1, 3)
-    per_q = cnt.sum(1)
-    idx = torch.zeros((B * M, nsample), dtype=torch.long, device=dev)
-    count = torch.zeros(B * M, dtype=torch.long, device=dev)
+    # cells overlapped by [q - r', q + r'] per axis, clamped to [-1, dim] before the cast (far centres)
+    dmax = dims[:, None].double()
+    c_lo = ((qd - reach) / cell).floor().clamp(min=-1.0)
+    c_lo = torch.minimum(c_lo, dmax).long()                            # (B, M, 3)
+    c_hi = torch.minimum(((qd + reach) / cell).floor().clamp(min=-1.0), dmax).long()
+    dd = dims[:, None]
+    x0 = torch.minimum(c_lo[..., 0].clamp(min=0), dd[..., 0] - 1)
+    x1 = torch.minimum(c_hi[..., 0].clamp(min=0), dd[..., 0] - 1)
+    x_ok = (c_hi[..., 0] >= 0) & (c_lo[..., 0] < dd[..., 0])
+    yz = c_lo[..., None, 1:] + _ROW_OFFSETS.to(dev)                   # (B, M, 9, 2) (y, z) rows
+    valid = ((yz >= 0) & (yz <= c_hi[..., None, 1:]) & (yz < dd[..., None, 1:])).all(-1) & x_ok[..., None]
+    row = (yz[..., 1] * dd[..., None, 1] + yz[..., 0]) * dd[..., None, 0] + off[:, None, None]
+    per_cell = torch.bincount(skey, minlength=int(ncell.sum()))
+    cell_end = torch.cumsum(per_cell, 0)
+    k0 = torch.where(valid, row + x0[..., None], 0).reshape(-1)
+    k1 = torch.where(valid, row + x1[..., None], 0).reshape(-1)
+    start = cell_end[k0] - per_cell[k0]
+    cnt = torch.where(valid.reshape(-1), cell_end[k1] - start, 0)
+    Q = B * M
+    per_q = cnt.view(Q, _NRUN).sum(1)
+    csum = torch.cumsum(per_q, 0).tolist()                            # one sync: chunk bounds on the host
+    cx, cy, cz = (new_xyz[..., a].reshape(-1) for a in range(3))
+    idx = torch.zeros((Q, nsample), dtype=torch.long, device=dev)
+    count = torch.zeros(Q, dtype=torch.long, device=dev)
+    slot = torch.arange(nsample, device=dev)
     q0 = 0
-    csum = torch.cumsum(per_q, 0).tolist()
-    while q0 < B * M:
+    while q0 < Q:
         base = csum[q0 - 1] if q0 else 0
-        q1 = q0 + 1
-        # grow the chunk while it stays within the candidate budget
-        lo_i, hi_i = q0 + 1, B * M
-        while lo_i < hi_i:
-            mid = (lo_i + hi_i + 1) // 2
-            if csum[mid - 1] - base <= _CAND_BUDGET:
-                lo_i = mid
-            else:
-                hi_i = mid - 1
-        q1 = max(q1, lo_i)
-        c = cnt[q0:q1].reshape(-1)
-        seg = torch.repeat_interleave(torch.arange(c.numel(), device=dev), c)
-        first = torch.cumsum(c, 0) - c
-        pos = (start.reshape(B * M, _NRUN)[q0:q1].reshape(-1)[seg] +
-               (torch.arange(seg.numel(), device=dev) - first[seg]))
-        qid = seg // _NRUN                                                # local centre id in the chunk
-        d = None
-        for a in range(3):
-            t = spts[pos, a] - centres[q0 + qid, a]
-            t = t * t
-            d = t if d is None else d + t
-        hit = d < r2
-        hq, hp = qid[hit], sidx[pos[hit]]
-        hk, _ = torch.sort(hq * N + hp)                               # by (centre, index)
-        hq, hp = hk // N, hk % N
+        q1 = max(q0 + 1, bisect.bisect_right(csum, base + _CAND_BUDGET, lo=q0))  # grow within the budget
+        tot = csum[q1 - 1] - base
+        if tot == 0:
+            q0 = q1
+            continue
         nq = q1 - q0
+        c = cnt[q0 * _NRUN:q1 * _NRUN]
+        # candidate j of run i sits at start[i] + (j - first candidate of run i)
+        pos = torch.arange(tot, device=dev) + torch.repeat_interleave(
+            start[q0 * _NRUN:q1 * _NRUN] - (torch.cumsum(c, 0) - c), c, output_size=tot)
+        qid = torch.repeat_interleave(torch.arange(q0, q1, device=dev), per_q[q0:q1], output_size=tot)
+        t = sx.index_select(0, pos) - cx.index_select(0, qid)
+        d = t * t
+        t = sy.index_select(0, pos) - cy.index_select(0, qid)
+        d = d + t * t                                                  # (dx*dx + dy*dy) + dz*dz, no FMA
+        t = sz.index_select(0, pos) - cz.index_select(0, qid)
+        d = d + t * t
+        hit = d < r2
+        hq = qid[hit] - q0
         n_hits = torch.bincount(hq, minlength=nq)
-        rank = torch.arange(hk.numel(), device=dev) - (torch.cumsum(n_hits, 0) - n_hits)[hq]
-        take = rank < nsample
-        block = torch.zeros((nq, nsample), dtype=torch.long, device=dev)
-        block[hq[take], rank[take]] = hp[take]
+        hk, _ = torch.sort(hq * N + sidx[pos[hit]])                   # by (centre, index)
         kept = n_hits.clamp(max=nsample)
-        slot = torch.arange(nsample, device=dev)
-        idx[q0:q1] = torch.where(slot < kept[:, None], block, block[:, :1])
+        first = torch.cumsum(n_hits, 0) - n_hits
+        # slot s holds hit s; empty slots repeat the first hit; an empty ball reads a dummy and becomes 0
+        g = first[:, None] + torch.where(slot < kept[:, None], slot, 0)
+        vals = hk.index_select(0, g.clamp(max=max(hk.numel() - 1, 0)).reshape(-1)).view(nq, nsample) \
+            if hk.numel() else torch.zeros((nq, nsample), dtype=torch.long, device=dev)
+        vals = vals - (torch.arange(nq, device=dev) * N)[:, None]
+        idx[q0:q1] = torch.where(kept[:, None] > 0, vals, 0)
         count[q0:q1] = kept
         q0 = q1
     return idx.view(B, M, nsample), count.view(B, M)

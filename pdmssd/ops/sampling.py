@@ -3,12 +3,45 @@
 Both return int64 indices and share one padding rule for "more samples than points":
 the first N entries are the regular result, entry j >= N repeats entry j % N.
 """
+import math
+
 import torch
 
 from pdmssd.ops import _backend
 from pdmssd.ops._validate import FLOATS, check_finite, check_int, check_tensor
 
 FPS_INIT = 1e10  # initial running min squared distance (as IA-SSD's CUDA kernel)
+_FPS_BLOCKED_MIN = 8192  # points from which the torch loop's two-level argmax pays off (measured)
+
+
+def _square_diff_ops(a, b, out):
+    torch.sub(a, b, out=out)
+    out.mul_(out)
+
+
+def _pick_square_diff():
+    """out = (a - b) * (a - b) elementwise. torch's unreduced MSE kernel computes exactly that
+    (``diff = a - b; diff * diff``) in one pass, ~10 % of a 16384-point FPS step; it is a private
+    binding, so it is used only if present and bitwise equal to sub + mul here, else the two ops."""
+    fn = getattr(getattr(torch._C, '_nn', None), 'mse_loss', None)
+    if fn is None:
+        return _square_diff_ops
+    try:
+        g = torch.Generator().manual_seed(0)
+        for dt in (torch.float32, torch.float64):
+            a = torch.randn(2, 3, 37, generator=g, dtype=dt) * 100
+            b = torch.randn(2, 3, 1, generator=g, dtype=dt).expand(2, 3, 37)
+            got, ref = torch.empty_like(a), torch.empty_like(a)
+            fn(a, b, 0, out=got)  # reduction 0 = 'none'
+            _square_diff_ops(a, b, ref)
+            if not torch.equal(got, ref):
+                return _square_diff_ops
+    except Exception:  # noqa: BLE001 - any change in the private binding: use the public ops
+        return _square_diff_ops
+    return lambda a, b, out: fn(a, b, 0, out=out)
+
+
+_square_diff = _pick_square_diff()
 
 
 def _pad_cyclic(idx, total):
@@ -22,35 +55,60 @@ def _pad_cyclic(idx, total):
 
 def _fps_torch(xyz, npoint):
     """Reference loop, vectorised over the batch. Same arithmetic as the C++ kernel:
-    d = (dx*dx + dy*dy) + dz*dz in the input dtype (separate torch ops, so no FMA contraction);
-    torch.argmax returns the first (lowest) index of the maximum, which is the tie rule.
-    The loop is bound by per-op overhead: every op writes into a preallocated buffer, and works on
-    (B, N) rows, which for B <= 2 and N <= 16384 stay under torch's parallel grain (a parallel region
-    per op costs far more than it saves on a busy 2-core machine)."""
+    d = (dx*dx + dy*dy) + dz*dz in the input dtype (separate torch ops, so no FMA contraction).
+    The loop is bound by per-op cost, so every op writes into a preallocated buffer, the squared
+    differences of the 3 coordinates take one op (:func:`_square_diff`), and the argmax
+    (a scalar loop in torch, half the step time at N = 16384) is done in two levels: the vectorised
+    max of each block of ``blk`` consecutive points, the first block holding the overall max, then
+    the first max inside that block. Blocks are index ranges and both argmaxes return the first
+    (lowest) index of their maximum, so this is the lowest index of the global maximum: the tie rule.
+    Rows are padded to whole blocks with copies of point 0 whose running min starts at -1, below any
+    squared distance, so they are never chosen. For B <= 2 and N <= 16384 the rows stay under torch's
+    parallel grain (a parallel region per op costs far more than it saves on a busy 2-core machine)."""
+    xyz = xyz.detach()  # indices only: the out= ops below refuse tensors that track gradients
     B, N, _ = xyz.shape
-    x, y, z = (xyz[..., a].contiguous() for a in range(3))  # structure of arrays
-    xt = torch.stack([x, y, z], 1)                           # (B, 3, N) to fetch the new sample at once
-    mind = torch.full((B, N), FPS_INIT, dtype=xyz.dtype, device=xyz.device)
-    out = torch.zeros((npoint, B), dtype=torch.long, device=xyz.device)
-    cur = torch.zeros((B, 1), dtype=torch.long, device=xyz.device)
-    gidx = cur[:, None, :].expand(B, 3, 1)                   # a view: follows every write into cur
-    p = torch.empty((B, 3, 1), dtype=xyz.dtype, device=xyz.device)
-    px, py, pz = p[:, 0], p[:, 1], p[:, 2]
-    d = torch.empty_like(mind)
-    t = torch.empty_like(mind)
+    dev, dt = xyz.device, xyz.dtype
+    # ~sqrt(N) points per block; below _FPS_BLOCKED_MIN points a single block (plain argmax) is faster
+    blk = 1 << max(4, round(math.log2(max(N, 1)) / 2)) if N >= _FPS_BLOCKED_MIN else N
+    nb = -(-N // blk)
+    npad = nb * blk
+    # (3, B, Npad) coordinates: each coordinate's (B, Npad) plane is contiguous, so the elementwise ops
+    # below run on flat 1-D views (markedly cheaper per call in torch than the same op on 2-D views)
+    xt = torch.empty((3, B, npad), dtype=dt, device=dev)
+    xt[:, :, :N] = xyz.permute(2, 0, 1)
+    xt[:, :, N:] = xyz[:, :1].permute(2, 0, 1)
+    mind = torch.full((B, npad), FPS_INIT, dtype=dt, device=dev)
+    mind[:, N:] = -1.0
+    mind_flat, mind_b = mind.view(-1), mind.view(B, nb, blk)
+    out = torch.zeros((npoint, B), dtype=torch.long, device=dev)
+    p = torch.empty((3, B, 1), dtype=dt, device=dev)
+    pe = p.expand(3, B, npad)                                          # a view: follows every write into p
+    diff = torch.empty_like(xt)
+    dx2, dy2, dz2 = (diff[a].view(-1) for a in range(3))
+    d = torch.empty(B * npad, dtype=dt, device=dev)
+    bmax = torch.empty((B, nb), dtype=dt, device=dev)
+    bi = torch.empty((B, 1), dtype=torch.long, device=dev)
+    bi_rows = bi.view(B, 1, 1).expand(B, 1, blk)                      # a view: follows every write into bi
+    row = torch.empty((B, 1, blk), dtype=dt, device=dev)
+    li = torch.empty((B, 1), dtype=torch.long, device=dev)
+    # views made once (a view per step costs as much as a small op): output rows and their gather indices
+    outs = list(out.unbind(0))
+    picks = [o.view(1, B, 1).expand(3, B, 1) for o in outs]
+    li0, bi0 = li[:, 0], bi[:, 0]
     for j in range(1, npoint):
-        torch.gather(xt, 2, gidx, out=p)
-        torch.sub(x, px, out=t)
-        torch.mul(t, t, out=d)
-        torch.sub(y, py, out=t)
-        t.mul_(t)
-        d.add_(t)
-        torch.sub(z, pz, out=t)
-        t.mul_(t)
-        d.add_(t)
-        torch.minimum(mind, d, out=mind)
-        torch.argmax(mind, dim=1, keepdim=True, out=cur)
-        out[j].copy_(cur[:, 0])
+        torch.gather(xt, 2, picks[j - 1], out=p)
+        _square_diff(xt, pe, diff)
+        torch.add(dx2, dy2, out=d)
+        d.add_(dz2)
+        torch.minimum(mind_flat, d, out=mind_flat)
+        if nb == 1:  # small clouds: one argmax beats the four ops of the two-level one
+            torch.argmax(mind, dim=1, out=outs[j])
+            continue
+        torch.amax(mind_b, dim=2, out=bmax)
+        torch.argmax(bmax, dim=1, keepdim=True, out=bi)
+        torch.gather(mind_b, 1, bi_rows, out=row)
+        torch.argmax(row, dim=2, out=li)
+        torch.add(li0, bi0, alpha=blk, out=outs[j])             # global index = block * blk + offset
     return out.t().contiguous()
 
 
