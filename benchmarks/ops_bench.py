@@ -89,10 +89,10 @@ def bench_fps(args, rows):
                 ref = on_backend(have[0], lambda: ops.furthest_point_sample(xyz, m))
                 t_torch = timeit(lambda: on_backend('torch', lambda: ops.furthest_point_sample(xyz, m)),
                                  args.torch_repeat)
+                pts = [xyz[b].numpy() for b in range(batch)]
                 peers = []
                 for name, kw in variants:
                     fn = getattr(fpsample, name)
-                    pts = [xyz[b].numpy() for b in range(batch)]
                     t = timeit(lambda: [fn(p, m, start_idx=0, **kw) for p in pts], args.repeat)
                     got = np.stack([fn(p, m, start_idx=0, **kw) for p in pts]).astype(np.int64)
                     same_seq = np.array_equal(got, ref.numpy())
@@ -124,7 +124,7 @@ def bench_ball_query(args, rows):
             have = ops.available_backends()
             sub = {16384: full}
             for n in (4096, 1024, 256):  # each layer's points are FPS samples of the previous one
-                prev = sub[4 * n] if 4 * n in sub else full
+                prev = sub[4 * n]
                 i = on_backend(have[0], lambda: ops.furthest_point_sample(prev, n))
                 sub[n] = torch.stack([prev[b, i[b]] for b in range(batch)])
             for n, m, r, k in layers:

@@ -351,19 +351,15 @@ def apply_set_list(cfg, set_list):
     return cfg
 
 
-def load_config(path, set_list=None, resolve=True):
+def load_config(path, set_list=None):
     """Load ``path`` (bases merged), fill every declared default, apply ``--set`` pairs, validate.
 
-    Returns an EasyDict. With ``resolve=False`` only the YAML (with bases) and ``--set`` are applied.
+    Returns an EasyDict. ``--set`` is applied to the resolved tree (so declared defaults can be overridden),
+    then the result is validated again.
     """
-    cfg = load_yaml(path)
-    if resolve:
-        cfg = resolve_config(cfg)
-    else:
-        cfg = EasyDict(cfg)
+    cfg = resolve_config(load_yaml(path))
     if set_list:
-        apply_set_list(cfg, set_list)
-        cfg = resolve_config(cfg) if resolve else cfg
+        cfg = resolve_config(apply_set_list(cfg, set_list))
     return cfg
 
 

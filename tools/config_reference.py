@@ -44,7 +44,10 @@ def main(argv=None):
     args = parser.parse_args(argv)
     text = render()
     if args.check:
-        current = open(args.out).read() if os.path.exists(args.out) else ''
+        current = ''
+        if os.path.exists(args.out):
+            with open(args.out) as f:
+                current = f.read()
         if current != text:
             print(f'{args.out} is out of date: run python tools/config_reference.py', file=sys.stderr)
             return 1

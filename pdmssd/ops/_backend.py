@@ -82,9 +82,16 @@ def use_backend(name):
         state.backend = previous
 
 
+def _first_time(key):
+    """True the first time ``key`` is seen: one-time messages."""
+    if key in state.warned:
+        return False
+    state.warned.add(key)
+    return True
+
+
 def _warn_once(key, message):
-    if key not in state.warned:
-        state.warned.add(key)
+    if _first_time(key):
         warnings.warn(message, RuntimeWarning, stacklevel=4)
         logger.warning(message)
 
@@ -122,8 +129,7 @@ def use_ext(op, tensor):
                                  'TORCH_CUDA_ARCH_LIST set for your GPU.')
             return False
         if op not in ext.cuda_ops():  # by design (small ops): torch on the GPU is the implementation
-            if 'info:' + op not in state.warned:
-                state.warned.add('info:' + op)
+            if _first_time('info:' + op):
                 logger.info('pdmssd.ops.%s: no CUDA kernel by design, using the torch op on the GPU', op)
             return False
         dev = str(tensor.device)

@@ -93,8 +93,7 @@ def _ball_query_grid_torch(r2, radius, nsample, xyz, new_xyz):
     sidx = order % N
     # cells overlapped by [q - r', q + r'] per axis, clamped to [-1, dim] before the cast (far centres)
     dmax = dims[:, None].double()
-    c_lo = ((qd - reach) / cell).floor().clamp(min=-1.0)
-    c_lo = torch.minimum(c_lo, dmax).long()                            # (B, M, 3)
+    c_lo = torch.minimum(((qd - reach) / cell).floor().clamp(min=-1.0), dmax).long()  # (B, M, 3)
     c_hi = torch.minimum(((qd + reach) / cell).floor().clamp(min=-1.0), dmax).long()
     dd = dims[:, None]
     x0 = torch.minimum(c_lo[..., 0].clamp(min=0), dd[..., 0] - 1)
