@@ -300,9 +300,8 @@ def prediction_to_kitti_annos(pred, calib=None, image_shape=None):
                           np.float64)
     else:
         bbox = np.tile(np.array([0.0, 0.0, 50.0, 50.0]), (n, 1))
-    cam[:, 6] = (cam[:, 6] + np.pi) % (2 * np.pi) - np.pi            # KITTI wants ry, alpha in [-pi, pi)
-    alpha = cam[:, 6] - np.arctan2(cam[:, 0], cam[:, 2]) if n else np.zeros(0)
-    alpha = (alpha + np.pi) % (2 * np.pi) - np.pi
+    cam[:, 6] = box_utils.limit_period(cam[:, 6])                   # KITTI wants ry, alpha in [-pi, pi)
+    alpha = box_utils.limit_period(cam[:, 6] - np.arctan2(cam[:, 0], cam[:, 2]))
     return {'name': np.asarray(pred['names']).astype(str), 'truncated': np.zeros(n), 'occluded': np.zeros(n),
             'alpha': alpha, 'bbox': bbox.reshape(-1, 4), 'dimensions': cam[:, 3:6], 'location': cam[:, 0:3],
             'rotation_y': cam[:, 6], 'score': np.asarray(pred['scores'], np.float64)}

@@ -63,14 +63,11 @@ def kitti_layout_extras(path):
             break
     label = os.path.join(root, 'label_2', f'{stem}.txt')
     if os.path.isfile(label):
+        from pdmssd.datasets.kitti.kitti_infos import annos_to_lidar_boxes
         from pdmssd.datasets.kitti.kitti_label import read_label
-        from pdmssd.utils.box_utils import boxes3d_kitti_camera_to_lidar
         annos = read_label(label)
-        keep = annos['name'] != 'DontCare'
-        cam = np.concatenate([annos['location'], annos['dimensions'], annos['rotation_y'][:, None]], axis=1)[keep]
-        extras['gt_boxes'] = (boxes3d_kitti_camera_to_lidar(cam, extras['calib']) if len(cam)
-                              else np.zeros((0, 7), np.float32))
-        extras['gt_names'] = annos['name'][keep]
+        extras['gt_boxes'] = annos_to_lidar_boxes(annos, extras['calib'])
+        extras['gt_names'] = annos['name'][annos['name'] != 'DontCare']
     return extras
 
 

@@ -231,8 +231,8 @@ def pictures(out_dir, cfg_file, ckpt, data_dir, args):
     """Demo on 2 synthetic val frames and on the real frame 000008. Returns {frame: {kind: path}}."""
     demo = load_tool('demo')
     pics = {}
-    with open(os.path.join(data_dir, 'ImageSets', 'val.txt')) as f:
-        val_ids = [ln.strip() for ln in f if ln.strip()][:1 if args.smoke else 2]
+    from pdmssd.datasets.kitti.kitti_readers import read_split
+    val_ids = read_split(os.path.join(data_dir, 'ImageSets', 'val.txt'))[:1 if args.smoke else 2]
     sources = [(f'synthetic_val_{i}', os.path.join(data_dir, 'training', 'velodyne', f'{i}.bin')) for i in val_ids]
     real_bin = os.path.join(REAL_FRAME_ROOT, 'training', 'velodyne', f'{REAL_FRAME}.bin')
     if os.path.isfile(real_bin):
@@ -277,7 +277,6 @@ def main(argv=None):
     with clock.stage('plan', 'measuring one training step on this machine'):
         step_s, steps_per_epoch, bs = measure_train_step(cfg_file, data_dir, args.seed, args.device,
                                                          max_timed=2 if args.smoke else 8)
-        # Reserve time for the evaluation (about one forward per val frame) and the pictures.
         # Reserve time for tool start-up (train, test), the evaluation (about one forward per val frame) and the
         # pictures (three demo runs).
         reserve = 40 + args.val_frames * step_s / bs * 0.6 + 3 * (8 + step_s)

@@ -59,30 +59,21 @@ def clean_boxes(boxes):
 
 def box_corners_bev(boxes):
     """(M, 7) LiDAR boxes -> (M, 4, 2) x, y BEV corners: front-left, rear-left, rear-right, front-right."""
-    boxes = np.asarray(boxes, dtype=np.float64)
-    boxes = boxes.reshape(-1, boxes.shape[-1]) if boxes.size else np.zeros((0, 7))
-    sign = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=np.float64)        # (dx, dy) signs
-    local = sign[None] * boxes[:, None, 3:5] / 2.0                                  # (M,4,2)
-    c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
-    rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)               # (M,2,2)
-    return np.einsum('mij,mkj->mki', rot, local) + boxes[:, None, 0:2]
+    return box_corners_3d(boxes)[:, [0, 3, 2, 1], :2]
 
 
 def box_corners_3d(boxes):
-    """(M, 7) LiDAR boxes (z = geometric centre) -> (M, 8, 3): 4 bottom corners then the 4 top ones,
-    each in :func:`box_corners_bev` order (so corner 0-3 / 4-7 edges and k <-> k+4 verticals)."""
+    """(M, 7) LiDAR boxes (z = geometric centre) -> (M, 8, 3) float64, DATA's ``boxes3d_to_corners3d``
+    order: 4 bottom corners (front-left, front-right, rear-right, rear-left) then the 4 top ones (so
+    corner 0-3 / 4-7 edges and k <-> k+4 verticals)."""
+    from pdmssd.utils.box_utils import boxes3d_to_corners3d
     boxes = np.asarray(boxes, dtype=np.float64)
     boxes = boxes.reshape(-1, boxes.shape[-1])[:, :7] if boxes.size else np.zeros((0, 7))
-    bev = box_corners_bev(boxes)
-    zb = (boxes[:, 2] - boxes[:, 5] / 2)[:, None, None]
-    zt = (boxes[:, 2] + boxes[:, 5] / 2)[:, None, None]
-    bottom = np.concatenate([bev, np.broadcast_to(zb, bev.shape[:2] + (1,))], axis=-1)
-    top = np.concatenate([bev, np.broadcast_to(zt, bev.shape[:2] + (1,))], axis=-1)
-    return np.concatenate([bottom, top], axis=1)
+    return boxes3d_to_corners3d(boxes)
 
 
 BOX_EDGES = ((0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7))
-FRONT_EDGES = ((0, 3), (4, 7), (0, 7), (3, 4))      # front face (+dx side) with a cross to show the heading
+FRONT_EDGES = ((0, 1), (4, 5), (0, 5), (1, 4))      # front face (+dx side) with a cross to show the heading
 
 
 def to_uv(xy):
