@@ -219,17 +219,6 @@ def enlarge_box3d(boxes3d, extra_width=(0, 0, 0)):
     return b
 
 
-def _bev_corners(boxes):
-    """(N,7) -> (N,4,2) BEV rectangle corners (counter-clockwise)."""
-    b = np.asarray(boxes, dtype=np.float64)
-    signs = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=np.float64) / 2
-    local = b[:, None, 3:5] * signs[None]
-    c, s = np.cos(b[:, 6])[:, None], np.sin(b[:, 6])[:, None]
-    x = local[..., 0] * c - local[..., 1] * s + b[:, None, 0]
-    y = local[..., 0] * s + local[..., 1] * c + b[:, None, 1]
-    return np.stack([x, y], axis=2)
-
-
 def boxes_bev_overlap(boxes_a, boxes_b, eps=1e-9):
     """Bool (N,M): the rotated BEV rectangles of two LiDAR box sets overlap with positive area.
 
@@ -241,7 +230,9 @@ def boxes_bev_overlap(boxes_a, boxes_b, eps=1e-9):
     b = check_boxes(boxes_b, 'boxes_bev_overlap(b)')
     if len(a) == 0 or len(b) == 0:
         return np.zeros((len(a), len(b)), dtype=bool)
-    ca, cb = _bev_corners(a[:, :7]), _bev_corners(b[:, :7])                       # (N,4,2), (M,4,2)
+    # bottom-face corners in BEV (float64 in, so no cast back to float32)
+    ca = boxes3d_to_corners3d(np.asarray(a[:, :7], np.float64))[:, :4, :2]          # (N,4,2)
+    cb = boxes3d_to_corners3d(np.asarray(b[:, :7], np.float64))[:, :4, :2]          # (M,4,2)
     ha, hb = np.asarray(a[:, 6], np.float64), np.asarray(b[:, 6], np.float64)
     axes_a = np.stack([np.stack([np.cos(ha), np.sin(ha)], 1), np.stack([-np.sin(ha), np.cos(ha)], 1)], 1)
     axes_b = np.stack([np.stack([np.cos(hb), np.sin(hb)], 1), np.stack([-np.sin(hb), np.cos(hb)], 1)], 1)

@@ -59,5 +59,4 @@ class DataAugmentor:
         if mask is not None and 'gt_boxes' in data_dict:
             data_dict['gt_boxes'] = data_dict['gt_boxes'][mask]
             data_dict['gt_names'] = np.asarray(data_dict['gt_names'])[mask]
-        data_dict.pop('road_plane', None)
         return data_dict

@@ -20,6 +20,7 @@ import numpy as np
 from pdmssd.config import Key
 from pdmssd.registry import AUGMENTORS
 from pdmssd.utils import box_utils
+from ..points_io import read_points_bin
 
 __all__ = ['DataBaseSampler', 'parse_class_numbers']
 
@@ -125,14 +126,10 @@ class DataBaseSampler:
 
     def _load_points(self, entry):
         path = os.path.join(self.root_path, entry['path'])
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f'gt_sampling: database file {path} not found')
-        size = os.path.getsize(path)
-        row = 4 * self.num_point_features
-        if size % row:
-            raise ValueError(f'gt_sampling: {path} has {size} bytes, not a multiple of {row} '
-                             f'(NUM_POINT_FEATURES={self.num_point_features})')
-        pts = np.fromfile(path, dtype='<f4').reshape(-1, self.num_point_features)
+        try:
+            pts = read_points_bin(path, self.num_point_features)
+        except (FileNotFoundError, ValueError) as err:   # name the sampler and its key
+            raise type(err)(f'gt_sampling (NUM_POINT_FEATURES={self.num_point_features}): {err}') from None
         if len(pts) != int(entry['num_points_in_gt']):
             raise ValueError(f'gt_sampling: {path} holds {len(pts)} points but its dbinfo says '
                              f"{entry['num_points_in_gt']}; the database is stale, rebuild it")

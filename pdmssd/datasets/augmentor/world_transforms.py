@@ -61,9 +61,14 @@ def scale_scene(points, boxes, scale):
     return points, boxes
 
 
-def _boxes(data_dict, width):
-    b = data_dict.get('gt_boxes')
-    return np.zeros((0, width), np.float32) if b is None else b
+def _apply(data_dict, fn, *args):
+    """``points, boxes = fn(points, gt_boxes, *args)`` on the dict (an empty (0, 7) box set when it has none)."""
+    boxes = data_dict.get('gt_boxes')
+    data_dict['points'], boxes = fn(data_dict['points'], np.zeros((0, 7), np.float32) if boxes is None else boxes,
+                                    *args)
+    if 'gt_boxes' in data_dict:
+        data_dict['gt_boxes'] = boxes
+    return data_dict
 
 
 @AUGMENTORS.register('random_world_flip')
@@ -84,10 +89,7 @@ class RandomWorldFlip:
     def __call__(self, data_dict, rng):
         for axis in self.axes:
             if rng.random() < self.prob:
-                fn = flip_along_x if axis == 'x' else flip_along_y
-                data_dict['points'], boxes = fn(data_dict['points'], _boxes(data_dict, 7))
-                if 'gt_boxes' in data_dict:
-                    data_dict['gt_boxes'] = boxes
+                _apply(data_dict, flip_along_x if axis == 'x' else flip_along_y)
         return data_dict
 
 
@@ -104,10 +106,7 @@ class RandomWorldRotation:
 
     def __call__(self, data_dict, rng):
         angle = rng.uniform(self.range[0], self.range[1])
-        data_dict['points'], boxes = rotate_scene(data_dict['points'], _boxes(data_dict, 7), angle)
-        if 'gt_boxes' in data_dict:
-            data_dict['gt_boxes'] = boxes
-        return data_dict
+        return _apply(data_dict, rotate_scene, angle)
 
 
 @AUGMENTORS.register('random_world_scaling')
@@ -124,7 +123,4 @@ class RandomWorldScaling:
         if self.range[1] - self.range[0] < 1e-3:
             return data_dict
         scale = rng.uniform(self.range[0], self.range[1])
-        data_dict['points'], boxes = scale_scene(data_dict['points'], _boxes(data_dict, 7), scale)
-        if 'gt_boxes' in data_dict:
-            data_dict['gt_boxes'] = boxes
-        return data_dict
+        return _apply(data_dict, scale_scene, scale)

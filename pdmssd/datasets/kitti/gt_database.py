@@ -21,12 +21,9 @@ __all__ = ['create_groundtruth_database', 'write_object_points']
 logger = logging.getLogger('pdmssd.datasets')
 
 
-def write_object_points(points, box_lidar, path, margin=0.01, mask=None):
-    """Write the points of ``points`` (N,C) inside ``box_lidar`` (7,), centred on the box, to ``path``.
-
-    Returns the number of points written."""
-    if mask is None:
-        mask = box_utils.points_in_boxes_mask(points, np.asarray(box_lidar)[None], margin=margin)[0]
+def write_object_points(points, box_lidar, path, mask):
+    """Write the points ``points[mask]`` (``mask``: (N,) bool, the points of (N,C) inside ``box_lidar`` (7,)),
+    centred on the box, to ``path``. Returns the number of points written."""
     obj = points[mask].astype(np.float32, copy=True)
     obj[:, :3] -= np.asarray(box_lidar, dtype=np.float32)[None, :3]
     obj.tofile(path)

@@ -13,7 +13,7 @@ and the state dict minus the ``neck.`` entries loads into an ``IASSD`` model (se
 """
 from pdmssd.config import REQUIRED, ConfigError, Key
 from pdmssd.models.detectors.ia_ssd import IASSD
-from pdmssd.registry import DETECTORS, HEADS, NECKS
+from pdmssd.registry import DETECTORS, HEADS
 
 
 @DETECTORS.register('PDMSSD')
@@ -31,15 +31,12 @@ class PDMSSD(IASSD):
     }
 
     def build_neck(self):
-        bb = self.backbone_3d
-        f4_entry = bb.layer_input[bb.vote_index]
-        pcr = self.model_info['point_cloud_range']
-        if pcr is None:
+        if self.model_info['point_cloud_range'] is None:
             raise ConfigError('PDMSSD: the neck needs the point cloud range (from the dataset, or pass '
                               'point_cloud_range= to build_detector)')
-        neck = NECKS.build(self.model_cfg.NECK, input_channels=bb.stack_channels[f4_entry],
-                           num_class=self.num_class, point_cloud_range=pcr)
-        self.f4_entry = f4_entry
+        neck = super().build_neck()  # input channels: the vote layer's input entry (F4)
+        bb = self.backbone_3d
+        self.f4_entry = bb.layer_input[bb.vote_index]
         self.pdm_mode = neck.mode
         return neck
 

@@ -209,6 +209,21 @@ class IASSD_Head(nn.Module):
         tb_dict['loss'] = _f(loss)
         return loss, tb_dict
 
+    def _cls_loss(self, logits, labels, centerness=None):
+        """IA-SSD classification loss of (N, C) logits against (N,) labels (-1 ignored, 0 background, else class id):
+        weighted sigmoid BCE of the one-hot (x ``centerness`` (N,) if given) targets, summed / max(P, 1).
+        Returns (loss, number of positives P)."""
+        pos = labels > 0
+        n_pos = int(pos.sum())
+        w = (labels >= 0).float() / max(n_pos, 1)
+        targets = L.soft_class_targets(labels, self.num_class, centerness)
+        return L.weighted_sigmoid_bce(logits, targets, w), n_pos
+
+    def _center_labels(self):
+        """(B*Nc,) centre class labels and their positive mask."""
+        labels = self.forward_ret_dict['center_cls_labels'].reshape(-1)
+        return labels, labels > 0
+
     def get_vote_loss(self, tb_dict):
         r = self.forward_ret_dict
         labels = r['vote_cls_labels'].reshape(-1)
@@ -228,16 +243,11 @@ class IASSD_Head(nn.Module):
         for k, preds in enumerate(r['sa_ins_preds']):
             if preds is None:
                 continue
-            labels = r['sa_cls_labels'][k].reshape(-1)
-            logits = preds.reshape(-1, self.num_class)
-            pos = labels > 0
-            w = (labels >= 0).float() / max(int(pos.sum()), 1)
             soft = r['sa_centerness'][k].reshape(-1) if lc.CENTERNESS_REGULARIZATION_SA else None
-            targets = L.soft_class_targets(labels, self.num_class, soft)
-            wk = weights[k] if k < len(weights) else 0.0
-            lk = L.weighted_sigmoid_bce(logits, targets, w) * wk
+            lk, n_pos = self._cls_loss(preds.reshape(-1, self.num_class), r['sa_cls_labels'][k].reshape(-1), soft)
+            lk = lk * (weights[k] if k < len(weights) else 0.0)
             tb_dict[f'loss_sa_layer{k}'] = _f(lk)
-            tb_dict[f'num_pos_sa_layer{k}'] = int(pos.sum())
+            tb_dict[f'num_pos_sa_layer{k}'] = n_pos
             total, n_layers = total + lk, n_layers + 1
         loss = total / max(n_layers, 1) if n_layers else L.zero_with_graph(r['center_cls_preds'])
         tb_dict['loss_sa'] = _f(loss)
@@ -246,14 +256,12 @@ class IASSD_Head(nn.Module):
     def get_center_cls_loss(self, tb_dict):
         r = self.forward_ret_dict
         lc = self.model_cfg.LOSS_CONFIG
-        labels = r['center_cls_labels'].reshape(-1)
-        pos = labels > 0
-        w = (labels >= 0).float() / max(int(pos.sum()), 1)
+        labels, _ = self._center_labels()
         soft = r['center_centerness'].reshape(-1) if lc.CENTERNESS_REGULARIZATION else None
-        targets = L.soft_class_targets(labels, self.num_class, soft)
-        loss = L.weighted_sigmoid_bce(r['center_cls_preds'], targets, w) * lc.LOSS_WEIGHTS.point_cls_weight
+        loss, n_pos = self._cls_loss(r['center_cls_preds'], labels, soft)
+        loss = loss * lc.LOSS_WEIGHTS.point_cls_weight
         tb_dict['loss_cls'] = _f(loss)
-        tb_dict['num_pos_center'] = int(pos.sum())
+        tb_dict['num_pos_center'] = n_pos
         for c in range(1, self.num_class + 1):
             tb_dict[f'num_pos_center_cls{c}'] = int((labels == c).sum())
         self._watch_positives(tb_dict, r['gt_class_counts'])
@@ -278,8 +286,7 @@ class IASSD_Head(nn.Module):
         r = self.forward_ret_dict
         lc = self.model_cfg.LOSS_CONFIG
         lw = lc.LOSS_WEIGHTS
-        labels = r['center_cls_labels'].reshape(-1)
-        pos = labels > 0
+        _, pos = self._center_labels()
         n_pos = int(pos.sum())
         inv = 1.0 / max(n_pos, 1)
         box_labels = r['center_box_labels'].reshape(-1, 8)
@@ -306,8 +313,7 @@ class IASSD_Head(nn.Module):
     def get_corner_loss(self, tb_dict):
         r = self.forward_ret_dict
         lc = self.model_cfg.LOSS_CONFIG
-        labels = r['center_cls_labels'].reshape(-1)
-        pos = labels > 0
+        _, pos = self._center_labels()
         if not bool(pos.any()):
             loss = L.zero_with_graph(r['center_box_preds'])
         else:

@@ -6,6 +6,8 @@ a step with no positive point is still a valid step).
 import torch
 import torch.nn.functional as F
 
+from pdmssd.utils.box_utils import boxes3d_to_corners3d
+
 
 def zero_with_graph(t):
     """A scalar 0 connected to ``t``'s graph (a loss term with nothing to sum; +0.0 avoids printing -0.0)."""
@@ -62,18 +64,6 @@ def vote_loss(seeds, offsets, targets, labels):
     return torch.stack(per_class).mean()
 
 
-def boxes_to_corners(boxes):
-    """(N, 7) LiDAR boxes -> (N, 8, 3) corners (differentiable). Corner order: template (+-dx/2, +-dy/2, +-dz/2)
-    rotated by the heading about +z, plus the centre."""
-    signs = boxes.new_tensor([[1, 1, -1], [1, -1, -1], [-1, -1, -1], [-1, 1, -1],
-                              [1, 1, 1], [1, -1, 1], [-1, -1, 1], [-1, 1, 1]]) * 0.5
-    local = signs[None] * boxes[:, None, 3:6]
-    c, s = torch.cos(boxes[:, 6])[:, None], torch.sin(boxes[:, 6])[:, None]
-    x = local[..., 0] * c - local[..., 1] * s
-    y = local[..., 0] * s + local[..., 1] * c
-    return torch.stack([x, y, local[..., 2]], dim=-1) + boxes[:, None, :3]
-
-
 def corner_loss(pred_boxes, gt_boxes):
     """Per-box corner loss: mean over the 8 corners of smooth-L1 (beta = 1) of the corner distance, taking the smaller
     of the distances to the GT corners and to the GT corners with heading + pi.
@@ -83,10 +73,10 @@ def corner_loss(pred_boxes, gt_boxes):
     Returns:
         (N,) losses.
     """
-    pc = boxes_to_corners(pred_boxes)
-    gc = boxes_to_corners(gt_boxes)
+    pc = boxes3d_to_corners3d(pred_boxes)  # differentiable torch path
+    gc = boxes3d_to_corners3d(gt_boxes)
     flipped = gt_boxes.clone()
     flipped[:, 6] = flipped[:, 6] + torch.pi
-    gcf = boxes_to_corners(flipped)
+    gcf = boxes3d_to_corners3d(flipped)
     d = torch.minimum(torch.linalg.norm(pc - gc, dim=2), torch.linalg.norm(pc - gcf, dim=2))
     return smooth_l1(d, beta=1.0).mean(dim=1)
