@@ -27,6 +27,15 @@ def _perfect_008():
     return gt, dt
 
 
+def _label_dir(tmp_path, frame_ids):
+    """tmp_path/label with a copy of 000008.txt under every frame id."""
+    lab = tmp_path / 'label'
+    lab.mkdir()
+    for f in frame_ids:
+        shutil.copy(os.path.join(DATA, '000008.txt'), lab / f'{f}.txt')
+    return lab
+
+
 def test_write_read_predictions_round_trip(tmp_path):
     gt, dt = make_dataset(30, seed=2)
     dt[4] = empty_annos()
@@ -53,10 +62,7 @@ def test_write_read_predictions_round_trip(tmp_path):
 
 
 def test_missing_files(tmp_path):
-    lab = tmp_path / 'label'
-    lab.mkdir()
-    for f in ('000008', '000009'):
-        shutil.copy(os.path.join(DATA, '000008.txt'), lab / f'{f}.txt')
+    lab = _label_dir(tmp_path, ('000008', '000009'))
     _, dt = _perfect_008()
     write_predictions(tmp_path / 'pred', [dt], ['000008'])
     with pytest.warns(KittiEvalWarning, match='1 of 2 frames have no prediction file'):
@@ -73,10 +79,7 @@ def test_missing_files(tmp_path):
 
 
 def test_cli_folder_evaluation(tmp_path):
-    lab = tmp_path / 'label'
-    lab.mkdir()
-    for f in ('000008', '000009'):
-        shutil.copy(os.path.join(DATA, '000008.txt'), lab / f'{f}.txt')
+    lab = _label_dir(tmp_path, ('000008', '000009'))
     _, dt = _perfect_008()
     write_predictions(tmp_path / 'pred', [dt, dt], ['000008', '000009'])
     os.remove(tmp_path / 'pred' / '000009.txt')

@@ -171,18 +171,25 @@ def test_trainer_follows_the_iassd_order_of_operations(tmp_path):
     assert (tmp_path / 'checkpoint_epoch_2.pth').is_file()
 
 
-def test_gradient_accumulation_counts_optimizer_steps(tmp_path):
-    cfg = toy_cfg()
-    cfg.OPTIMIZATION.GRAD_ACCUMULATION = 2
+def _toy_trainer(tmp_path, cfg, scaler=None, guard=None):
+    """Toy dataset / loader / detector / optimizer, a Trainer over them and its scheduler (seeded with 0)."""
     torch.manual_seed(0)
     ds = ToyTrainDataset(cfg.DATA_CONFIG, TOY_CLASSES, training=True)
     loader, sampler = build_loader(ds, 4, shuffle=True, seed=3)
     model = ToyDetector(cfg.MODEL, 2)
     opt = build_optimizer(model, cfg.OPTIMIZATION)
-    tr = Trainer(model, opt, None, loader, sampler, cfg.OPTIMIZATION, toy_to_device, NanGuard(logger=LOG), cfg,
-                 str(tmp_path), LOG, progress=False)
-    assert tr.batches_per_epoch == 3 and tr.steps_per_epoch == 2     # (2 batches) + (1 batch)
+    tr = Trainer(model, opt, None, loader, sampler, cfg.OPTIMIZATION, toy_to_device,
+                 guard if guard is not None else NanGuard(logger=LOG), cfg, str(tmp_path), LOG, progress=False,
+                 scaler=scaler)
     tr.scheduler = build_scheduler(opt, cfg.OPTIMIZATION, tr.steps_per_epoch)
+    return tr, model
+
+
+def test_gradient_accumulation_counts_optimizer_steps(tmp_path):
+    cfg = toy_cfg()
+    cfg.OPTIMIZATION.GRAD_ACCUMULATION = 2
+    tr, model = _toy_trainer(tmp_path, cfg)
+    assert tr.batches_per_epoch == 3 and tr.steps_per_epoch == 2     # (2 batches) + (1 batch)
     assert tr.scheduler.total_steps == 6
     state, _ = tr.train(TrainState(), 3)
     assert state.it == 6 and int(model.global_step) == 9 and [h[0] for h in tr.history] == list(range(6))
@@ -192,16 +199,7 @@ def test_amp_grad_scaler_path_runs_and_is_checkpointed(tmp_path):
     """The AMP code path (scale -> unscale -> clip -> scaler.step -> update), exercised with torch's CPU
     GradScaler / float16 autocast; tools/train.py only offers --use_amp on CUDA."""
     from pdmssd.train.checkpoint import load_checkpoint_file
-    cfg = toy_cfg()
-    torch.manual_seed(0)
-    ds = ToyTrainDataset(cfg.DATA_CONFIG, TOY_CLASSES, training=True)
-    loader, sampler = build_loader(ds, 4, shuffle=True, seed=3)
-    model = ToyDetector(cfg.MODEL, 2)
-    opt = build_optimizer(model, cfg.OPTIMIZATION)
-    scaler = torch.amp.GradScaler('cpu', init_scale=2.0 ** 10)
-    tr = Trainer(model, opt, None, loader, sampler, cfg.OPTIMIZATION, toy_to_device, NanGuard(logger=LOG), cfg,
-                 str(tmp_path), LOG, progress=False, scaler=scaler)
-    tr.scheduler = build_scheduler(opt, cfg.OPTIMIZATION, tr.steps_per_epoch)
+    tr, model = _toy_trainer(tmp_path, toy_cfg(), scaler=torch.amp.GradScaler('cpu', init_scale=2.0 ** 10))
     before = model.box.weight.detach().clone()
     state, _ = tr.train(TrainState(), 3, max_iters=3)
     assert all(math.isfinite(h[1]) for h in tr.history) and not torch.equal(before, model.box.weight)
@@ -210,17 +208,9 @@ def test_amp_grad_scaler_path_runs_and_is_checkpointed(tmp_path):
 
 
 def test_amp_overflow_is_left_to_the_scaler_not_the_nan_guard(tmp_path):
-    cfg = toy_cfg()
-    torch.manual_seed(0)
-    ds = ToyTrainDataset(cfg.DATA_CONFIG, TOY_CLASSES, training=True)
-    loader, sampler = build_loader(ds, 4, shuffle=True, seed=3)
-    model = ToyDetector(cfg.MODEL, 2)
-    opt = build_optimizer(model, cfg.OPTIMIZATION)
     scaler = torch.amp.GradScaler('cpu', init_scale=2.0 ** 40)     # float16 gradients overflow at first
     guard = NanGuard('stop', logger=LOG)                             # would raise if it saw the overflow
-    tr = Trainer(model, opt, None, loader, sampler, cfg.OPTIMIZATION, toy_to_device, guard, cfg,
-                 str(tmp_path), LOG, progress=False, scaler=scaler)
-    tr.scheduler = build_scheduler(opt, cfg.OPTIMIZATION, tr.steps_per_epoch)
+    tr, _ = _toy_trainer(tmp_path, toy_cfg(), scaler=scaler, guard=guard)
     tr.train(TrainState(), 3, max_iters=6)
     stepped = [h[3] for h in tr.history]
     assert not stepped[0] and scaler.get_scale() < 2.0 ** 40 and guard.skipped_total == 0

@@ -106,8 +106,8 @@ def main(argv=None):
 
         def evaluate(path):
             ckpt = ckpt_utils.load_checkpoint_file(path, logger)
-            state = ckpt.get('model_state', ckpt) if isinstance(ckpt, dict) else ckpt
-            ckpt_utils.load_model_state(model, state, strict_shapes=True, logger=logger, source=path)
+            ckpt_utils.load_model_state(model, ckpt_utils.model_state_of(ckpt), strict_shapes=True, logger=logger,
+                                        source=path)
             epoch = _epoch_of(path, ckpt)
             out_dir = os.path.join(run, 'eval', f'epoch_{epoch}', split, args.eval_tag)
             logger.info(f'evaluating {path} (epoch {epoch}) -> {out_dir}')

@@ -154,7 +154,7 @@ def main(argv=None):
     from pdmssd.train.eval_loop import eval_one_epoch
     from pdmssd.train.nan_guard import NanGuard, NonFiniteLossError
     from pdmssd.train.optimization import build_optimizer, build_scheduler, total_batch_size
-    from pdmssd.train.train_loop import Trainer, TrainState
+    from pdmssd.train.train_loop import Trainer, TrainState, iters_per_epoch
 
     s = setup(args)
     cfg, rank, world, device, logger = s['cfg'], s['rank'], s['world'], s['device'], s['logger']
@@ -174,7 +174,7 @@ def main(argv=None):
 
         optimizer = build_optimizer(model, optim_cfg, world)
         batches = -(-sampler.per_rank // int(optim_cfg.BATCH_SIZE_PER_GPU))
-        steps_per_epoch = -(-batches // int(optim_cfg.GRAD_ACCUMULATION))
+        steps_per_epoch = iters_per_epoch(batches, optim_cfg.GRAD_ACCUMULATION)
         scheduler = build_scheduler(optimizer, optim_cfg, steps_per_epoch, world)
         scaler = torch.amp.GradScaler('cuda') if args.use_amp else None
         policy = 'stop' if args.stop_on_nan else optim_cfg.NAN_POLICY

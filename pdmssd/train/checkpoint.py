@@ -197,11 +197,16 @@ def load_model_state(model, state, strict_shapes=True, logger=None, source='chec
     return sorted(use), sorted(bad | set(missing))
 
 
+def model_state_of(ckpt):
+    """The model weights of a loaded checkpoint: its ``model_state``, or the file itself when it is a bare
+    state dict."""
+    return ckpt.get('model_state', ckpt) if isinstance(ckpt, dict) else ckpt
+
+
 def load_pretrained(model, path, logger=None):
     """``--pretrained_model``: load weights only, skipping tensors whose name/shape don't fit (logged)."""
     ckpt = load_checkpoint_file(path, logger)
-    state = ckpt.get('model_state', ckpt) if isinstance(ckpt, dict) else ckpt
-    return load_model_state(model, state, strict_shapes=False, logger=logger, source=path)
+    return load_model_state(model, model_state_of(ckpt), strict_shapes=False, logger=logger, source=path)
 
 
 def _flatten(d, prefix=''):

@@ -49,6 +49,11 @@ def init_dist_pytorch(backend=None, timeout_min=30):
     return dist.get_rank(), dist.get_world_size(), local_rank, device
 
 
+def collective_device():
+    """Where tensors for a collective must live: CUDA under NCCL, CPU under gloo."""
+    return 'cuda' if dist.get_backend() == 'nccl' else 'cpu'
+
+
 def barrier():
     if is_dist():
         dist.barrier()
@@ -73,8 +78,7 @@ def all_reduce_mean(values):
     if not is_dist() or not values:
         return values
     keys = sorted(values)
-    dev = 'cuda' if dist.get_backend() == 'nccl' else 'cpu'
-    t = torch.tensor([float(values[k]) for k in keys], dtype=torch.float64, device=dev)
+    t = torch.tensor([float(values[k]) for k in keys], dtype=torch.float64, device=collective_device())
     dist.all_reduce(t)
     t /= dist.get_world_size()
     return dict(zip(keys, t.tolist()))

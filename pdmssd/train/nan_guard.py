@@ -14,6 +14,8 @@ import math
 import numpy as np
 import torch
 
+from pdmssd.train import dist as dist_utils
+
 
 class NonFiniteLossError(RuntimeError):
     """Training stopped on a non-finite loss / gradient (the message names frames and terms)."""
@@ -86,9 +88,8 @@ class NanGuard:
 
     def _agree(self, local_ok):
         """All ranks agree (any rank bad -> all skip)."""
-        if torch.distributed.is_available() and torch.distributed.is_initialized():
-            dev = 'cuda' if torch.distributed.get_backend() == 'nccl' else 'cpu'
-            flag = torch.tensor([1.0 if local_ok else 0.0], device=dev)
+        if dist_utils.is_dist():
+            flag = torch.tensor([1.0 if local_ok else 0.0], device=dist_utils.collective_device())
             torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MIN)
             return bool(flag.item() > 0.5)
         return local_ok

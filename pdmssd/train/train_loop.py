@@ -170,7 +170,7 @@ class Trainer:
             if clip:
                 grad_norm = clip_grad_norm_(params, float(clip))
             else:
-                grads = [p.grad.detach().norm() for p in params if p.grad is not None]
+                grads = [p.grad.detach().norm() for p in params]
                 grad_norm = torch.stack(grads).norm() if grads else torch.zeros(())
             if self.scaler is not None:
                 # AMP: an inf/NaN gradient is the scaler's normal overflow signal (it skips the step and lowers the
@@ -194,8 +194,10 @@ class Trainer:
 
     def _log_step(self, it, loss, terms, lr, grad_norm, stepped, dt, data_time, epoch):
         self.history.append((it, loss, dict(terms), stepped))
-        if self.rank != 0:
+        log_line = it % self.log_interval == 0
+        if self.rank != 0 or (self.tb_log is None and not log_line):
             return
+        peak_mb = _peak_memory_mb(self.device)
         if self.tb_log is not None:
             self.tb_log.add_scalar('train/loss', loss, it)
             for k, v in terms.items():
@@ -208,12 +210,12 @@ class Trainer:
                 self.tb_log.add_scalar('train/grad_norm', float(grad_norm), it)
             self.tb_log.add_scalar('meta_data/iter_time_s', dt, it)
             self.tb_log.add_scalar('meta_data/data_time_s', data_time, it)
-            self.tb_log.add_scalar('meta_data/peak_memory_mb', _peak_memory_mb(self.device), it)
-        if it % self.log_interval == 0:
+            self.tb_log.add_scalar('meta_data/peak_memory_mb', peak_mb, it)
+        if log_line:
             gn = f'{float(grad_norm):.3f}' if grad_norm is not None else '-'
             term_str = ' '.join(f'{k}={v:.4g}' for k, v in terms.items())
             self.logger.info(f'epoch {epoch + 1} it {it}: loss={loss:.4f} lr={lr:.3e} grad_norm={gn} '
-                             f'time={dt:.2f}s data={data_time:.2f}s peak_mem={_peak_memory_mb(self.device):.0f}MB '
+                             f'time={dt:.2f}s data={data_time:.2f}s peak_mem={peak_mb:.0f}MB '
                              f'{"" if stepped else "[skipped] "}{term_str}')
 
     # ------------------------------------------------------------------------------------- epochs
@@ -238,8 +240,9 @@ class Trainer:
             return None
 
         while state.epoch < total_epochs:
-            if bound():
-                return self._stop(state, bound(), None)
+            reason = bound()
+            if reason:
+                return self._stop(state, reason, None)
             epoch = state.epoch
             self.sampler.set_epoch(epoch)
             self.sampler.set_start(state.batch_in_epoch * self.batch_size)

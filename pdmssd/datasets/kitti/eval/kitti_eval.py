@@ -12,6 +12,7 @@ See docs/evaluation.md for the metric keys and the breakdown semantics.
 import json
 import os
 import warnings
+from collections import Counter
 
 import numpy as np
 
@@ -81,7 +82,7 @@ def align_frames(gt_annos, dt_annos, frame_ids=None):
     dt_ids = [_frame_id(a) for a in dt_annos]
     if all(i is not None for i in gt_ids) and all(i is not None for i in dt_ids) and gt_annos:
         for side, ids in (('ground truth', gt_ids), ('predictions', dt_ids)):
-            dup = sorted({i for i in ids if ids.count(i) > 1}) if len(set(ids)) != len(ids) else []
+            dup = sorted(i for i, n in Counter(ids).items() if n > 1)
             if dup:
                 raise ValueError(f'duplicate frame ids in the {side}: {dup[:10]}')
         if gt_ids != dt_ids:

@@ -107,15 +107,20 @@ def _rot_inter(a, b, ca, cb, buf_a, buf_b):
 
 
 @njit(cache=True)
+def _work_buffers():
+    """Corner arrays of the two rectangles and the two clipping buffers of :func:`_rot_inter`.
+
+    Clipping adds at most one vertex per edge (4 -> 8); 32 leaves room for rounding noise.
+    """
+    return np.empty((4, 2)), np.empty((4, 2)), np.empty((32, 2)), np.empty((32, 2))
+
+
+@njit(cache=True)
 def _rot_inter_matrix(boxes, qboxes):
     n = boxes.shape[0]
     k = qboxes.shape[0]
     out = np.zeros((n, k), dtype=np.float64)
-    ca = np.empty((4, 2))
-    cb = np.empty((4, 2))
-    # clipping adds at most one vertex per edge (4 -> 8); 32 leaves room for rounding noise
-    buf_a = np.empty((32, 2))
-    buf_b = np.empty((32, 2))
+    ca, cb, buf_a, buf_b = _work_buffers()
     for i in range(n):
         for j in range(k):
             out[i, j] = _rot_inter(boxes[i], qboxes[j], ca, cb, buf_a, buf_b)
@@ -139,10 +144,7 @@ def _iou3d_matrix(boxes, qboxes):
     n = boxes.shape[0]
     k = qboxes.shape[0]
     out = np.zeros((n, k), dtype=np.float64)
-    ca = np.empty((4, 2))
-    cb = np.empty((4, 2))
-    buf_a = np.empty((32, 2))
-    buf_b = np.empty((32, 2))
+    ca, cb, buf_a, buf_b = _work_buffers()
     a = np.empty(5)
     b = np.empty(5)
     for i in range(n):

@@ -7,9 +7,11 @@
 import os
 import pickle
 import warnings
+from collections import Counter
 
 import numpy as np
 
+from .. import kitti_readers
 from ..kitti_label import empty_annos, read_label, write_label
 
 
@@ -120,9 +122,8 @@ def write_predictions(out_dir, dt_annos, frame_ids=None, score_thresh=None):
 
 def read_split(path):
     """Frame ids of an ImageSets split file (blank lines ignored; duplicates are an error)."""
-    with open(path) as f:
-        ids = [ln.strip() for ln in f if ln.strip()]
-    dup = sorted({i for i in ids if ids.count(i) > 1}) if len(set(ids)) != len(ids) else []
+    ids = kitti_readers.read_split(path)
+    dup = sorted(i for i, n in Counter(ids).items() if n > 1)
     if dup:
         raise ValueError(f'{path}: duplicate frame ids {dup[:10]}')
     if not ids:

@@ -9,6 +9,8 @@ import math
 
 import numpy as np
 
+from pdmssd.utils.box_utils import boxes3d_to_corners3d_kitti_camera
+
 from ..kitti_label import empty_annos
 
 _F, _CU, _CV, _W, _H = 721.5, 609.6, 172.9, 1242, 375
@@ -20,15 +22,9 @@ _CLASSES = {'Car': (0.68, 3.9, 1.53, 1.63), 'Pedestrian': (0.14, 0.8, 1.76, 0.66
 
 def project_bbox(loc, dims, ry):
     """Image box of a camera box, clipped to the image. Returns (bbox (4,), truncation, visible)."""
-    l, h, w = dims
-    xs = np.array([l, l, -l, -l, l, l, -l, -l]) / 2
-    ys = np.array([0, 0, 0, 0, -h, -h, -h, -h])
-    zs = np.array([w, -w, -w, w, w, -w, -w, w]) / 2
-    c, s = math.cos(ry), math.sin(ry)
-    x = xs * c + zs * s + loc[0]
-    y = ys + loc[1]
-    z = -xs * s + zs * c + loc[2]
-    z = np.maximum(z, 0.1)
+    corners = boxes3d_to_corners3d_kitti_camera(np.array([[*loc, *dims, ry]], np.float64))[0]
+    x, y = corners[:, 0], corners[:, 1]
+    z = np.maximum(corners[:, 2], 0.1)
     u = _F * x / z + _CU
     v = _F * y / z + _CV
     raw = np.array([u.min(), v.min(), u.max(), v.max()])
