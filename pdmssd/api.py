@@ -84,12 +84,12 @@ class Detector:
 
     def __init__(self, cfg_file=None, ckpt=None, device='cpu', set_list=None, score_thresh=None):
         from pdmssd.models import build_detector
-        from pdmssd.train.checkpoint import load_checkpoint_file, load_model_state
+        from pdmssd.train.checkpoint import load_checkpoint_file, load_model_state, model_state_of
         self.device = self._check_device(device)
         state = ckpt_cfg = None
         if ckpt is not None:
             blob = load_checkpoint_file(os.fspath(ckpt))
-            state = blob.get('model_state', blob) if isinstance(blob, dict) else None
+            state = model_state_of(blob)
             if not isinstance(state, dict):
                 raise ValueError(f'{ckpt}: not a pdmssd checkpoint (no model_state dict)')
             ckpt_cfg = blob.get('cfg') if isinstance(blob, dict) else None
