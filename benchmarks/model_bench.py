@@ -1,26 +1,33 @@
-"""Model benchmark: parameters, FLOPs and per-stage median latency of one or more detector configs, side by side.
+"""Model benchmark: inference latency against the machine's FLOP floor, batch / thread / input-size scaling and
+training throughput, side by side in one run; writes docs/performance.md.
 
-    python benchmarks/model_bench.py cfgs/kitti_models/ia_ssd.yaml cfgs/kitti_models/pdm_ssd_aux.yaml \
-        cfgs/kitti_models/pdm_ssd.yaml [--quick] [--points 16384] [--repeats 10] [--threads 1] [--device cpu]
+    python benchmarks/model_bench.py                       # full run (several minutes), writes docs/performance.md
+    python benchmarks/model_bench.py --quick --out /tmp/p.md cfgs/kitti_models/ia_ssd_cpu.yaml   # smoke run
 
-Input: one deterministic synthetic frame (batch 1) of ``--points`` points (object surfaces on a ground plane, with
-intensity), the same frame for every config. Models run in eval mode under ``torch.no_grad``.
+Input: deterministic synthetic frames (~30 box-shaped objects on a ground plane, KITTI-like extent, with GT boxes
+for training), the same frames for every config. Random weights with non-trivial BatchNorm statistics.
 
-Latency: wall time of every stage measured with forward pre/post hooks (``time.perf_counter``; CUDA is synchronised
-in the hooks): each backbone layer (SA0.., Vote), every other top-level module (neck, point_head), post-processing,
-and "backbone other" (input split and bookkeeping = time in the backbone's encode/vote/aggregate minus its
-layers). One warm-up run per config, then ``--repeats`` runs interleaved across the configs (so that load changes on
-a shared machine hit all of them alike); medians are reported. ``total`` is the whole ``model(batch_dict)`` call.
+Sections (each interleaves its variants run by run, so that load drifts on a shared machine hit all alike;
+medians are reported):
+  * machine: fp32 ``matmul`` 2048 x 2048 rate at each thread count, measured in this run;
+  * inference, batch 1: the reference path (unfused model, channels-first shared MLPs = the code before the
+    inference path) and the inference path (``fuse_for_inference``: BatchNorm folded, rows layout, fused
+    linear+ReLU); latency, latency / FLOP floor (floor = the model's dense FLOPs / matmul rate) and max |delta|
+    of boxes and scores between the two;
+  * per-stage latency of the inference path (forward hooks);
+  * throughput at batch 4, and latency versus input size (4096 / 16384 / 65536 points);
+  * training step (forward + backward + AdamW step) frames/s, reference layout vs rows layout.
 
-FLOPs: ``torch.utils.flop_counter.FlopCounterMode`` over one forward pass counts the dense aten ops (convolutions,
-linear layers, matmuls; 1 multiply-add = 2 FLOPs). The point ops outside aten (FPS, ball query, grouping) are not
-in that count; they are estimated separately as ``ops_est``: D-FPS ~ 9 * N * npoint (3 sub, 3 mul, 2 add, 1 min per
-point and step), ball query ~ 8 * N * M per radius (distance + compare), both counted from the layer shapes seen at
-run time.
+FLOPs: ``torch.utils.flop_counter.FlopCounterMode`` over one forward pass counts the dense aten ops (1 multiply-add
+= 2 FLOPs). "dense GFLOPs" is the model's (reference path); the inference path executes fewer (its first MLP layer
+of each scale transforms the N source points instead of the M*K grouped copies), shown as "executed GFLOPs".
+The point ops outside aten (FPS, ball query, grouping) are not in either count.
 """
 import argparse
 import copy
+import datetime
 import os
+import platform
 import statistics
 import sys
 import time
@@ -33,14 +40,24 @@ sys.path.insert(0, ROOT)
 
 from pdmssd.config import load_config  # noqa: E402
 import pdmssd.models as M  # noqa: E402
+from pdmssd.models.model_utils import pointwise  # noqa: E402
+from pdmssd.models.model_utils.fuse import fuse_for_inference  # noqa: E402
+
+SHIPPED = ['ia_ssd', 'pdm_ssd_aux', 'pdm_ssd']
+CPU_SIZED = ['ia_ssd_cpu', 'pdm_ssd_cpu']
 
 
-def synthetic_frame(n_points, seed=0):
-    """(n, 5) points [0, x, y, z, intensity]: ~30 box-shaped objects on a ground plane, KITTI-like extent."""
+def cfg_path(name):
+    return name if name.endswith('.yaml') else os.path.join(ROOT, f'cfgs/kitti_models/{name}.yaml')
+
+
+# ------------------------------------------------------------------------------------------------ inputs
+def synthetic_scene(n_points, seed=0):
+    """(n, 5) points [0, x, y, z, intensity] and (n_obj, 8) GT boxes [x, y, z, dx, dy, dz, heading, class]."""
     rng = np.random.default_rng(seed)
     n_obj = 30
     per = n_points // 3 // n_obj
-    parts = []
+    parts, boxes = [], []
     for _ in range(n_obj):
         c = rng.uniform([3, -30, -1.0], [65, 30, -0.6])
         size = rng.uniform([0.6, 0.5, 1.4], [4.5, 1.9, 1.8])
@@ -49,11 +66,19 @@ def synthetic_frame(n_points, seed=0):
         for f, (axis, v) in enumerate([(0, 0.5), (0, -0.5), (1, 0.5), (1, -0.5), (2, 0.5)]):
             u[face == f, axis] = v
         parts.append(c + u * size)
+        label = 1 if size[0] > 2.5 else (2 if size[0] < 1.2 else 3)
+        boxes.append([*c, *size, 0.0, label])
     n_ground = n_points - per * n_obj
     parts.append(rng.uniform([0, -40, -1.75], [70.4, 40, -1.6], (n_ground, 3)))
     xyz = np.concatenate(parts)[rng.permutation(n_points)]
     inten = rng.uniform(0, 1, (n_points, 1))
-    return np.concatenate([np.zeros((n_points, 1)), xyz, inten], 1).astype(np.float32)
+    points = np.concatenate([np.zeros((n_points, 1)), xyz, inten], 1).astype(np.float32)
+    return points, np.array(boxes, dtype=np.float32)
+
+
+def synthetic_frame(n_points, seed=0):
+    """Points of :func:`synthetic_scene`."""
+    return synthetic_scene(n_points, seed)[0]
 
 
 def num_point_features(cfg):
@@ -62,20 +87,104 @@ def num_point_features(cfg):
     return len(used) if used else 4
 
 
-class StageTimer:
-    """Forward hooks recording the wall time of named modules (one list of seconds per name)."""
+def make_batch(n_points, batch_size, n_feat, with_boxes=False):
+    """batch_dict of ``batch_size`` synthetic frames (seeds 0..B-1)."""
+    pts, gts = [], []
+    for b in range(batch_size):
+        p, g = synthetic_scene(n_points, seed=b)
+        p[:, 0] = b
+        pts.append(p[:, :1 + n_feat])
+        gts.append(g)
+    batch = {'points': torch.from_numpy(np.concatenate(pts)), 'batch_size': batch_size,
+             'frame_id': np.array([f'bench{b}' for b in range(batch_size)])}
+    if with_boxes:
+        batch['gt_boxes'] = torch.from_numpy(np.stack(gts))
+    return batch
 
-    def __init__(self, device):
-        self.sync = torch.cuda.synchronize if device.type == 'cuda' else (lambda: None)
+
+def build(name, seed=0):
+    """Model of config ``name`` with random weights and non-trivial BatchNorm statistics (so that folding them
+    is exercised), in eval mode. Returns (model, cfg, n_feat)."""
+    cfg = load_config(cfg_path(name))
+    n_feat = num_point_features(cfg)
+    torch.manual_seed(seed)
+    model = M.build_detector(cfg.MODEL, len(cfg.CLASS_NAMES), num_point_features=n_feat,
+                             class_names=list(cfg.CLASS_NAMES),
+                             point_cloud_range=cfg.DATA_CONFIG.get('POINT_CLOUD_RANGE', None))
+    g = torch.Generator().manual_seed(seed)
+    for m in model.modules():
+        if isinstance(m, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
+            m.running_mean.copy_(torch.rand(m.num_features, generator=g) * 0.2 - 0.1)
+            m.running_var.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+    return model.eval(), cfg, n_feat
+
+
+# ------------------------------------------------------------------------------------------------ measuring
+def matmul_gflops(repeats=5, n=2048):
+    """fp32 n x n matmul rate (GFLOP/s, median) at the current torch thread count."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        a @ b
+        ts.append(time.perf_counter() - t0)
+    return 2 * n ** 3 / statistics.median(ts) / 1e9
+
+
+def dense_flops(model, batch, layout):
+    from torch.utils.flop_counter import FlopCounterMode
+    counter = FlopCounterMode(display=False)
+    with counter, torch.no_grad(), pointwise.use_layout(layout):
+        model(copy.copy(batch))
+    return counter.get_total_flops()
+
+
+def interleaved(fns, repeats, warmup=1):
+    """Run every callable of ``fns`` (name -> fn) ``warmup`` times, then ``repeats`` rounds, one call of each per
+    round. Returns name -> median seconds."""
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    times = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t0)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def predictor(model, batch, layout):
+    def run():
+        with torch.no_grad(), pointwise.use_layout(layout):
+            return model(copy.copy(batch))[0]
+    return run
+
+
+def max_delta(ref, new):
+    """Max |delta| of boxes and scores over all frames; None where the detection counts differ."""
+    db = ds = 0.0
+    for a, b in zip(ref, new):
+        if a['pred_boxes'].shape != b['pred_boxes'].shape or not torch.equal(a['pred_labels'], b['pred_labels']):
+            return None, None
+        if a['pred_boxes'].numel():
+            db = max(db, (a['pred_boxes'] - b['pred_boxes']).abs().max().item())
+            ds = max(ds, (a['pred_scores'] - b['pred_scores']).abs().max().item())
+    return db, ds
+
+
+class StageTimer:
+    """Forward hooks recording the wall time of named modules / wrapped methods (one list of seconds per name)."""
+
+    def __init__(self):
         self.times, self._t0, self.handles = {}, {}, []
 
     def add(self, name, module):
         def pre(_m, _inp):
-            self.sync()
             self._t0[name] = time.perf_counter()
 
         def post(_m, _inp, _out):
-            self.sync()
             self.times.setdefault(name, []).append(time.perf_counter() - self._t0[name])
         self.handles += [module.register_forward_pre_hook(pre), module.register_forward_hook(post)]
 
@@ -83,142 +192,254 @@ class StageTimer:
         fn = getattr(obj, attr)
 
         def timed(*a, **kw):
-            self.sync()
             t0 = time.perf_counter()
             out = fn(*a, **kw)
-            self.sync()
             self.times.setdefault(name, []).append(time.perf_counter() - t0)
             return out
         setattr(obj, attr, timed)
 
-    def reset(self):
-        self.times = {}
+
+def stage_times(model, batch, repeats):
+    """Median ms per stage of the inference path: each backbone layer, neck, head, post-processing."""
+    model = copy.deepcopy(model)
+    timer = StageTimer()
+    bb = model.backbone_3d
+    layers = getattr(bb, 'SA_modules', None) or getattr(bb, 'layers')
+    for k, layer in enumerate(layers):
+        timer.add('Vote' if type(layer).__name__ == 'VoteLayer' else f'SA{k}', layer)
+    for name, module in model.named_children():
+        if module is not bb:
+            timer.add(name, module)
+    timer.wrap('post_processing', model, 'post_processing')
+    run = predictor(model, batch, 'rows')
+    run()
+    timer.times = {}
+    for _ in range(repeats):
+        run()
+    return {k: statistics.median(v) * 1e3 for k, v in timer.times.items()}
 
 
-def ops_flops_estimate(model, batch):
-    """FPS and ball-query FLOP estimate from the shapes seen in one forward (see the module docstring)."""
-    from pdmssd import ops
-    total = [0.0]
-    orig_fps, orig_bq = ops.furthest_point_sample, ops.ball_query
+def train_points(cfg):
+    """Points per training frame of the config's ``sample_points`` processor (16384 when it has none)."""
+    for proc in cfg.DATA_CONFIG.get('DATA_PROCESSOR', []):
+        if proc.get('NAME') == 'sample_points':
+            n = proc.NUM_POINTS
+            return int(n['train'] if isinstance(n, dict) else n)
+    return 16384
 
-    def fps(xyz, npoint):
-        total[0] += 9.0 * xyz.shape[0] * xyz.shape[1] * npoint
-        return orig_fps(xyz, npoint)
 
-    def bq(radius, nsample, xyz, new_xyz, *a, **kw):
-        total[0] += 8.0 * xyz.shape[0] * xyz.shape[1] * new_xyz.shape[1]
-        return orig_bq(radius, nsample, xyz, new_xyz, *a, **kw)
-    ops.furthest_point_sample, ops.ball_query = fps, bq
+def train_stepper(name, n_points, batch_size, layout):
+    """One training step (forward + backward + AdamW) of config ``name`` on ``layout``."""
+    model, cfg, n_feat = build(name)
+    model.train()
+    batch = make_batch(n_points, batch_size, n_feat, with_boxes=True)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+
+    def step():
+        with pointwise.use_layout(layout):
+            ret, _, _ = model(copy.copy(batch))
+            opt.zero_grad(set_to_none=True)
+            ret['loss'].backward()
+            opt.step()
+    return step
+
+
+# ------------------------------------------------------------------------------------------------ sections
+def bench_inference(configs, threads_list, points, repeats):
+    rows = []
+    for threads in threads_list:
+        torch.set_num_threads(threads)
+        rate = matmul_gflops()
+        fns, meta = {}, {}
+        for name in configs:
+            model, cfg, n_feat = build(name)
+            batch = make_batch(points, 1, n_feat)
+            fused = fuse_for_inference(model)
+            ref_run, new_run = predictor(model, batch, 'channels_first'), predictor(fused, batch, 'rows')
+            db, ds = max_delta(ref_run(), new_run())
+            meta[name] = dict(dense=dense_flops(model, batch, 'channels_first') / 1e9,
+                              executed=dense_flops(fused, batch, 'rows') / 1e9, db=db, ds=ds)
+            fns[(name, 'ref')], fns[(name, 'new')] = ref_run, new_run
+        med = interleaved(fns, repeats)
+        for name in configs:
+            m = meta[name]
+            floor = m['dense'] / rate
+            rows.append(dict(config=name, threads=threads, rate=rate, dense=m['dense'], executed=m['executed'],
+                             ref_ms=med[(name, 'ref')] * 1e3, new_ms=med[(name, 'new')] * 1e3,
+                             ref_x=med[(name, 'ref')] / floor, new_x=med[(name, 'new')] / floor,
+                             db=m['db'], ds=m['ds']))
+    return rows
+
+
+def bench_batch(configs, threads_list, points, repeats, batch_size):
+    rows = []
+    for threads in threads_list:
+        torch.set_num_threads(threads)
+        fns = {}
+        for name in configs:
+            model, cfg, n_feat = build(name)
+            fused = fuse_for_inference(model)
+            fns[(name, 1)] = predictor(fused, make_batch(points, 1, n_feat), 'rows')
+            fns[(name, batch_size)] = predictor(fused, make_batch(points, batch_size, n_feat), 'rows')
+        med = interleaved(fns, repeats)
+        for name in configs:
+            rows.append(dict(config=name, threads=threads, b1_ms=med[(name, 1)] * 1e3,
+                             bn_fps=batch_size / med[(name, batch_size)], b1_fps=1 / med[(name, 1)]))
+    return rows
+
+
+def bench_sizes(configs, threads, sizes, repeats):
+    torch.set_num_threads(threads)
+    fns = {}
+    for name in configs:
+        model, cfg, n_feat = build(name)
+        fused = fuse_for_inference(model)
+        for n in sizes:
+            fns[(name, n)] = predictor(fused, make_batch(n, 1, n_feat), 'rows')
+    med = interleaved(fns, repeats)
+    return {name: {n: med[(name, n)] * 1e3 for n in sizes} for name in configs}
+
+
+def bench_train(configs, threads, batch_size, steps, quick_points=None):
+    torch.set_num_threads(threads)
+    fns, pts = {}, {}
+    for name in configs:
+        n = quick_points or train_points(load_config(cfg_path(name)))
+        pts[name] = n
+        for layout in ('channels_first', 'rows'):
+            fns[(name, layout)] = train_stepper(name, n, batch_size, layout)
+    med = interleaved(fns, steps)
+    return [dict(config=name, points=pts[name], ref_fps=batch_size / med[(name, 'channels_first')],
+                 new_fps=batch_size / med[(name, 'rows')]) for name in configs]
+
+
+# ------------------------------------------------------------------------------------------------ report
+def machine_line():
+    cpu = platform.processor() or platform.machine()
     try:
-        with torch.no_grad():
-            model(copy.copy(batch))
-    finally:
-        ops.furthest_point_sample, ops.ball_query = orig_fps, orig_bq
-    return total[0]
+        with open('/proc/cpuinfo') as f:
+            names = [ln.split(':', 1)[1].strip() for ln in f if ln.startswith('model name')]
+        cpu = names[0] if names else cpu
+    except OSError:
+        pass
+    from pdmssd import ops
+    cap = torch.backends.cpu.get_cpu_capability() if hasattr(torch.backends, 'cpu') else '?'
+    return (f'{cpu}, {os.cpu_count()} logical cores, ISA {cap}; torch {torch.__version__}, ops backend '
+            f'{ops.BACKEND}; python {platform.python_version()}')
 
 
-def dense_flops(model, batch):
-    from torch.utils.flop_counter import FlopCounterMode
-    counter = FlopCounterMode(display=False)
-    with counter, torch.no_grad():
-        model(copy.copy(batch))
-    return counter.get_total_flops()
+def fmt_delta(v):
+    return 'count differs' if v is None else f'{v:.1e}'
 
 
-class ConfigBench:
-    """One config: model, input, FLOP counts and stage hooks. ``run()`` times one forward pass."""
-
-    def __init__(self, path, points, device):
-        cfg = load_config(path)
-        n_feat = num_point_features(cfg)
-        self.model = M.build_detector(cfg.MODEL, len(cfg.CLASS_NAMES), num_point_features=n_feat,
-                                      class_names=list(cfg.CLASS_NAMES),
-                                      point_cloud_range=cfg.DATA_CONFIG.get('POINT_CLOUD_RANGE', None))
-        self.model = self.model.to(device).eval()
-        self.batch = {'points': torch.from_numpy(points[:, :1 + n_feat]).to(device), 'batch_size': 1,
-                      'frame_id': np.array(['bench'])}
-        self.res = {'params': sum(p.numel() for p in self.model.parameters() if p.requires_grad),
-                    'dense_gflops': dense_flops(self.model, self.batch) / 1e9,
-                    'ops_gflops': ops_flops_estimate(self.model, self.batch) / 1e9}
-        self.timer = StageTimer(device)
-        self.bb = getattr(self.model, 'backbone_3d', None)
-        if self.bb is not None:
-            # PDM-SSD calls encode/vote/aggregate directly, so the backbone is timed through those three methods.
-            for stage in ('encode', 'vote', 'aggregate'):
-                self.timer.wrap(f'_bb_{stage}', self.bb, stage)
-            for k, layer in enumerate(self.bb.layers):
-                self.timer.add('Vote' if type(layer).__name__ == 'VoteLayer' else f'SA{k}', layer)
-        for name, module in self.model.named_children():
-            if module is not self.bb:
-                self.timer.add(name, module)
-        self.timer.wrap('post_processing', self.model, 'post_processing')
-        self.totals = []
-
-    def run(self):
-        with torch.no_grad():
-            t0 = time.perf_counter()
-            self.model(copy.copy(self.batch))
-            self.timer.sync()
-            self.totals.append(time.perf_counter() - t0)
-
-    def reset(self):
-        self.timer.reset()
-        self.totals = []
-
-    def result(self):
-        times = dict(self.timer.times)
-        if self.bb is not None:  # per run: backbone total minus its layers, then the median
-            layers = [k for k in times if k.startswith('SA') or k == 'Vote']
-            parts = [times.pop(f'_bb_{stage}') for stage in ('encode', 'vote', 'aggregate')]
-            whole = [sum(run) for run in zip(*parts)]
-            times['backbone other'] = [w - sum(times[k][i] for k in layers) for i, w in enumerate(whole)]
-        med = {k: statistics.median(v) * 1e3 for k, v in times.items()}
-        med['total'] = statistics.median(self.totals) * 1e3
-        return dict(self.res, ms=med)
+def report(args, inf, batch, sizes, train, stages):
+    L = ['# Performance', '',
+         '_Written by `benchmarks/model_bench.py`; do not edit by hand._', '',
+         f'- machine: {machine_line()}',
+         f'- date: {datetime.datetime.now().strftime("%Y-%m-%d %H:%M")}',
+         f'- command: `python benchmarks/model_bench.py {" ".join(args.argv)}`'.replace('  ', ' ').rstrip(),
+         f'- input: synthetic frames of {args.points} points (batch 1 unless stated), random weights, '
+         f'{args.repeats} timed runs per variant (median), variants interleaved', '',
+         '## Inference, batch 1', '',
+         '*reference* = unfused model, channels-first shared MLPs (the code before the inference path); '
+         '*inference* = `fuse_for_inference` (BatchNorm folded, rows layout, fused linear+ReLU), what '
+         '`tools/test.py`, the API and the demo run. Floor = dense GFLOPs / measured matmul rate.', '',
+         '| config | threads | matmul GFLOP/s | dense GFLOPs | executed GFLOPs | reference ms | inference ms | '
+         'reference / floor | inference / floor | speed-up | max abs delta boxes | scores |',
+         '|---|---|---|---|---|---|---|---|---|---|---|---|']
+    for r in inf:
+        L.append(f'| {r["config"]} | {r["threads"]} | {r["rate"]:.0f} | {r["dense"]:.2f} | {r["executed"]:.2f} | '
+                 f'{r["ref_ms"]:.0f} | {r["new_ms"]:.0f} | {r["ref_x"]:.2f}x | {r["new_x"]:.2f}x | '
+                 f'{r["ref_ms"] / r["new_ms"]:.2f}x | {fmt_delta(r["db"])} | {fmt_delta(r["ds"])} |')
+    top = max(r['threads'] for r in inf)
+    checks = [r for r in inf if r['threads'] == top]
+    L += ['', f'Target (inference / floor <= 1.5x at {top} threads): ' + ', '.join(
+        f'{r["config"]} {r["new_x"]:.2f}x {"met" if r["new_x"] <= 1.5 else "NOT met"}' for r in checks), '']
+    if stages:
+        names = list(stages)
+        keys = []
+        for s in stages.values():
+            keys += [k for k in s if k not in keys]
+        L += [f'## Inference path per stage, batch 1, {top} threads [ms]', '',
+              '| stage | ' + ' | '.join(names) + ' |', '|---|' + '---|' * len(names)]
+        for k in keys:
+            L.append(f'| {k} | ' + ' | '.join(f'{stages[n][k]:.1f}' if k in stages[n] else '-' for n in names) + ' |')
+        L.append('')
+    if batch:
+        bs = args.batch
+        L += [f'## Batch and threads (inference path)', '',
+              f'| config | threads | batch 1 ms | batch 1 frames/s | batch {bs} frames/s |', '|---|---|---|---|---|']
+        for r in batch:
+            L.append(f'| {r["config"]} | {r["threads"]} | {r["b1_ms"]:.0f} | {r["b1_fps"]:.2f} | {r["bn_fps"]:.2f} |')
+        L.append('')
+    if sizes:
+        ns = sorted(next(iter(sizes.values())))
+        L += [f'## Input size (inference path, batch 1, {top} threads) [ms]', '',
+              '| config | ' + ' | '.join(f'{n} pts' for n in ns) + ' |', '|---|' + '---|' * len(ns)]
+        for name, d in sizes.items():
+            L.append(f'| {name} | ' + ' | '.join(f'{d[n]:.0f}' for n in ns) + ' |')
+        L.append('')
+    if train:
+        L += [f'## Training step (forward + backward + AdamW), batch {args.train_batch}, {top} threads', '',
+              'Points per frame: the config\'s training NUM_POINTS. *reference* = channels-first shared MLPs; '
+              '*rows* = the rows layout the model trains with now (same parameters, same maths).', '',
+              '| config | points | reference frames/s | rows frames/s | speed-up |', '|---|---|---|---|---|']
+        for r in train:
+            L.append(f'| {r["config"]} | {r["points"]} | {r["ref_fps"]:.2f} | {r["new_fps"]:.2f} | '
+                     f'{r["new_fps"] / r["ref_fps"]:.2f}x |')
+        L.append('')
+    return '\n'.join(L) + '\n'
 
 
 def main(argv=None):
+    argv = list(sys.argv[1:] if argv is None else argv)
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
-    ap.add_argument('configs', nargs='*', default=[os.path.join(ROOT, f'cfgs/kitti_models/{n}.yaml')
-                                                   for n in ('ia_ssd', 'pdm_ssd_aux', 'pdm_ssd')])
-    ap.add_argument('--points', type=int, default=16384, help='points in the frame (default 16384)')
-    ap.add_argument('--repeats', type=int, default=10, help='timed runs per config (median reported)')
-    ap.add_argument('--quick', action='store_true', help='3 timed runs (smoke test of the script)')
-    ap.add_argument('--threads', type=int, default=None, help='torch intra-op threads (default: torch default)')
-    ap.add_argument('--device', default='cpu')
+    ap.add_argument('configs', nargs='*', default=SHIPPED, help='inference configs (names or yaml paths)')
+    ap.add_argument('--train-configs', nargs='*', default=None, help='training configs (default: shipped + CPU-sized)')
+    ap.add_argument('--points', type=int, default=16384)
+    ap.add_argument('--repeats', type=int, default=7)
+    ap.add_argument('--threads', type=int, nargs='*', default=[1, 2])
+    ap.add_argument('--batch', type=int, default=4, help='throughput batch size')
+    ap.add_argument('--sizes', type=int, nargs='*', default=[4096, 16384, 65536])
+    ap.add_argument('--train-batch', type=int, default=2)
+    ap.add_argument('--train-steps', type=int, default=3)
+    ap.add_argument('--quick', action='store_true', help='1 run per variant, 1 thread, one size, 1 training step, '
+                    'training at --points (smoke test of the script)')
+    ap.add_argument('--out', default=os.path.join(ROOT, 'docs', 'performance.md'))
     args = ap.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    repeats = 3 if args.quick else args.repeats
-    device = torch.device(args.device)
-    from pdmssd import ops
-    points = synthetic_frame(args.points)
-    print(f'model_bench: batch 1, {args.points} points, {repeats} timed runs (median), device {device}, '
-          f'ops backend {ops.BACKEND}, torch threads {torch.get_num_threads()}')
-    benches = {os.path.basename(p): ConfigBench(p, points, device) for p in args.configs}
-    for b in benches.values():  # warm-up
-        b.run()
-        b.reset()
-    for _ in range(repeats):  # interleaved, so that machine load drifts hit every config alike
-        for b in benches.values():
-            b.run()
-    results = {name: b.result() for name, b in benches.items()}
-    names = list(results)
-    stages = []
-    for r in results.values():
-        stages += [s for s in r['ms'] if s not in stages and s != 'total']
-    stages.append('total')
-    w = max(14, *(len(n) for n in names))
-    line = lambda label, vals: print(f'{label:<20}' + ''.join(f'{v:>{w + 2}}' for v in vals))  # noqa: E731
-    line('', names)
-    line('params', [f'{r["params"]:,}' for r in results.values()])
-    line('GFLOPs dense', [f'{r["dense_gflops"]:.2f}' for r in results.values()])
-    line('GFLOPs ops_est', [f'{r["ops_gflops"]:.2f}' for r in results.values()])
-    for s in stages:
-        line(f'{s} [ms]', [f'{r["ms"][s]:.1f}' if s in r['ms'] else '-' for r in results.values()])
-    base = results[names[0]]['ms']['total']
-    line('total / first', [f'{r["ms"]["total"] / base:.2f}x' for r in results.values()])
-    return results
+    args.argv = argv
+    configs = list(args.configs)
+    train_configs = args.train_configs if args.train_configs is not None else \
+        (configs if args.quick else SHIPPED + CPU_SIZED)
+    quick_points = None
+    if args.quick:
+        args.repeats, args.threads, args.sizes, args.train_steps = 1, args.threads[:1], [args.points], 1
+        quick_points = args.points
+    top = max(args.threads)
+    print(f'model_bench: {machine_line()}')
+    inf = bench_inference(configs, args.threads, args.points, args.repeats)
+    for r in inf:
+        print(f'  {r["config"]:<14} {r["threads"]} thr  matmul {r["rate"]:.0f} GFLOP/s  dense {r["dense"]:.2f} '
+              f'GFLOP  reference {r["ref_ms"]:.0f} ms ({r["ref_x"]:.2f}x floor)  inference {r["new_ms"]:.0f} ms '
+              f'({r["new_x"]:.2f}x floor)  max|d| boxes {fmt_delta(r["db"])} scores {fmt_delta(r["ds"])}')
+    torch.set_num_threads(top)
+    stages = {}
+    for name in configs:
+        model, cfg, n_feat = build(name)
+        stages[name] = stage_times(fuse_for_inference(model), make_batch(args.points, 1, n_feat), args.repeats)
+    batch = bench_batch(configs, args.threads, args.points, args.repeats, args.batch)
+    sizes = bench_sizes(configs, top, args.sizes, args.repeats)
+    train = bench_train(train_configs, top, args.train_batch, args.train_steps, quick_points) if train_configs else []
+    for r in train:
+        print(f'  train {r["config"]:<14} {r["points"]} pts  reference {r["ref_fps"]:.2f} frames/s  rows '
+              f'{r["new_fps"]:.2f} frames/s  ({r["new_fps"] / r["ref_fps"]:.2f}x)')
+    text = report(args, inf, batch, sizes, train, stages)
+    if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, 'w') as f:
+            f.write(text)
+        print(f'wrote {args.out}')
+    return dict(inference=inf, batch=batch, sizes=sizes, train=train, stages=stages)
 
 
 if __name__ == '__main__':

@@ -72,18 +72,23 @@ class Detector:
 
     Args:
         cfg_file: model YAML (``cfgs/kitti_models/*.yaml``). None: use the config stored in ``ckpt``.
-        ckpt: checkpoint written by ``tools/train.py`` (``model_state``; a bare state dict works too).
+        ckpt: checkpoint written by ``tools/train.py`` or by OpenPCDet (``model_state``; a bare state dict works
+            too).
             None: random initial weights (for tests / smoke runs), with a warning.
         device: ``'cpu'``, ``'cuda'`` or ``'cuda:N'``.
         set_list: ``--set`` style overrides, e.g. ``['MODEL.POST_PROCESSING.SCORE_THRESH', '0.3']``.
         score_thresh: extra score threshold applied after the model's post-processing (None: keep all).
+        fuse: predict with ``fuse_for_inference(model)`` (BatchNorm folded into the weights: same predictions up
+            to float rounding, faster); False = run the model as trained.
 
-    Attributes: ``cfg``, ``model`` (eval mode), ``class_names``, ``point_cloud_range`` (6,) float32,
+    Attributes: ``cfg``, ``model`` (eval mode, as trained), ``inference_model`` (what predicts: the fused copy, or
+    ``model`` itself with ``fuse=False``), ``class_names``, ``point_cloud_range`` (6,) float32,
     ``num_point_features``, ``src_num_features`` (columns an input array should have).
     """
 
-    def __init__(self, cfg_file=None, ckpt=None, device='cpu', set_list=None, score_thresh=None):
+    def __init__(self, cfg_file=None, ckpt=None, device='cpu', set_list=None, score_thresh=None, fuse=True):
         from pdmssd.models import build_detector
+        from pdmssd.models.model_utils.fuse import fuse_for_inference
         from pdmssd.train.checkpoint import load_checkpoint_file, load_model_state, model_state_of
         self.device = self._check_device(device)
         state = ckpt_cfg = None
@@ -91,7 +96,7 @@ class Detector:
             blob = load_checkpoint_file(os.fspath(ckpt))
             state = model_state_of(blob)
             if not isinstance(state, dict):
-                raise ValueError(f'{ckpt}: not a pdmssd checkpoint (no model_state dict)')
+                raise ValueError(f'{ckpt}: not a checkpoint (no model_state dict)')
             ckpt_cfg = blob.get('cfg') if isinstance(blob, dict) else None
         if cfg_file is not None:
             self.cfg = load_config(os.fspath(cfg_file), set_list)
@@ -101,7 +106,8 @@ class Detector:
                 from pdmssd.config import apply_set_list
                 self.cfg = resolve_config(apply_set_list(self.cfg, set_list))
         else:
-            raise ConfigError('Detector: give cfg_file, or a checkpoint that stores its config (cfg)')
+            raise ConfigError('Detector: give cfg_file, or a checkpoint that stores its config (cfg; an OpenPCDet '
+                              'checkpoint does not: pass its model config file as cfg_file)')
         self.class_names = list(self.cfg.CLASS_NAMES)
         self.frames = _InferenceFrames(self.cfg.DATA_CONFIG, self.class_names)
         tpl = self.frames.template
@@ -118,6 +124,7 @@ class Detector:
             warnings.warn('Detector: no checkpoint given, the model has random initial weights', stacklevel=2)
         self.checkpoint = None if ckpt is None else os.fspath(ckpt)
         self.model.to(self.device).eval()
+        self.inference_model = fuse_for_inference(self.model) if fuse else self.model
         self.score_thresh = score_thresh
 
     @staticmethod
@@ -222,7 +229,7 @@ class Detector:
             return results
         batch = self.frames.template.collate_batch([prepared[i] for i in live])
         load_data_to_device(batch, self.device)
-        pred_dicts, _ = self.model(batch)
+        pred_dicts, _ = self.inference_model(batch)
         for j, i in enumerate(live):
             res = self._to_numpy_prediction(pred_dicts[j], frames[i][1], counts[i])
             results[i] = (res, batch if keep_batch else None)
@@ -288,20 +295,9 @@ def prediction_to_kitti_annos(pred, calib=None, image_shape=None):
     box clipped to ``image_shape`` (H, W). Without (``LiDAR-only form``): :func:`lidar_only_calibration`
     defines the camera frame, and ``bbox`` is written as ``0 0 50 50`` (the KITTI metric drops boxes lower
     than 25 px, so a fixed tall box keeps every detection in a LiDAR-only evaluation); truncation and
-    occlusion are 0.
+    occlusion are 0. The conversion is the one of tools/test.py
+    (:func:`pdmssd.datasets.kitti.eval.submission.lidar_boxes_to_kitti_annos`).
     """
-    from pdmssd.utils import box_utils
-    boxes = np.asarray(pred['boxes'], np.float64).reshape(-1, 7)
-    n = len(boxes)
-    cam = box_utils.boxes3d_lidar_to_kitti_camera(boxes, calib or lidar_only_calibration()) if n \
-        else np.zeros((0, 7))
-    if calib is not None and n:
-        bbox = np.asarray(box_utils.boxes3d_kitti_camera_to_imageboxes(cam, calib, image_shape=image_shape),
-                          np.float64)
-    else:
-        bbox = np.tile(np.array([0.0, 0.0, 50.0, 50.0]), (n, 1))
-    cam[:, 6] = box_utils.limit_period(cam[:, 6])                   # KITTI wants ry, alpha in [-pi, pi)
-    alpha = box_utils.limit_period(cam[:, 6] - np.arctan2(cam[:, 0], cam[:, 2]))
-    return {'name': np.asarray(pred['names']).astype(str), 'truncated': np.zeros(n), 'occluded': np.zeros(n),
-            'alpha': alpha, 'bbox': bbox.reshape(-1, 4), 'dimensions': cam[:, 3:6], 'location': cam[:, 0:3],
-            'rotation_y': cam[:, 6], 'score': np.asarray(pred['scores'], np.float64)}
+    from pdmssd.datasets.kitti.eval.submission import lidar_boxes_to_kitti_annos
+    return lidar_boxes_to_kitti_annos(pred['boxes'], pred['names'], pred['scores'], calib or lidar_only_calibration(),
+                                      image_shape, lidar_only=calib is None)

@@ -1,8 +1,10 @@
 """YAML configs with OpenPCDet's look (UPPER_CASE keys, ``_BASE_CONFIG_``, ``--set``), without its traps.
 
-* ``_BASE_CONFIG_`` may appear in any mapping. Its path is resolved relative to the file that contains it
-  (then, for OpenPCDet-style repo-relative paths, relative to that file's ancestor folders), never to the
-  working directory. The including mapping overrides the base: mappings merge recursively, lists replace.
+* ``_BASE_CONFIG_`` may appear in any mapping. A relative path is tried relative to the file that contains it,
+  then to the working directory (OpenPCDet's rule), then to that file's ancestor folders; the resolved path is
+  logged. The including mapping overrides the base: mappings merge recursively, lists replace.
+* OpenPCDet / IA-SSD keys that pdmssd does not use as written are ignored or mapped, with one warning each, from
+  the table in :mod:`pdmssd.config_compat`.
 * Every configurable class declares the keys it accepts once, with default and meaning, in ``CONFIG_KEYS``
   (a dict of :class:`Key`). :func:`resolve_keys` fills defaults and rejects unknown or misspelled keys,
   naming the key, a close match and the allowed keys.
@@ -11,6 +13,7 @@
 """
 import copy
 import difflib
+import logging
 import os
 import tempfile
 
@@ -126,16 +129,21 @@ def resolve_keys(cfg, keys, where='config', allow=('NAME',)):
         keys: dict name -> :class:`Key`.
         where: dotted path of ``cfg`` used in error messages.
         allow: extra keys passed through unchecked (the registry's name key).
+    OpenPCDet keys listed in ``pdmssd.config_compat.OPENPCDET_KEYS`` are ignored or mapped first (one warning each).
+
     Raises:
         ConfigError: unknown key (with a close match and the allowed keys), missing required key,
             wrong type or value outside ``choices``.
     """
+    from pdmssd import config_compat
     cfg = {} if cfg is None else cfg
     if not isinstance(cfg, dict):
         raise ConfigError(f'{where}: expected a mapping, got {_type_name(cfg)} {cfg!r}')
+    cfg = config_compat.translate(cfg, where)
     for k in cfg:
         if k not in keys and k not in allow:
-            raise ConfigError(f'{where}: unknown key {k!r}{_did_you_mean(k, keys)}; '
+            known = list(keys) + [e.key for e in config_compat.entries_at(where)]
+            raise ConfigError(f'{where}: unknown key {k!r}{_did_you_mean(k, known)}; '
                               f'allowed keys: {sorted(keys)}')
     out = EasyDict()
     for k in allow:
@@ -210,20 +218,35 @@ def _deep_merge(base, over):
     return over
 
 
+def _base_candidates(rel, base_dir):
+    """Where a relative ``_BASE_CONFIG_`` is looked for, in order: the including file's folder, the working
+    directory (OpenPCDet's rule: its paths are relative to ``tools/``), then the folders above the including file
+    (so an OpenPCDet-layout ``cfgs/...`` path also works from any working directory)."""
+    dirs = [base_dir, os.getcwd()]
+    d = os.path.dirname(base_dir)
+    while True:
+        dirs.append(d)
+        parent = os.path.dirname(d)
+        if parent == d:
+            break
+        d = parent
+    out = []
+    for folder in dirs:
+        cand = os.path.normpath(os.path.join(folder, rel))
+        if cand not in out:
+            out.append(cand)
+    return out
+
+
 def _find_base(rel, base_dir):
     if os.path.isabs(rel):
         return rel if os.path.isfile(rel) else None, [rel]
     tried = []
-    d = base_dir
-    while True:
-        cand = os.path.normpath(os.path.join(d, rel))
+    for cand in _base_candidates(rel, base_dir):
         tried.append(cand)
         if os.path.isfile(cand):
             return cand, tried
-        parent = os.path.dirname(d)
-        if parent == d:
-            return None, tried
-        d = parent
+    return None, tried
 
 
 def _expand_bases(node, path, chain):
@@ -242,6 +265,7 @@ def _expand_bases(node, path, chain):
             raise ConfigError(f'{path}: {BASE_KEY} {rel!r} not found; tried {tried}')
         if found in chain:
             raise ConfigError(f'{path}: {BASE_KEY} cycle: {" -> ".join(chain + (found,))}')
+        logging.getLogger(__name__).info(f'{path}: {BASE_KEY} {rel!r} -> {found}')
         merged = _deep_merge(merged, load_yaml(found, chain + (found,)))
     return _deep_merge(merged, node)
 

@@ -253,7 +253,7 @@ def test_xyz_only_input():
     cfg = model_cfg()
     net = build(cfg, num_point_features=3)
     assert net.backbone_3d.in_feature_channels == 0
-    assert net.backbone_3d.layers[0].groupers[0][0].in_channels == 3
+    assert net.backbone_3d.SA_modules[0].mlps[0][0].in_channels == 3
     loss, tb = train_step(net, make_batch([0, 1], n_feat=0))
     assert torch.isfinite(loss)
     cfg.BACKBONE_3D.USED_FEATURE_CHANNELS = 0  # dataset gives intensity, model ignores it
@@ -316,15 +316,15 @@ def test_encode_vote_aggregate_split_and_extra_centres():
 
 def test_vote_clamp_blocks_gradient_and_loss_uses_raw_offsets():
     net = build()
-    vote = net.backbone_3d.layers[net.backbone_3d.vote_index]
+    vote = net.backbone_3d.SA_modules[net.backbone_3d.vote_index]
     seeds = torch.zeros(1, 4, 3)
     feats = torch.randn(1, 256, 4)
     with torch.no_grad():
-        vote.offset.bias.copy_(torch.tensor([10.0, 0.0, -10.0]))
+        vote.ctr_reg.bias.copy_(torch.tensor([10.0, 0.0, -10.0]))
     votes, raw = vote.train()(seeds, feats)
     assert float(votes[..., 0].detach().max()) == 3.0 and float(votes[..., 2].detach().min()) == -2.0
     votes.sum().backward()
-    assert float(vote.offset.bias.grad[0]) == 0.0 and float(vote.offset.bias.grad[1]) != 0.0
+    assert float(vote.ctr_reg.bias.grad[0]) == 0.0 and float(vote.ctr_reg.bias.grad[1]) != 0.0
 
 
 def test_reference_residual_switch():

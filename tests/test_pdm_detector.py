@@ -85,8 +85,9 @@ def _batch(frames, n_points=N_POINTS):
             'frame_id': [f'{b:06d}' for b in range(len(frames))]}
 
 
-@pytest.fixture(scope='module')
+@pytest.fixture
 def joint_model():
+    """A fresh, untrained joint model per test: no test sees weights or BN statistics another test trained."""
     return _build(_model_section('joint'))
 
 
@@ -110,7 +111,7 @@ def test_joint_trains_with_512_centres(joint_model):
                     ('channel attention', model.point_head.attention.fc[0].weight),
                     ('cls branch', model.point_head.cls_center_layers[0].weight)]:
         assert p.grad is not None and p.grad.abs().sum() > 0, name
-    sa2 = [p for p in model.backbone_3d.layers[2].parameters() if p.grad is not None]
+    sa2 = [p for p in model.backbone_3d.SA_modules[2].parameters() if p.grad is not None]
     assert sa2 and any(p.grad.abs().sum() > 0 for p in sa2)
 
 
@@ -125,7 +126,7 @@ def test_heatmap_gradient_reaches_the_backbone(joint_model):
     loss, _ = model.neck.get_loss(bd)
     model.zero_grad()
     loss.backward()
-    sa2 = [p for n, p in bb.named_parameters() if n.startswith('layers.2.') and p.grad is not None]
+    sa2 = [p for n, p in bb.named_parameters() if n.startswith('SA_modules.2.') and p.grad is not None]
     assert sa2 and any(p.grad.abs().sum() > 0 for p in sa2)
 
 
@@ -239,11 +240,20 @@ def test_bilinear_bev_sampling_at_cell_centres():
 
 
 def test_joint_batch_invariance_eval(joint_model):
+    """Frame 0 alone and in a batch of 2, with two threads (the parallel code paths of torch)."""
     model = joint_model.eval()
     both, one = _batch(SCENES), _batch(SCENES[:1])
-    with torch.no_grad():
-        p2, _ = model(both)
-        p1, _ = model(one)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with torch.no_grad():
+            p2, _ = model(both)
+            p1, _ = model(one)
+    finally:
+        torch.set_num_threads(threads)
+    # the BEV map and heatmap are exact segment sums: the near-flat initial heatmap picks the same pseudo centres
+    torch.testing.assert_close(both['pdm_heatmap'][:1], one['pdm_heatmap'], rtol=1e-6, atol=1e-6)
+    assert torch.equal(both['pdm_pseudo_unique'][:1], one['pdm_pseudo_unique'])
     torch.testing.assert_close(both['centers_xyz'][:1], one['centers_xyz'], rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(both['batch_cls_preds'][:512], one['batch_cls_preds'], rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(p2[0]['pred_boxes'], p1[0]['pred_boxes'], rtol=1e-4, atol=1e-4)

@@ -34,6 +34,7 @@ def parse_args(argv=None):
     p.add_argument('--vis', action='store_true', help='write vis/<frame>_*.png pictures')
     p.add_argument('--vis_thresh', type=float, default=0.3, help='pictures draw predictions with at least this score')
     p.add_argument('--show', action='store_true', help='open the interactive Open3D viewer (needs open3d)')
+    p.add_argument('--no_fuse', action='store_true', help='run the model as trained (no BatchNorm folding)')
     p.add_argument('--score_thresh', type=float, default=None, help='extra score threshold on the detections')
     p.add_argument('--device', default='cpu', help="'cpu' or 'cuda'")
     p.add_argument('--batch_size', type=int, default=1, help='frames per forward pass')
@@ -116,7 +117,7 @@ def main(argv=None):
 
     files = list_point_files(args.data_path, args.ext)
     det = Detector(args.cfg_file, ckpt=args.ckpt, device=args.device, set_list=args.set_cfgs,
-                   score_thresh=args.score_thresh)
+                   score_thresh=args.score_thresh, fuse=not args.no_fuse)
     cfg_name = args.cfg_file or '(stored in checkpoint)'
     print(f'pdmssd demo: {len(files)} file(s), model {det.cfg.MODEL.NAME} from {cfg_name}, '
           f'checkpoint {args.ckpt or "none (random weights)"}, device {args.device}')
@@ -150,11 +151,9 @@ def main(argv=None):
                     fh.write(dumps_compact(prediction_to_json(pred, det.class_names, args.cfg_file, args.ckpt)))
                 outputs['json'] = path
             if args.save_kitti:
-                from pdmssd.datasets.kitti.kitti_label import write_label
-                path = os.path.join(args.out_dir, 'kitti', f'{fid}.txt')
-                os.makedirs(os.path.dirname(path), exist_ok=True)
-                write_label(path, prediction_to_kitti_annos(pred, e['calib'], e['image_shape']), with_score=True)
-                outputs['kitti'] = path
+                from pdmssd.datasets.kitti.eval.submission import write_predictions
+                annos = prediction_to_kitti_annos(pred, e['calib'], e['image_shape'])   # as tools/test.py writes
+                outputs['kitti'] = write_predictions(os.path.join(args.out_dir, 'kitti'), [annos], [fid])[0]
             if args.vis:
                 from pdmssd.vis.pictures import save_frame_pictures
                 maps = det.pdm_maps(batch) if batch is not None else None

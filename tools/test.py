@@ -54,6 +54,9 @@ def parse_args(argv=None):
     p.add_argument('--dist_timeout', type=float, default=30.0)
     p.add_argument('--device', default=None, help="'cpu' or 'cuda' (default: cuda when available)")
     p.add_argument('--seed', type=int, default=0, help='seed of the (deterministic) evaluation data pipeline')
+    p.add_argument('--no_fuse', action='store_true',
+                   help='evaluate the model as trained, without folding BatchNorm into the weights (the fused '
+                        'inference path gives the same predictions up to float rounding, faster)')
     return p.parse_args(argv)
 
 
@@ -78,9 +81,11 @@ def main(argv=None):
     import torch
     from pdmssd.config import load_config
     from pdmssd.train import checkpoint as ckpt_utils
+    from pdmssd.train.checkpoint_compat import describe_checkpoint
     from pdmssd.train import dist as dist_utils
     from pdmssd.train.data_order import build_loader
     from pdmssd.train.eval_loop import eval_one_epoch, measure_inference_time
+    from pdmssd.models.model_utils.fuse import fuse_for_inference
     from pdmssd.utils import common_utils
 
     cfg = load_config(args.cfg_file, args.set_cfgs)
@@ -106,15 +111,17 @@ def main(argv=None):
 
         def evaluate(path):
             ckpt = ckpt_utils.load_checkpoint_file(path, logger)
+            logger.info(f'{path}: {describe_checkpoint(ckpt)}')
             ckpt_utils.load_model_state(model, ckpt_utils.model_state_of(ckpt), strict_shapes=True, logger=logger,
                                         source=path)
+            eval_model = model if args.no_fuse else fuse_for_inference(model)
             epoch = _epoch_of(path, ckpt)
             out_dir = os.path.join(run, 'eval', f'epoch_{epoch}', split, args.eval_tag)
             logger.info(f'evaluating {path} (epoch {epoch}) -> {out_dir}')
             if args.infer_time and rank == 0:
                 def make_loader(bs):
                     return build_loader(test_set, bs, shuffle=False, seed=args.seed, workers=0)[0]
-                timing = measure_inference_time(model, make_loader, to_device, device,
+                timing = measure_inference_time(eval_model, make_loader, to_device, device,
                                                 batch_size=per_gpu, warmup=args.infer_warmup,
                                                 frames=args.infer_frames, logger=logger)
                 os.makedirs(out_dir, exist_ok=True)
@@ -123,7 +130,7 @@ def main(argv=None):
                 results['infer_time'] = timing
             if args.skip_eval:
                 return None
-            _, result, _ = eval_one_epoch(model, loader, test_set, cfg.CLASS_NAMES, to_device, device,
+            _, result, _ = eval_one_epoch(eval_model, loader, test_set, cfg.CLASS_NAMES, to_device, device,
                                           output_dir=out_dir, save_to_file=args.save_to_file, logger=logger,
                                           inference_mode=True, eval_metric=eval_metric, progress=True)
             results[path] = result

@@ -11,6 +11,7 @@ All of it is tensors / ints / strings, so ``torch.load(weights_only=True)`` read
 Writes go to a temporary file in the same folder, are fsync'ed and then ``os.replace``d over the target: a crash
 during a write leaves the previous checkpoint intact.
 """
+import collections
 import functools
 import glob
 import hashlib
@@ -26,6 +27,7 @@ import torch
 
 import pdmssd
 from pdmssd.config import to_plain
+from pdmssd.train.checkpoint_compat import describe_checkpoint, has_legacy_keys
 
 
 class ResumeError(ValueError):
@@ -95,23 +97,84 @@ def atomic_torch_save(obj, path):
     return path
 
 
-def load_checkpoint_file(path, logger=None):
-    """Read a checkpoint on CPU. Tries ``weights_only=True``; older/foreign files (e.g. OpenPCDet checkpoints
-    holding numpy objects) fall back to a full unpickle, with a warning (only load files you trust)."""
+UNSAFE_CKPT_ENV = 'PDMSSD_ALLOW_UNSAFE_CKPT'
+UNSAFE_CKPT_FLAG = '--allow_unsafe_checkpoint'
+UNSAFE_CKPT_HELP = (f'load checkpoints that only a full unpickle can read (this can run code stored in the file: '
+                    f'only for files you trust); same as {UNSAFE_CKPT_ENV}=1')
+
+
+class CheckpointError(RuntimeError):
+    """A file cannot be read as a checkpoint (corrupt, not a checkpoint, or refused as unsafe); names the file."""
+
+
+def unsafe_checkpoints_allowed(allow_unsafe=None):
+    """``allow_unsafe`` if given, else whether the environment sets ``PDMSSD_ALLOW_UNSAFE_CKPT=1``."""
+    return bool(allow_unsafe) if allow_unsafe is not None else os.environ.get(UNSAFE_CKPT_ENV, '') == '1'
+
+
+@functools.lru_cache(maxsize=1)
+def checkpoint_safe_globals():
+    """Non-torch types the safe (``weights_only``) loader may rebuild: numpy scalars, dtypes and arrays (OpenPCDet
+    stores e.g. the one-cycle learning rate as ``numpy.float64``) and ``EasyDict`` configs (read as dicts). Each
+    is rebuilt from plain data; none of them calls anything named in the file. Old numpy pickles name
+    ``numpy.core``, new ones ``numpy._core``: both names are listed."""
+    import numpy as np
+    core = np._core.multiarray if hasattr(np, '_core') else np.core.multiarray
+    out = [np.dtype, np.ndarray]
+    for name in ('scalar', '_reconstruct'):
+        fn = getattr(core, name)
+        out += [(fn, f'numpy.core.multiarray.{name}'), (fn, f'numpy._core.multiarray.{name}')]
+    out += [type(np.dtype(t)) for t in (np.bool_, np.int8, np.int16, np.int32, np.int64, np.uint8, np.uint16,
+                                        np.uint32, np.uint64, np.float16, np.float32, np.float64)]
+    # the safe loader fills only exact dicts, so an EasyDict is read back as an OrderedDict holding the same items
+    out.append((collections.OrderedDict, 'easydict.EasyDict'))
+    return out
+
+
+def _refused_global(err):
+    """The ``module.name`` the safe loader refused to rebuild, or None when the file is simply not a pickle."""
+    match = re.search(r'GLOBAL ([\w.]+)', str(err))
+    return match.group(1) if match else None
+
+
+def load_checkpoint_file(path, logger=None, allow_unsafe=None):
+    """Read a checkpoint on CPU with ``torch.load(weights_only=True)``.
+
+    A file that holds other objects than tensors, containers, numbers, strings and :func:`checkpoint_safe_globals`
+    is refused: rebuilding them means a full unpickle, and a crafted file then runs any code it names. Give
+    ``allow_unsafe=True`` (tools: ``--allow_unsafe_checkpoint``; or ``PDMSSD_ALLOW_UNSAFE_CKPT=1``) for trusted
+    legacy files. Missing, truncated, corrupt and non-checkpoint files raise one :class:`CheckpointError` (a
+    ``FileNotFoundError`` for a missing file) naming the file.
+    """
     if not os.path.isfile(path):
         raise FileNotFoundError(f'checkpoint not found: {path}')
+    if os.path.getsize(path) == 0:
+        raise CheckpointError(f'{path}: empty file, not a checkpoint')
     try:
-        return torch.load(path, map_location='cpu', weights_only=True)
-    except pickle.UnpicklingError as err:   # the safe loader refused an object type
-        msg = (f'{path}: weights_only load refused ({str(err).splitlines()[0][:120]}); unpickling the full file '
-               f'(only do this with files you trust)')
-        if logger is not None:
-            logger.warning(msg)
-        else:
-            warnings.warn(msg)
+        with torch.serialization.safe_globals(checkpoint_safe_globals()):
+            return torch.load(path, map_location='cpu', weights_only=True)
+    except pickle.UnpicklingError as err:
+        refused = _refused_global(err)
+        if refused is None:
+            raise CheckpointError(f'{path}: not a checkpoint written by torch.save (no valid pickle data)') from None
+        err_line = f'it holds {refused}, which only a full unpickle can rebuild'
+    except (EOFError, RuntimeError, OSError, KeyError, ValueError, IndexError, TypeError, AttributeError) as err:
+        # what torch.load raises on truncated zips, random bytes and text files (e.g. KeyError: 101)
+        raise CheckpointError(f'{path}: not a readable checkpoint (truncated, corrupt or not written by '
+                              f'torch.save): {type(err).__name__}: {str(err).splitlines()[0][:200] if str(err) else ""}'
+                              ) from None
+    if not unsafe_checkpoints_allowed(allow_unsafe):
+        raise CheckpointError(f'{path}: refused to load: {err_line}, and unpickling can run code stored in the file. '
+                              f'If you trust this file, pass {UNSAFE_CKPT_FLAG} (or set {UNSAFE_CKPT_ENV}=1).')
+    msg = f'{path}: {err_line}; unpickling the whole file ({UNSAFE_CKPT_FLAG} / {UNSAFE_CKPT_ENV}=1 given)'
+    if logger is not None:
+        logger.warning(msg)
+    else:
+        warnings.warn(msg)
+    try:
         return torch.load(path, map_location='cpu', weights_only=False)
-    except (EOFError, RuntimeError, OSError) as err:
-        raise RuntimeError(f'{path}: not a readable checkpoint (truncated or corrupt file): {err}') from err
+    except Exception as err:  # noqa: BLE001 - any failure of a full unpickle is a bad file
+        raise CheckpointError(f'{path}: not a readable checkpoint: {type(err).__name__}: {err}') from None
 
 
 def build_checkpoint(model, optimizer=None, scheduler=None, scaler=None, *, epoch, it, batch_in_epoch=0,
@@ -181,6 +244,9 @@ def load_model_state(model, state, strict_shapes=True, logger=None, source='chec
         lines += [f'  missing in checkpoint: {k}' for k in missing[:20]]
         lines += [f'  not in model: {k}' for k in unexpected[:20]]
         lines += [f'  shape {k}: checkpoint {a} vs model {b}' for k, a, b in mismatched[:20]]
+        if has_legacy_keys(unexpected):
+            lines.append('  the checkpoint has the backbone names of an older pdmssd; convert it with '
+                         'python tools/convert_checkpoint.py OLD.pth NEW.pth')
         raise ValueError('\n'.join(lines))
     bad = {k for k, _, _ in mismatched}
     use = {k: v for k, v in state.items() if k in own and k not in bad}
@@ -206,6 +272,8 @@ def model_state_of(ckpt):
 def load_pretrained(model, path, logger=None):
     """``--pretrained_model``: load weights only, skipping tensors whose name/shape don't fit (logged)."""
     ckpt = load_checkpoint_file(path, logger)
+    if logger is not None:
+        logger.info(f'{path}: {describe_checkpoint(ckpt)}')
     return load_model_state(model, model_state_of(ckpt), strict_shapes=False, logger=logger, source=path)
 
 

@@ -37,17 +37,12 @@ def _virtual_calib():
 def lidar_boxes_to_eval_annos(boxes, names, scores=None, name_map=None):
     """KITTI-evaluator annos of LiDAR boxes (M,7): camera boxes via a virtual calibration, bbox
     [0, 0, 50, 50], truncated/occluded 0 (so every box counts at every difficulty)."""
-    from pdmssd.utils import box_utils
-    calib = _virtual_calib()
+    from pdmssd.datasets.kitti.eval.submission import lidar_boxes_to_kitti_annos
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
     names = np.asarray([name_map.get(n, n) if name_map else n for n in names]).astype(str)
-    cam = box_utils.boxes3d_lidar_to_kitti_camera(boxes, calib) if len(boxes) else np.zeros((0, 7))
     m = len(boxes)
-    return {'name': names.reshape(m), 'truncated': np.zeros(m), 'occluded': np.zeros(m),
-            'alpha': -np.arctan2(-boxes[:, 1], boxes[:, 0]) + cam[:, 6] if m else np.zeros(0),
-            'bbox': np.tile(np.array([0, 0, 50, 50], np.float64), (m, 1)), 'dimensions': cam[:, 3:6],
-            'location': cam[:, 0:3], 'rotation_y': cam[:, 6],
-            'score': np.asarray(scores, np.float64).reshape(m) if scores is not None else -np.ones(m)}
+    scores = np.asarray(scores, np.float64).reshape(m) if scores is not None else -np.ones(m)
+    return lidar_boxes_to_kitti_annos(boxes, names.reshape(m), scores, _virtual_calib(), lidar_only=True)
 
 
 @DATASETS.register('CustomDataset')

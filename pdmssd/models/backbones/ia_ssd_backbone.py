@@ -61,7 +61,7 @@ class IASSD_Backbone(nn.Module):
     Args:
         model_cfg: MODEL.BACKBONE_3D config (keys in ``CONFIG_KEYS``).
         input_channels: point features per point *including* xyz (the dataset's ``num_point_features``).
-        num_class: outputs of the confidence branches.
+        num_class: outputs of the confidence branches (or ``NUM_CLASS`` in the config; both given must agree).
     Attributes:
         num_point_features: channels of ``centers_features`` (512 for IA-SSD).
         vote_index: index of the vote layer in the layer list.
@@ -70,12 +70,15 @@ class IASSD_Backbone(nn.Module):
         'SA_CONFIG': Key(REQUIRED, 'the layer list (parallel lists, one entry per layer)', schema=SA_CONFIG_KEYS),
         'USED_FEATURE_CHANNELS': Key(-1, 'extra (non-xyz) point feature channels fed to the first layer: -1 = all '
                                      'that the dataset provides, 0 = xyz only, n = the first n'),
+        'NUM_CLASS': Key(None, "outputs of the confidence branches; null = the detector's class count (OpenPCDet forks "
+                         'of IA-SSD / PDM-SSD set it here, as their builder passes none)', types=(int,)),
     }
 
-    def __init__(self, model_cfg, input_channels, num_class=3, **kwargs):
+    def __init__(self, model_cfg, input_channels, num_class=None, **kwargs):
         super().__init__()
         self.model_cfg = resolve_keys(model_cfg, self.CONFIG_KEYS, where='MODEL.BACKBONE_3D')
         sa = self.model_cfg.SA_CONFIG
+        num_class = self._num_class(self.model_cfg.NUM_CLASS, num_class)
         self.num_class = num_class
         avail = input_channels - 3
         if avail < 0:
@@ -90,7 +93,7 @@ class IASSD_Backbone(nn.Module):
         self.ctr_index = list(sa.CTR_INDEX)
         self.vote_index = sa.LAYER_TYPE.index('Vote_Layer')
         channels = [self.in_feature_channels]
-        self.layers = nn.ModuleList()
+        self.SA_modules = nn.ModuleList()
         for k, ltype in enumerate(sa.LAYER_TYPE):
             c_in = channels[self.layer_input[k]]
             if ltype == 'Vote_Layer':
@@ -101,7 +104,7 @@ class IASSD_Backbone(nn.Module):
                                     sa.NSAMPLE_LIST[k], sa.MLPS[k], sa.AGGREGATION_MLPS[k], sa.CONFIDENCE_MLPS[k],
                                     num_class)
                 channels.append(layer.out_channels)
-            self.layers.append(layer)
+            self.SA_modules.append(layer)
         self.stack_channels = channels
         self.vote_input_channels = channels[self.layer_input[self.vote_index]]
         self.num_point_features = channels[-1]
@@ -122,6 +125,16 @@ class IASSD_Backbone(nn.Module):
         return '\n'.join(rows)
 
     # ------------------------------------------------------------------------------------------- config checks
+    @staticmethod
+    def _num_class(from_cfg, given):
+        """The class count from the constructor argument and/or MODEL.BACKBONE_3D.NUM_CLASS."""
+        if from_cfg is not None and given is not None and from_cfg != given:
+            raise ConfigError(f'MODEL.BACKBONE_3D.NUM_CLASS={from_cfg} but the detector has {given} classes')
+        n = from_cfg if from_cfg is not None else given
+        if n is None or n < 1:
+            raise ConfigError('IASSD_Backbone: give num_class (constructor argument) or MODEL.BACKBONE_3D.NUM_CLASS')
+        return n
+
     @staticmethod
     def _validate(sa):
         where = 'MODEL.BACKBONE_3D.SA_CONFIG'
@@ -243,8 +256,8 @@ class IASSD_Backbone(nn.Module):
         src_logits = preds[src - 1] if src > 0 else None
         # Only the input cloud (entry 0) is padded; every later entry has the same size for all frames.
         n_valid = batch_dict.get('input_point_counts') if src == 0 else None
-        new_xyz, new_feat, cls = self.layers[k](xyz_stack[src], feat_stack[src], ctr_xyz=ctr_xyz,
-                                                cls_logits=src_logits, n_valid=n_valid)
+        new_xyz, new_feat, cls = self.SA_modules[k](xyz_stack[src], feat_stack[src], ctr_xyz=ctr_xyz,
+                                                    cls_logits=src_logits, n_valid=n_valid)
         xyz_stack.append(new_xyz)
         feat_stack.append(new_feat)
         preds.append(cls)
@@ -265,19 +278,20 @@ class IASSD_Backbone(nn.Module):
 
     def vote(self, batch_dict):
         """The vote layer. Adds ``vote_xyz`` (B, Nv, 3) (clamped votes), ``vote_seeds`` (B, Nv, 3), ``vote_offsets``
-        (B, Nv, 3) raw offsets, and the flattened OpenPCDet keys ``centers_origin``/``ctr_offsets`` (B*Nv, 4) with
-        the frame index in column 0."""
+        (B, Nv, 3) raw offsets, ``f4_xyz`` / ``f4_features`` (the vote layer's input entry, PDMNeck's input), and
+        the flattened OpenPCDet keys ``centers_origin``/``ctr_offsets`` (B*Nv, 4) with the frame index in column 0."""
         k = self.vote_index
         while len(batch_dict['encoder_xyz']) > k + 1:  # a repeated call restarts from the encoder output
             for key in ('encoder_xyz', 'encoder_features', 'sa_ins_preds'):
                 batch_dict[key].pop()
         src = self.layer_input[k]
         seeds, feats = batch_dict['encoder_xyz'][src], batch_dict['encoder_features'][src]
-        votes, offsets = self.layers[k](seeds, feats)
+        votes, offsets = self.SA_modules[k](seeds, feats)
         batch_dict['encoder_xyz'].append(votes)
         batch_dict['encoder_features'].append(None)
         batch_dict['sa_ins_preds'].append(None)
         batch_dict['vote_seeds'], batch_dict['vote_offsets'], batch_dict['vote_xyz'] = seeds, offsets, votes
+        batch_dict['f4_xyz'], batch_dict['f4_features'] = seeds, feats
         batch_dict['centers_origin'] = _flatten_with_batch(seeds.detach())
         batch_dict['ctr_offsets'] = _flatten_with_batch(offsets)
         return batch_dict
@@ -290,7 +304,7 @@ class IASSD_Backbone(nn.Module):
         while len(batch_dict['encoder_xyz']) > k0 + 1:
             for key in ('encoder_xyz', 'encoder_features', 'sa_ins_preds'):
                 batch_dict[key].pop()
-        for k in range(k0, len(self.layers)):
+        for k in range(k0, len(self.SA_modules)):
             self._run_sa(k, batch_dict, centers=centers if self.ctr_index[k] == k0 else None)
         xyz, feat = batch_dict['encoder_xyz'][-1], batch_dict['encoder_features'][-1]
         B, Nc = xyz.shape[:2]

@@ -7,8 +7,10 @@ of ``pdmssd.ops.furthest_point_sample`` / ``topk_indices`` and so the same on ev
 """
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from pdmssd import ops
+from pdmssd.models.model_utils import pointwise
 
 SAMPLE_METHODS = ('D-FPS', 'ctr_aware')
 
@@ -56,23 +58,23 @@ class SAModuleMSG(nn.Module):
         self.sample_method = sample_method
         self.radii = list(radii)
         self.nsamples = list(nsamples)
-        self.groupers = nn.ModuleList()
+        self.mlps = nn.ModuleList()
         out = 0
         for widths in mlps:
             mlp, c = shared_mlp(3 + in_channels, widths, dims=2)
-            self.groupers.append(mlp)
+            self.mlps.append(mlp)
             out += c
         self.gather_only = len(self.radii) == 0
         if self.gather_only:
             out = in_channels
-        self.aggregation = None
+        self.aggregation_layer = None
         if aggregation_mlp:
-            self.aggregation, out = shared_mlp(out, aggregation_mlp, dims=1)
+            self.aggregation_layer, out = shared_mlp(out, aggregation_mlp, dims=1)
         self.out_channels = out
-        self.confidence = None
+        self.confidence_layers = None
         if confidence_mlp:
             body, c = shared_mlp(out, confidence_mlp, dims=1)
-            self.confidence = nn.Sequential(*body, nn.Conv1d(c, num_class, kernel_size=1, bias=True))
+            self.confidence_layers = nn.Sequential(*body, nn.Conv1d(c, num_class, kernel_size=1, bias=True))
 
     def sample(self, xyz, cls_logits=None, n_valid=None):
         """Query-centre indices (B, npoint) into the source points.
@@ -95,7 +97,8 @@ class SAModuleMSG(nn.Module):
         if cls_logits is None:
             raise ValueError("SAModuleMSG: 'ctr_aware' sampling needs the class logits of the source points; the "
                              "layer that produced them must have CONFIDENCE_MLPS")
-        return ops.topk_indices(ctr_aware_scores(cls_logits.detach()).contiguous(), self.npoint)
+        # float32 scores: under autocast the logits are half precision, which the top-k op does not take
+        return ops.topk_indices(ctr_aware_scores(cls_logits.detach().float()).contiguous(), self.npoint)
 
     def forward(self, xyz, features, ctr_xyz=None, cls_logits=None, n_valid=None):
         """
@@ -117,21 +120,70 @@ class SAModuleMSG(nn.Module):
                 raise ValueError('SAModuleMSG: a gather-only stage (no RADIUS) cannot take external centres')
             new_features = ops.gather_operation(features.contiguous(), idx) if features is not None else \
                 xyz.new_zeros((xyz.shape[0], 0, idx.shape[1]))
+        elif pointwise.current_layout() == 'rows':
+            return (new_xyz,) + self._msg_rows(xyz, features, new_xyz)
         else:
-            src_t = xyz.detach().transpose(1, 2).contiguous()
-            scales = []
-            for radius, k, mlp in zip(self.radii, self.nsamples, self.groupers):
-                nb, count = ops.ball_query(radius, k, xyz.detach().contiguous(), new_xyz.detach().contiguous(),
-                                           return_count=True)
-                # Relative xyz keeps the gradient path to the centres (votes); the sources carry none.
-                grouped = ops.grouping_operation(src_t, nb) - new_xyz.transpose(1, 2)[..., None]
-                if features is not None and features.shape[1] > 0:
-                    grouped = torch.cat([grouped, ops.grouping_operation(features.contiguous(), nb)], dim=1)
-                # An empty ball (never the case in the reference config) gives zero input, not point 0's data.
-                grouped = grouped * (count > 0)[:, None, :, None].to(grouped.dtype)
-                scales.append(mlp(grouped).max(dim=-1)[0])
-            new_features = torch.cat(scales, dim=1)
-        if self.aggregation is not None:
-            new_features = self.aggregation(new_features)
-        cls_preds = self.confidence(new_features).transpose(1, 2) if self.confidence is not None else None
+            new_features = self._group_channels_first(xyz, features, new_xyz)
+        if self.aggregation_layer is not None:
+            new_features = self.aggregation_layer(new_features)
+        cls_preds = self.confidence_layers(new_features).transpose(1, 2) if self.confidence_layers is not None else None
         return new_xyz, new_features, cls_preds
+
+    def _group_channels_first(self, xyz, features, new_xyz):
+        """Reference layout: grouped (B, 3 + C, M, K) -> Conv2d MLP -> max over K. Returns (B, C_out, M)."""
+        src_t = xyz.detach().transpose(1, 2).contiguous()
+        scales = []
+        for radius, k, mlp in zip(self.radii, self.nsamples, self.mlps):
+            nb, count = ops.ball_query(radius, k, xyz.detach().contiguous(), new_xyz.detach().contiguous(),
+                                       return_count=True)
+            # Relative xyz keeps the gradient path to the centres (votes); the sources carry none.
+            grouped = ops.grouping_operation(src_t, nb) - new_xyz.transpose(1, 2)[..., None]
+            if features is not None and features.shape[1] > 0:
+                grouped = torch.cat([grouped, ops.grouping_operation(features.contiguous(), nb)], dim=1)
+            # An empty ball (never the case in the reference config) gives zero input, not point 0's data.
+            grouped = grouped * (count > 0)[:, None, :, None].to(grouped.dtype)
+            scales.append(mlp(grouped).max(dim=-1)[0])
+        return torch.cat(scales, dim=1)
+
+    def _first_layer_rows(self, layer, xyz_rows, feat_rows, new_xyz, nb, count):
+        """First MLP layer of one scale on grouped rows: (B*M*K, W1) pre-activations.
+
+        W [x_j - c; f_j] + b is split as (W_f f_j + b) + W_x (x_j - c): the feature part is computed once per
+        source point (N rows instead of M*K) and the grouping gathers those rows, i.e. it writes exactly what the
+        next matmul reads; the xyz part stays relative to the centre, so no large coordinates cancel.
+        """
+        B, M, K = nb.shape
+        n = xyz_rows.shape[0] // B
+        w = layer.weight.reshape(layer.weight.shape[0], -1)                       # (W1, 3 + C)
+        flat = (nb.long() + torch.arange(B, device=nb.device).view(B, 1, 1) * n).reshape(-1)
+        rel = (xyz_rows.index_select(0, flat).view(B * M, K, 3) - new_xyz.reshape(B * M, 1, 3)).view(-1, 3)
+        if feat_rows is None:
+            pre = F.linear(rel, w[:, :3], layer.bias)
+        else:
+            point_part = F.linear(feat_rows, w[:, 3:], layer.bias)              # (B*N, W1)
+            pre = torch.addmm(point_part.index_select(0, flat), rel, w[:, :3].t())
+        empty = count == 0
+        if bool(empty.any()):  # an empty ball sees zero input (see _group_channels_first)
+            fill = layer.bias if layer.bias is not None else pre.new_zeros(pre.shape[1])
+            pre = torch.where(empty.view(B * M, 1, 1), fill.to(pre.dtype), pre.view(B * M, K, -1)).view(-1, pre.shape[1])
+        return pre
+
+    def _msg_rows(self, xyz, features, new_xyz):
+        """Rows layout (see pdmssd.models.model_utils.pointwise): every scale, the aggregation and the confidence
+        branch as matmuls on (rows, channels). Returns new_features (B, C_out, M) and cls_preds (B, M, num_class)."""
+        B, M = new_xyz.shape[:2]
+        xyz_rows = xyz.detach().reshape(-1, 3)
+        feat_rows = pointwise.channels_first_to_rows(features) if features is not None and features.shape[1] else None
+        scales = []
+        for radius, k, mlp in zip(self.radii, self.nsamples, self.mlps):
+            nb, count = ops.ball_query(radius, k, xyz.detach().contiguous(), new_xyz.detach().contiguous(),
+                                       return_count=True)
+            rows = self._first_layer_rows(mlp[0], xyz_rows, feat_rows, new_xyz, nb, count)
+            scales.append(pointwise.neighbour_max(pointwise.mlp_rows(mlp, rows, start=1), k))
+        feats = torch.cat(scales, dim=1) if len(scales) > 1 else scales[0]      # (B*M, C)
+        if self.aggregation_layer is not None:
+            feats = pointwise.mlp_rows(self.aggregation_layer, feats)
+        cls_preds = None
+        if self.confidence_layers is not None:
+            cls_preds = pointwise.mlp_rows(self.confidence_layers, feats).view(B, M, -1)
+        return pointwise.rows_to_channels_first(feats, B), cls_preds

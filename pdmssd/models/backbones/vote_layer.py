@@ -19,8 +19,8 @@ class VoteLayer(nn.Module):
 
     def __init__(self, in_channels, mlps, max_translate_range):
         super().__init__()
-        self.mlp, c = shared_mlp(in_channels, mlps, dims=1)
-        self.offset = nn.Conv1d(c, 3, kernel_size=1, bias=True)
+        self.mlp_modules, c = shared_mlp(in_channels, mlps, dims=1)
+        self.ctr_reg = nn.Conv1d(c, 3, kernel_size=1, bias=True)
         if len(max_translate_range) != 3 or min(max_translate_range) <= 0:
             raise ValueError(f'VoteLayer: MAX_TRANSLATE_RANGE must be 3 positive floats, got {max_translate_range}')
         self.register_buffer('max_translate', torch.tensor(max_translate_range, dtype=torch.float32),
@@ -33,7 +33,7 @@ class VoteLayer(nn.Module):
         Returns:
             votes (B, N, 3) and raw (unclamped) offsets (B, N, 3).
         """
-        offsets = self.offset(self.mlp(features)).transpose(1, 2)
+        offsets = self.ctr_reg(self.mlp_modules(features)).transpose(1, 2)
         m = self.max_translate.to(offsets.dtype)
         # min/max rather than clamp with tensors: zero gradient where the limit is active, as the reference.
         clamped = torch.maximum(torch.minimum(offsets, m), -m)

@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from pdmssd.config import ConfigError, Key
 from pdmssd.models.heads.ia_ssd_head import IASSD_Head
 from pdmssd.models.model_utils.centernet_utils import heatmap_peaks
+from pdmssd.models.model_utils.pointwise import mlp_rows
 from pdmssd.registry import HEADS
 
 
@@ -32,7 +33,7 @@ class ChannelAttention(nn.Module):
         self.fc = nn.Sequential(nn.Linear(channels, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, channels))
 
     def forward(self, x):
-        return x * torch.sigmoid(self.fc(x))
+        return x * torch.sigmoid(mlp_rows(self.fc, x))
 
 
 def sample_bev(bev, xy, grid):

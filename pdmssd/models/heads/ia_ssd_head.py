@@ -15,6 +15,7 @@ import torch.nn.functional as F
 from pdmssd.config import Key, resolve_keys
 from pdmssd.models.model_utils import losses as L
 from pdmssd.models.model_utils.box_coder import BOX_CODERS, MEAN_SIZE_KITTI
+from pdmssd.models.model_utils.pointwise import mlp_rows
 from pdmssd.models.model_utils.target_assigner import assign_points_to_boxes
 from pdmssd.registry import HEADS
 
@@ -125,8 +126,8 @@ class IASSD_Head(nn.Module):
 
     def forward(self, batch_dict):
         feats = self.get_center_features(batch_dict)
-        cls_preds = self.cls_center_layers(feats)
-        box_preds = self.box_center_layers(feats)
+        cls_preds = mlp_rows(self.cls_center_layers, feats)
+        box_preds = mlp_rows(self.box_center_layers, feats)
         ret = {'center_cls_preds': cls_preds, 'center_box_preds': box_preds,
                'centers_xyz': batch_dict['centers_xyz'], 'frame_valid': batch_dict['frame_valid']}
         if self.training:

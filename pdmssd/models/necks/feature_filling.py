@@ -6,8 +6,9 @@ For a dilation centre c with feature f_c and an offset delta of the structuring 
                  option: anisotropic N(delta; 0, R diag(sx^2, sy^2) R^T), the paper's "future work")
   split fusion:    alpha * f_c[:C/2] + beta * f_c[C/2:]     (C_bev = C/2, paper Fig. 6a, default)
   straight fusion: (alpha + beta) * f_c                     (C_bev = C, paper Table 6 ablation)
-Every contribution landing in one cell is added (height compression, Fig. 6b) with a differentiable scatter-add
-(``index_put_(accumulate=True)``).
+Every contribution landing in one cell is added (height compression, Fig. 6b) with a deterministic segment sum
+(:mod:`pdmssd.models.model_utils.segment_sum`): a cell's contributions are added in (centre, offset) order, so
+the map has the same bits whatever the thread count and whatever other frames share the batch.
 """
 import math
 
@@ -15,6 +16,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from pdmssd.models.model_utils.segment_sum import SegmentPlan
 from pdmssd.models.model_utils.spherical_harmonics import num_sh_coefficients, offset_directions, real_sh_basis
 
 
@@ -126,18 +128,12 @@ class FeatureFilling(nn.Module):
             contrib = alpha[..., None] * f[:, None, :half] + beta[..., None] * f[:, None, half:]
         else:
             contrib = (alpha + beta)[..., None] * f[:, None, :]
-        # Pairs whose target lies outside the grid go to one extra dump row (index num_total_cells), which is cut
-        # off afterwards: cheaper than boolean-masking the (M, K2, C) contributions.
-        tgt = (torch.where(valid, target, torch.full_like(target, num_total_cells)).reshape(-1),)
-        n = num_total_cells + 1
-        # index_put_(accumulate=True) is a differentiable scatter-add; on CPU it is ~5x faster than index_add_
-        # for these shapes (measured: 24 vs 124 ms for 6400 x 128 contributions into 35200 cells).
-        bev = f.new_zeros(n, self.out_channels).index_put_(tgt, contrib.reshape(-1, self.out_channels),
-                                                           accumulate=True)[:num_total_cells]
-        count = f.new_zeros(n).index_put_(tgt, valid.reshape(-1).to(f.dtype), accumulate=True)[:num_total_cells]
+        # pairs whose target lies outside the grid are left out (index -1); one sort serves every sum below
+        plan = SegmentPlan(torch.where(valid, target, torch.full_like(target, -1)).reshape(-1), num_total_cells)
+        bev = plan.sum(contrib.reshape(-1, self.out_channels))
+        count = plan.count(f.dtype)
         out = {'bev': bev, 'count': count, 'alpha': alpha, 'beta': beta, **scale}
         if cell_z is not None:
             zs = cell_z.detach().to(f.dtype)[:, None].expand_as(target).reshape(-1)
-            zsum = f.new_zeros(n).index_put_(tgt, zs, accumulate=True)[:num_total_cells]
-            out['z'] = zsum / count.clamp_min(1)
+            out['z'] = plan.sum(zs) / count.clamp_min(1)
         return out

@@ -1,6 +1,8 @@
 """Heatmap branch: a small dense 2-D conv stack on the BEV map, in the manner of CenterPoint's CenterHead."""
 import torch.nn as nn
 
+from pdmssd.models.model_utils.pointwise import conv2d_stack
+
 
 class HeatmapBranch(nn.Module):
     """3x3 Conv (no bias) + BN + ReLU per hidden width, then a 3x3 Conv to ``num_class`` logits.
@@ -29,4 +31,4 @@ class HeatmapBranch(nn.Module):
         nn.init.constant_(self.out.bias, bias_init)
 
     def forward(self, bev):
-        return self.out(self.hidden(bev))
+        return self.out(conv2d_stack(self.hidden, bev))

@@ -133,6 +133,9 @@ class PDMNeck(nn.Module):
             'pdm_cells': {'batch': cells['cell_batch'], 'index': cells['cell_index'], 'alpha': filled['alpha'],
                           'beta': filled['beta'], 'sigma2': filled['sigma2'], 'theta': filled.get('theta')},
         })
+        if self.training:   # for get_loss() without arguments (OpenPCDet's calling convention)
+            self.forward_ret_dict = {k: batch_dict[k] for k in ('gt_boxes', 'pdm_bev_mask', 'pdm_heatmap',
+                                                                'frame_valid') if k in batch_dict}
         return batch_dict
 
     # ------------------------------------------------------------------------------------------- loss
@@ -146,9 +149,12 @@ class PDMNeck(nn.Module):
             target = target * batch_dict['pdm_bev_mask'][:, None].to(target.dtype)
         return target
 
-    def get_loss(self, batch_dict, tb_dict=None):
-        """Heatmap focal loss. Returns (weighted loss, tb_dict with loss_heatmap and heatmap_num_peaks)."""
+    def get_loss(self, batch_dict=None, tb_dict=None):
+        """Heatmap focal loss. Returns (weighted loss, tb_dict with loss_heatmap and heatmap_num_peaks).
+        Without ``batch_dict`` it uses what the last training forward stored."""
         tb_dict = {} if tb_dict is None else tb_dict
+        if batch_dict is None:
+            batch_dict = getattr(self, 'forward_ret_dict', {})
         if 'gt_boxes' not in batch_dict:
             raise KeyError('PDMNeck.get_loss needs gt_boxes in the batch_dict (training only)')
         hm = self.model_cfg.HEATMAP

@@ -8,6 +8,7 @@ pairs reach equals the binary dilation of the occupancy map by the all-ones k x 
 import torch
 
 from pdmssd.config import ConfigError
+from pdmssd.models.model_utils.segment_sum import SegmentPlan
 
 
 class BEVGrid:
@@ -96,11 +97,11 @@ def project_points(grid, xyz, features):
     batch = torch.arange(B, device=xyz.device)[:, None].expand(B, N)
     key = (batch * grid.num_cells + iy * grid.W + ix)[inside]
     uniq, inverse = torch.unique(key, sorted=True, return_inverse=True)
-    M, C = uniq.numel(), features.shape[-1]
-    idx = (inverse,)
-    feats = features.new_zeros(M, C).index_put_(idx, features[inside], accumulate=True)   # differentiable sum
-    count = xyz.new_zeros(M).index_put_(idx, torch.ones_like(inverse, dtype=xyz.dtype), accumulate=True)
-    zsum = xyz.new_zeros(M).index_put_(idx, xyz[..., 2][inside].detach(), accumulate=True)
+    # a deterministic sum in point order (not a scatter-add): a frame's cells get the same bits alone or in a batch
+    plan = SegmentPlan(inverse, uniq.numel())
+    feats = plan.sum(features[inside])                                                     # differentiable sum
+    count = plan.count(xyz.dtype)
+    zsum = plan.sum(xyz[..., 2][inside].detach())
     point_cell = torch.full((B, N), -1, dtype=torch.long, device=xyz.device)
     point_cell[inside] = inverse
     return {

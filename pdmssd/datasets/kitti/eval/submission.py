@@ -21,6 +21,50 @@ def _np(x):
     return np.asarray(x)
 
 
+def kitti_observation_angle(boxes_lidar, rotation_y):
+    """KITTI ``alpha`` of LiDAR boxes: ``rotation_y`` minus the viewing angle of the box centre seen from the
+    LiDAR, ``ry + atan2(y, x)`` (equivalently ``ry - atan2(x_cam, z_cam)`` about the LiDAR origin), in [-pi, pi).
+    This is how the KITTI labels' alpha relates to their rotation_y (frame 000008 to within the 2 printed
+    decimals; measured about the rectified camera origin instead it is off by up to 0.03 rad)."""
+    from pdmssd.utils import box_utils
+    boxes = np.asarray(boxes_lidar, np.float64).reshape(-1, 7)
+    return box_utils.limit_period(np.asarray(rotation_y, np.float64) + np.arctan2(boxes[:, 1], boxes[:, 0]))
+
+
+def lidar_boxes_to_kitti_annos(boxes_lidar, names, scores, calib, image_shape=None, lidar_only=False):
+    """The one LiDAR -> KITTI-camera conversion of predictions (tools/test.py, the API and tools/demo.py).
+
+    Args:
+        boxes_lidar: (K, 7) x, y, z (centre), dx, dy, dz, heading. names: (K,) class names. scores: (K,).
+        calib: Calibration of the frame. image_shape: (H, W) the projected 2D box is clipped to (None: not
+            clipped). lidar_only: no camera image; ``bbox`` is the fixed ``0 0 50 50`` (taller than the metric's
+            25 px minimum, so no detection is dropped for its 2D height).
+    Returns:
+        annos: name, truncated 0, occluded 0 (unknown for predictions; result files write -1), alpha
+        (:func:`kitti_observation_angle`), bbox (K, 4), dimensions l h w, location (bottom centre, rect),
+        rotation_y in [-pi, pi), score.
+    """
+    from pdmssd.utils import box_utils
+    boxes = np.asarray(boxes_lidar, np.float64).reshape(-1, 7)
+    n = len(boxes)
+    annos = empty_annos()
+    if n == 0:
+        annos['score'] = np.zeros(0)
+        return annos
+    cam = box_utils.boxes3d_lidar_to_kitti_camera(boxes, calib)
+    cam[:, 6] = box_utils.limit_period(cam[:, 6])
+    if lidar_only:
+        bbox = np.tile(np.array([0.0, 0.0, 50.0, 50.0]), (n, 1))
+    else:
+        bbox = np.asarray(box_utils.boxes3d_kitti_camera_to_imageboxes(cam, calib, image_shape=image_shape),
+                          np.float64)
+    annos.update({'name': np.asarray(names).astype(str).reshape(-1), 'truncated': np.zeros(n),
+                  'occluded': np.zeros(n), 'alpha': kitti_observation_angle(boxes, cam[:, 6]),
+                  'bbox': bbox.reshape(-1, 4), 'dimensions': cam[:, 3:6], 'location': cam[:, 0:3],
+                  'rotation_y': cam[:, 6], 'score': np.asarray(scores, np.float64).reshape(-1)})
+    return annos
+
+
 def lidar_predictions_to_annos(pred_boxes, pred_scores, pred_labels, class_names, calib, image_shape,
                                points=None, frame_id=None):
     """Convert one frame of predictions to a KITTI annos dict (OpenPCDet ``generate_prediction_dicts``).
@@ -35,8 +79,7 @@ def lidar_predictions_to_annos(pred_boxes, pred_scores, pred_labels, class_names
             which lets the points breakdown assign unmatched detections to a bin.
         frame_id: stored as ``frame_id`` when given.
     Returns:
-        annos with name, truncated (0), occluded (0), alpha = -atan2(-y, x) + ry, bbox (K,4),
-        dimensions (K,3) l h w, location (K,3) bottom centre (rect), rotation_y, score, boxes_lidar (K,7).
+        the annos of :func:`lidar_boxes_to_kitti_annos` plus boxes_lidar (K,7).
     """
     from pdmssd.utils import box_utils  # lazy: DATA's module, only needed for this conversion
 
@@ -63,17 +106,8 @@ def lidar_predictions_to_annos(pred_boxes, pred_scores, pred_labels, class_names
         annos['num_points_in_det'] = np.zeros(0, np.int64)
     if len(boxes) == 0:
         return annos
-    cam = box_utils.boxes3d_lidar_to_kitti_camera(boxes[:, :7], calib)
-    bbox = box_utils.boxes3d_kitti_camera_to_imageboxes(cam, calib, image_shape=image_shape)
-    annos['name'] = np.array(class_names)[labels.astype(np.int64) - 1]
-    annos['truncated'] = np.zeros(len(boxes))
-    annos['occluded'] = np.zeros(len(boxes))
-    annos['alpha'] = -np.arctan2(-boxes[:, 1], boxes[:, 0]) + cam[:, 6]
-    annos['bbox'] = np.asarray(bbox, np.float64)
-    annos['dimensions'] = cam[:, 3:6]
-    annos['location'] = cam[:, 0:3]
-    annos['rotation_y'] = cam[:, 6]
-    annos['score'] = scores
+    names = np.array(class_names)[labels.astype(np.int64) - 1]
+    annos.update(lidar_boxes_to_kitti_annos(boxes[:, :7], names, scores, calib, image_shape))
     if points is not None:
         pts = _np(points)[:, :3].astype(np.float64)
         pts = pts[calib.fov_flag(pts, image_shape)]

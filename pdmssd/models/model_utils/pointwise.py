@@ -1,0 +1,177 @@
+"""Shared MLPs on a rows layout: activations as (L, C) matrices, one row per point (or per grouped neighbour).
+
+A 1x1 convolution over (B, C, M, K) is a matrix product over the B*M*K positions. On that NCHW layout it runs
+at about half the machine's matmul rate (and its backward through the slow im2col path); on rows it is one
+``addmm`` per layer, BatchNorm sees channels-last data, ReLU runs in place and the neighbour max-pool reduces
+contiguous blocks of K rows. The maths is the same; only the summation order inside the products differs.
+
+The modules are the usual ``nn.Sequential`` of Conv1d/Conv2d (1x1) / Linear, BatchNorm1d/2d and ReLU, so
+parameters, state-dict names and BatchNorm running statistics stay exactly those of the channels-first code.
+"""
+import contextlib
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+_LINEAR = (nn.Conv1d, nn.Conv2d, nn.Linear)
+LAYOUTS = ('rows', 'channels_first')
+_layout = ['rows']
+
+
+def current_layout():
+    """'rows' (default) or 'channels_first' (the original NCHW code path, kept as the reference for tests and the
+    benchmark's before/after comparison)."""
+    return _layout[0]
+
+
+def set_layout(name):
+    if name not in LAYOUTS:
+        raise ValueError(f'set_layout: {name!r} is not one of {LAYOUTS}')
+    _layout[0] = name
+
+
+@contextlib.contextmanager
+def use_layout(name):
+    """Run the shared MLPs of the point backbone on ``name`` ('rows' / 'channels_first') inside the block."""
+    old = current_layout()
+    set_layout(name)
+    try:
+        yield
+    finally:
+        set_layout(old)
+
+
+def linear_rows(layer, x):
+    """1x1 Conv1d/Conv2d or Linear applied to rows x (L, C_in) -> (L, C_out), bias fused into the product."""
+    w = layer.weight
+    if w.dim() > 2:
+        if any(k != 1 for k in w.shape[2:]):
+            raise ValueError(f'linear_rows: {type(layer).__name__} with kernel {tuple(w.shape[2:])} is not pointwise')
+        w = w.reshape(w.shape[0], w.shape[1])
+    return F.linear(x, w, layer.bias)
+
+
+def batchnorm_rows(bn, x):
+    """BatchNorm1d/2d on rows x (L, C), statistics over all L rows (as over B*M*K positions channels first).
+
+    The 2-D (L, C) input takes torch's vectorised channels-last kernels, forward and backward. The running-statistics
+    bookkeeping is the one of ``nn.BatchNorm*.forward`` (``num_batches_tracked``, momentum None = cumulative
+    average), so a state dict trained here equals one trained channels first up to float rounding."""
+    factor = 0.0 if bn.momentum is None else bn.momentum
+    if bn.training and bn.track_running_stats and bn.num_batches_tracked is not None:
+        bn.num_batches_tracked.add_(1)
+        factor = 1.0 / float(bn.num_batches_tracked) if bn.momentum is None else bn.momentum
+    use_batch_stats = bn.training or (bn.running_mean is None and bn.running_var is None)
+    keep_stats = not bn.training or bn.track_running_stats
+    return F.batch_norm(x, bn.running_mean if keep_stats else None, bn.running_var if keep_stats else None,
+                        bn.weight, bn.bias, use_batch_stats, factor, bn.eps)
+
+
+def _onednn_linear_relu_ok(x):
+    """Whether oneDNN's fused linear + bias + ReLU kernel may run on ``x``: CPU float32, no autograd (the
+    kernel has no backward), and the op exists in this torch build (checked once; any failure falls back)."""
+    if x.device.type != 'cpu' or x.dtype != torch.float32 or (torch.is_grad_enabled() and x.requires_grad):
+        return False
+    if _fused_linear_relu[0] is None:
+        try:
+            a, w = torch.randn(4, 3), torch.randn(2, 3)
+            out = torch.ops.mkldnn._linear_pointwise(a, w, None, 'relu', [], '')
+            _fused_linear_relu[0] = bool(torch.allclose(out, torch.relu(a @ w.t()), atol=1e-5))
+        except (AttributeError, RuntimeError, NotImplementedError):
+            _fused_linear_relu[0] = False
+    return _fused_linear_relu[0]
+
+
+_fused_linear_relu = [None]
+
+
+def linear_relu_rows(layer, x):
+    """ReLU(linear_rows(layer, x)) in one pass when oneDNN's fused kernel can run, else addmm + in-place ReLU."""
+    if _onednn_linear_relu_ok(x) and not layer.weight.requires_grad:
+        w = layer.weight.reshape(layer.weight.shape[0], -1)
+        return torch.ops.mkldnn._linear_pointwise(x.contiguous(), w, layer.bias, 'relu', [], '')
+    return torch.relu_(linear_rows(layer, x))
+
+
+def mlp_rows(seq, x, start=0):
+    """Run the children ``seq[start:]`` of a shared MLP on rows x (L, C) -> (L, C_out).
+
+    Children: pointwise Conv1d/Conv2d/Linear, BatchNorm1d/2d, ReLU, Identity (a BatchNorm folded away by
+    ``fuse_for_inference``). ReLU is applied in place: no input of a later backward is overwritten (addmm and
+    BatchNorm do not keep their outputs). A linear layer directly followed by ReLU (the fused model) runs as one
+    kernel without autograd.
+    """
+    layers = [m for m in list(seq)[start:] if not isinstance(m, nn.Identity)]
+    i = 0
+    while i < len(layers):
+        m = layers[i]
+        if isinstance(m, _LINEAR) and i + 1 < len(layers) and isinstance(layers[i + 1], nn.ReLU):
+            x = linear_relu_rows(m, x)
+            i += 2
+            continue
+        if isinstance(m, _LINEAR):
+            x = linear_rows(m, x)
+        elif isinstance(m, (nn.BatchNorm1d, nn.BatchNorm2d)):
+            x = batchnorm_rows(m, x)
+        elif isinstance(m, nn.ReLU):
+            x = torch.relu_(x)
+        else:
+            raise TypeError(f'mlp_rows: unsupported layer {type(m).__name__}')
+        i += 1
+    return x
+
+
+def _onednn_conv_relu_ok(x, conv):
+    """Like :func:`_onednn_linear_relu_ok` for oneDNN's fused conv2d + bias + ReLU."""
+    if x.device.type != 'cpu' or x.dtype != torch.float32 or torch.is_grad_enabled() or conv.groups != 1 \
+            or not isinstance(conv.padding, tuple):
+        return False
+    if _fused_conv_relu[0] is None:
+        try:
+            a, w = torch.randn(1, 3, 5, 5), torch.randn(2, 3, 3, 3)
+            out = torch.ops.mkldnn._convolution_pointwise(a, w, None, [1, 1], [1, 1], [1, 1], 1, 'relu', [], '')
+            _fused_conv_relu[0] = bool(torch.allclose(out, torch.relu(F.conv2d(a, w, padding=1)), atol=1e-5))
+        except (AttributeError, RuntimeError, NotImplementedError):
+            _fused_conv_relu[0] = False
+    return _fused_conv_relu[0]
+
+
+_fused_conv_relu = [None]
+
+
+def conv2d_stack(seq, x):
+    """Run an nn.Sequential of Conv2d / BatchNorm2d / ReLU / Identity on x (B, C, H, W). Without autograd a
+    Conv2d directly followed by ReLU (the fused model) runs as one oneDNN kernel; otherwise module by module."""
+    layers = [m for m in seq if not isinstance(m, nn.Identity)]
+    i = 0
+    while i < len(layers):
+        m = layers[i]
+        if isinstance(m, nn.Conv2d) and i + 1 < len(layers) and isinstance(layers[i + 1], nn.ReLU) \
+                and _onednn_conv_relu_ok(x, m):
+            x = torch.ops.mkldnn._convolution_pointwise(x, m.weight, m.bias, list(m.padding), list(m.stride),
+                                                        list(m.dilation), m.groups, 'relu', [], '')
+            i += 2
+            continue
+        x = m(x)
+        i += 1
+    return x
+
+
+def neighbour_max(rows, k):
+    """Max-pool over groups of ``k`` consecutive rows: (L*k, C) -> (L, C).
+
+    ``amax`` reduces contiguous memory; its gradient is shared equally among tied maxima (in exact arithmetic
+    the same weight gradient as routing it to one of them, because tied rows of a ball are copies of the same
+    neighbour)."""
+    return rows.view(-1, k, rows.shape[-1]).amax(dim=1)
+
+
+def channels_first_to_rows(t):
+    """(B, C, N) -> (B*N, C) contiguous."""
+    return t.transpose(1, 2).reshape(-1, t.shape[1])
+
+
+def rows_to_channels_first(rows, batch_size):
+    """(B*N, C) -> (B, C, N) contiguous (the layout of the backbone's feature stack)."""
+    return rows.view(batch_size, -1, rows.shape[-1]).transpose(1, 2).contiguous()
