@@ -9,7 +9,8 @@ for training), the same frames for every config. Random weights with non-trivial
 
 Sections (each interleaves its variants run by run, so that load drifts on a shared machine hit all alike;
 medians are reported):
-  * machine: fp32 ``matmul`` 2048 x 2048 rate at each thread count, measured in this run;
+  * machine: fp32 ``matmul`` 2048 x 2048 rate at each thread count, timed as one more interleaved variant of
+    the inference runs (so it sees the same load);
   * inference, batch 1: the reference path (unfused model, channels-first shared MLPs = the code before the
     inference path) and the inference path (``fuse_for_inference``: BatchNorm folded, rows layout, fused
     linear+ReLU); latency, latency / FLOP floor (floor = the model's dense FLOPs / matmul rate) and max |delta|
@@ -112,30 +113,34 @@ def build(name, seed=0):
                              class_names=list(cfg.CLASS_NAMES),
                              point_cloud_range=cfg.DATA_CONFIG.get('POINT_CLOUD_RANGE', None))
     g = torch.Generator().manual_seed(seed)
-    for m in model.modules():
-        if isinstance(m, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
-            m.running_mean.copy_(torch.rand(m.num_features, generator=g) * 0.2 - 0.1)
-            m.running_var.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
+                m.running_mean.copy_(torch.rand(m.num_features, generator=g) * 0.2 - 0.1)
+                m.running_var.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+        # At the default init the class logits sit within +-0.1, where sigmoid scores are packed a float32 ulp
+        # apart: any change of summation order then reorders the ctr-aware top-k and the NMS. Spread them over a
+        # few units, as a trained model's are.
+        for name, m in model.named_modules():
+            if isinstance(m, torch.nn.Sequential) and name.endswith(('confidence_layers', 'cls_center_layers')):
+                m[-1].weight.mul_(100.0)
     return model.eval(), cfg, n_feat
 
 
 # ------------------------------------------------------------------------------------------------ measuring
-def matmul_gflops(repeats=5, n=2048):
-    """fp32 n x n matmul rate (GFLOP/s, median) at the current torch thread count."""
+MATMUL_N = 2048
+
+
+def matmul_call(n=MATMUL_N):
+    """One fp32 n x n matmul (2 n^3 FLOPs), to be timed alongside the models."""
     a, b = torch.randn(n, n), torch.randn(n, n)
-    a @ b
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        a @ b
-        ts.append(time.perf_counter() - t0)
-    return 2 * n ** 3 / statistics.median(ts) / 1e9
+    return lambda: a @ b
 
 
 def dense_flops(model, batch, layout):
     from torch.utils.flop_counter import FlopCounterMode
     counter = FlopCounterMode(display=False)
-    with counter, torch.no_grad(), pointwise.use_layout(layout):
+    with counter, torch.no_grad(), pointwise.use_layout(layout), pointwise.onednn_fusion(False):
         model(copy.copy(batch))
     return counter.get_total_flops()
 
@@ -162,15 +167,24 @@ def predictor(model, batch, layout):
     return run
 
 
+def canonical(pred):
+    """A frame's predictions sorted by (score desc, x, y): equal sets compare equal whatever the order of ties."""
+    b, sc = pred['pred_boxes'].double(), pred['pred_scores'].double()
+    order = np.lexsort((b[:, 1].numpy(), b[:, 0].numpy(), -sc.numpy())) if len(sc) else np.zeros(0, np.int64)
+    order = torch.from_numpy(order)
+    return pred['pred_boxes'][order], pred['pred_scores'][order], pred['pred_labels'][order]
+
+
 def max_delta(ref, new):
-    """Max |delta| of boxes and scores over all frames; None where the detection counts differ."""
+    """Max |delta| of boxes and scores over all frames; None where the detections differ in count or labels."""
     db = ds = 0.0
     for a, b in zip(ref, new):
-        if a['pred_boxes'].shape != b['pred_boxes'].shape or not torch.equal(a['pred_labels'], b['pred_labels']):
+        (ba, sa, la), (bb, sb, lb) = canonical(a), canonical(b)
+        if ba.shape != bb.shape or not torch.equal(la, lb):
             return None, None
-        if a['pred_boxes'].numel():
-            db = max(db, (a['pred_boxes'] - b['pred_boxes']).abs().max().item())
-            ds = max(ds, (a['pred_scores'] - b['pred_scores']).abs().max().item())
+        if ba.numel():
+            db = max(db, (ba - bb).abs().max().item())
+            ds = max(ds, (sa - sb).abs().max().item())
     return db, ds
 
 
@@ -249,8 +263,8 @@ def bench_inference(configs, threads_list, points, repeats):
     rows = []
     for threads in threads_list:
         torch.set_num_threads(threads)
-        rate = matmul_gflops()
-        fns, meta = {}, {}
+        # the matmul is one more interleaved variant: its rate is measured under the same load as the models
+        fns, meta = {'matmul': matmul_call()}, {}
         for name in configs:
             model, cfg, n_feat = build(name)
             batch = make_batch(points, 1, n_feat)
@@ -261,6 +275,7 @@ def bench_inference(configs, threads_list, points, repeats):
                               executed=dense_flops(fused, batch, 'rows') / 1e9, db=db, ds=ds)
             fns[(name, 'ref')], fns[(name, 'new')] = ref_run, new_run
         med = interleaved(fns, repeats)
+        rate = 2 * MATMUL_N ** 3 / med['matmul'] / 1e9
         for name in configs:
             m = meta[name]
             floor = m['dense'] / rate
@@ -313,6 +328,31 @@ def bench_train(configs, threads, batch_size, steps, quick_points=None):
                  new_fps=batch_size / med[(name, 'rows')]) for name in configs]
 
 
+def profile_ops(fn, top=12):
+    """torch.profiler over one call of ``fn`` (after one warm-up call): [(op, self ms, share)] by self CPU time."""
+    from torch.profiler import ProfilerActivity, profile
+    fn()
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        fn()
+    events = [(e.key, e.self_cpu_time_total / 1e3) for e in prof.key_averages()]
+    total = sum(ms for _, ms in events) or 1.0
+    events.sort(key=lambda e: -e[1])
+    return [(k, ms, ms / total) for k, ms in events[:top]], total
+
+
+def bench_profiles(train_config, infer_config, threads, points, batch_size):
+    """Where the time goes: one training step (default layout) and one fused inference forward."""
+    torch.set_num_threads(threads)
+    out = {}
+    for layout in ('channels_first', 'rows'):
+        out[f'train {train_config} ({layout})'] = profile_ops(train_stepper(
+            train_config, train_points(load_config(cfg_path(train_config))), batch_size, layout))
+    model, cfg, n_feat = build(infer_config)
+    out[f'inference {infer_config} (fused)'] = profile_ops(
+        predictor(fuse_for_inference(model), make_batch(points, 1, n_feat), 'rows'))
+    return out
+
+
 # ------------------------------------------------------------------------------------------------ report
 def machine_line():
     cpu = platform.processor() or platform.machine()
@@ -332,7 +372,7 @@ def fmt_delta(v):
     return 'count differs' if v is None else f'{v:.1e}'
 
 
-def report(args, inf, batch, sizes, train, stages):
+def report(args, inf, batch, sizes, train, stages, profiles=None):
     L = ['# Performance', '',
          '_Written by `benchmarks/model_bench.py`; do not edit by hand._', '',
          f'- machine: {machine_line()}',
@@ -344,6 +384,13 @@ def report(args, inf, batch, sizes, train, stages):
          '*reference* = unfused model, channels-first shared MLPs (the code before the inference path); '
          '*inference* = `fuse_for_inference` (BatchNorm folded, rows layout, fused linear+ReLU), what '
          '`tools/test.py`, the API and the demo run. Floor = dense GFLOPs / measured matmul rate.', '',
+         'The inference path folds every BatchNorm into the conv / linear layer before it, runs the shared MLPs as '
+         'matmuls on a (rows, channels) layout where each grouped neighbour is one row (the first layer of each '
+         'scale is applied to the N source points before grouping, so the grouping gathers what the next matmul '
+         'reads), fuses bias + ReLU into the matmul / 3x3 conv (oneDNN, CPU; plain addmm + in-place ReLU '
+         'elsewhere) and max-pools contiguous blocks of K rows. `--no_fuse` (tools/test.py, tools/demo.py) or '
+         '`Detector(..., fuse=False)` turns it off. torch.compile is not used: the model\'s point ops and '
+         'data-dependent shapes break its graphs, and what remains is already at the matmul rate.', '',
          '| config | threads | matmul GFLOP/s | dense GFLOPs | executed GFLOPs | reference ms | inference ms | '
          'reference / floor | inference / floor | speed-up | max abs delta boxes | scores |',
          '|---|---|---|---|---|---|---|---|---|---|---|---|']
@@ -381,12 +428,18 @@ def report(args, inf, batch, sizes, train, stages):
         L.append('')
     if train:
         L += [f'## Training step (forward + backward + AdamW), batch {args.train_batch}, {top} threads', '',
-              'Points per frame: the config\'s training NUM_POINTS. *reference* = channels-first shared MLPs; '
-              '*rows* = the rows layout the model trains with now (same parameters, same maths).', '',
+              'Points per frame: the config\'s training NUM_POINTS. *reference* = channels-first shared MLPs, '
+              'what training runs by default (`PDMSSD_MLP_LAYOUT=auto`); *rows* = the rows layout, opt-in for '
+              'training with `PDMSSD_MLP_LAYOUT=rows` (same parameters, same maths, other float rounding).', '',
               '| config | points | reference frames/s | rows frames/s | speed-up |', '|---|---|---|---|---|']
         for r in train:
             L.append(f'| {r["config"]} | {r["points"]} | {r["ref_fps"]:.2f} | {r["new_fps"]:.2f} | '
                      f'{r["new_fps"] / r["ref_fps"]:.2f}x |')
+        L.append('')
+    for title, (ops_, total) in (profiles or {}).items():
+        L += [f'## Profile: {title}, {top} threads ({total:.0f} ms of op time)', '',
+              '| op | self ms | share |', '|---|---|---|']
+        L += [f'| `{k}` | {ms:.1f} | {share * 100:.0f} % |' for k, ms, share in ops_]
         L.append('')
     return '\n'.join(L) + '\n'
 
@@ -433,13 +486,15 @@ def main(argv=None):
     for r in train:
         print(f'  train {r["config"]:<14} {r["points"]} pts  reference {r["ref_fps"]:.2f} frames/s  rows '
               f'{r["new_fps"]:.2f} frames/s  ({r["new_fps"] / r["ref_fps"]:.2f}x)')
-    text = report(args, inf, batch, sizes, train, stages)
+    cpu_sized = [c for c in train_configs if c in CPU_SIZED] or train_configs or configs
+    profiles = {} if args.quick else bench_profiles(cpu_sized[0], configs[0], top, args.points, args.train_batch)
+    text = report(args, inf, batch, sizes, train, stages, profiles)
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         with open(args.out, 'w') as f:
             f.write(text)
         print(f'wrote {args.out}')
-    return dict(inference=inf, batch=batch, sizes=sizes, train=train, stages=stages)
+    return dict(inference=inf, batch=batch, sizes=sizes, train=train, stages=stages, profiles=profiles)
 
 
 if __name__ == '__main__':

@@ -80,20 +80,23 @@ class Detector:
         score_thresh: extra score threshold applied after the model's post-processing (None: keep all).
         fuse: predict with ``fuse_for_inference(model)`` (BatchNorm folded into the weights: same predictions up
             to float rounding, faster); False = run the model as trained.
+        allow_unsafe_checkpoint: True = read a trusted checkpoint that needs a full unpickle (None: refuse unless
+            ``PDMSSD_ALLOW_UNSAFE_CKPT=1``; see ``load_checkpoint_file``).
 
     Attributes: ``cfg``, ``model`` (eval mode, as trained), ``inference_model`` (what predicts: the fused copy, or
     ``model`` itself with ``fuse=False``), ``class_names``, ``point_cloud_range`` (6,) float32,
     ``num_point_features``, ``src_num_features`` (columns an input array should have).
     """
 
-    def __init__(self, cfg_file=None, ckpt=None, device='cpu', set_list=None, score_thresh=None, fuse=True):
+    def __init__(self, cfg_file=None, ckpt=None, device='cpu', set_list=None, score_thresh=None, fuse=True,
+                 allow_unsafe_checkpoint=None):
         from pdmssd.models import build_detector
         from pdmssd.models.model_utils.fuse import fuse_for_inference
         from pdmssd.train.checkpoint import load_checkpoint_file, load_model_state, model_state_of
         self.device = self._check_device(device)
         state = ckpt_cfg = None
         if ckpt is not None:
-            blob = load_checkpoint_file(os.fspath(ckpt))
+            blob = load_checkpoint_file(os.fspath(ckpt), allow_unsafe=allow_unsafe_checkpoint)
             state = model_state_of(blob)
             if not isinstance(state, dict):
                 raise ValueError(f'{ckpt}: not a checkpoint (no model_state dict)')

@@ -54,6 +54,7 @@ def test_demo_on_kitti_layout_bin(setup):
     assert Image.open(paths['image']).size[0] == 1242
 
 
+@pytest.mark.subprocess
 def test_demo_cli_on_pcd_folder(setup):
     root, cfg, kitti = setup
     raw = root / 'raw'
@@ -62,18 +63,22 @@ def test_demo_cli_on_pcd_folder(setup):
     write_pcd(raw / 'scan_a.pcd', pts, encoding='binary')
     write_pcd(raw / 'scan_b.pcd', pts[::2, :3], fields=('x', 'y', 'z'), encoding='ascii')
     pts[::3].tofile(raw / 'scan_c.bin')                        # not taken with --ext .pcd
+    (raw / 'scan_0_broken.pcd').write_bytes(b'not a pcd file\n')    # sorted first: the run must go on past it
     out = root / 'out_pcd'
     env = dict(os.environ, OMP_NUM_THREADS='1')
+    # score threshold 0: the random-weight model then has detections, so the KITTI-file check below is not vacuous
     proc = subprocess.run([sys.executable, os.path.join(REPO, 'tools', 'demo.py'), '--cfg_file', cfg,
                            '--data_path', str(raw), '--ext', '.pcd', '--out_dir', str(out), '--save_json',
-                           '--save_kitti'], capture_output=True, text=True, env=env, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+                           '--save_kitti', '--batch_size', '4', '--set', 'MODEL.POST_PROCESSING.SCORE_THRESH', '0.0'],
+                          capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 1, proc.stderr[-3000:]                     # a bad file: non-zero exit ...
+    assert '1 of 3 file(s) could not be read' in proc.stderr and 'scan_0_broken.pcd' in proc.stderr
     assert 'frame scan_a:' in proc.stdout and 'frame scan_b:' in proc.stdout and 'scan_c' not in proc.stdout
     assert "filling ['intensity'] with 0" in proc.stderr                 # the xyz-only cloud is flagged
-    assert sorted(os.listdir(out / 'json')) == ['scan_a.json', 'scan_b.json']
+    assert sorted(os.listdir(out / 'json')) == ['scan_a.json', 'scan_b.json']   # ... after the good files ran
     lidar_only = read_label(out / 'kitti' / 'scan_a.txt')                # no calib: LiDAR-only form
-    if len(lidar_only['name']):
-        np.testing.assert_allclose(lidar_only['bbox'], np.tile([0, 0, 50, 50], (len(lidar_only['name']), 1)))
+    assert len(lidar_only['name']) > 0
+    np.testing.assert_allclose(lidar_only['bbox'], np.tile([0, 0, 50, 50], (len(lidar_only['name']), 1)))
 
 
 def test_demo_errors_name_the_input(setup, tmp_path):
@@ -84,3 +89,21 @@ def test_demo_errors_name_the_input(setup, tmp_path):
     (tmp_path / 'broken.bin').write_bytes(b'\0' * 10)
     with pytest.raises(PointFileError, match='broken.bin'):
         demo.main(['--cfg_file', cfg, '--data_path', str(tmp_path / 'broken.bin'), '--out_dir', str(tmp_path)])
+
+
+def test_demo_folder_goes_past_bad_files_and_keeps_same_stems_apart(setup, tmp_path):
+    """Batch of 4 with a bad file in it: the good frames are written, the bad one listed; x.bin and x.npy
+    get two outputs."""
+    root, cfg, kitti = setup
+    pts = np.fromfile(kitti / 'training' / 'velodyne' / '000008.bin', dtype=np.float32).reshape(-1, 4)[::4]
+    pts.tofile(tmp_path / 'x.bin')
+    np.save(tmp_path / 'x.npy', pts[::2])
+    (tmp_path / 'a_broken.bin').write_bytes(b'\0' * 10)
+    pts[::3].tofile(tmp_path / 'z.bin')
+    out = tmp_path / 'out'
+    results = demo.main(['--cfg_file', cfg, '--data_path', str(tmp_path), '--out_dir', str(out), '--save_json',
+                         '--quiet', '--batch_size', '4'])
+    assert [f for f, _ in results.failed] == [str(tmp_path / 'a_broken.bin')]
+    assert 'multiple of 16' in results.failed[0][1]
+    assert sorted(os.listdir(out / 'json')) == ['x_bin.json', 'x_npy.json', 'z.json']
+    assert [p['frame_id'] for p, _ in results] == ['x_bin', 'x_npy', 'z']

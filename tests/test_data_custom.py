@@ -138,6 +138,7 @@ def test_custom_config_errors(custom_root):
         CustomDataset(cfg, CLASSES, training=False, root_path=str(custom_root))
 
 
+@pytest.mark.subprocess
 def test_validate_dataset(custom_root, tmp_path):
     rep = validate_dataset(str(custom_root), point_cloud_range=[-20, -40, -3, 70.4, 40, 1])
     assert rep['format'] == 'custom' and not rep['errors']

@@ -50,7 +50,7 @@ def test_calibration_matches_matrix_product(frame):
     expect = (r0 @ v2c @ np.c_[pts[:, :3], np.ones(len(pts))].T).T[:, :3]
     np.testing.assert_allclose(calib.lidar_to_rect(pts.astype(np.float64)), expect, atol=1e-9)
     np.testing.assert_allclose(calib.rect_to_lidar(expect), pts[:, :3], atol=1e-5)
-    # P2 4th column of 000008 carries the stereo baseline (kitti_facts 1.3)
+    # P2 4th column of 000008 carries the stereo baseline (P2[0, 3] = -f * baseline)
     np.testing.assert_allclose(calib.P2[:, 3], [44.85728, 0.2163791, 0.002745884], rtol=1e-6)
 
 
@@ -92,7 +92,7 @@ def test_rect_to_img_divides_by_depth(frame):
 
 
 def test_fov_filter_count(frame):
-    """kitti_facts 2.2 [verified]: the OpenPCDet test keeps 17221 of the 17238 reduced-cloud points."""
+    """As verified against OpenPCDet: its test keeps 17221 of the 17238 reduced-cloud points."""
     calib, _, pts = frame
     assert len(pts) == 17238
     fov = calib.fov_flag(pts, (375, 1242))
@@ -184,7 +184,7 @@ def test_road_plane_reader(tmp_path):
 
 # ------------------------------------------------------------------ infos
 def test_difficulty_rule():
-    """PCDet infos rule uses H + 1: object 4 of 000008 (H = 39.60) is easy (kitti_facts 2.4)."""
+    """PCDet infos rule uses H + 1: object 4 of 000008 (H = 39.60) is easy."""
     annos = read_label(os.path.join(TRAIN, 'label_2', '000008.txt'))
     lvl = get_kitti_obj_level(annos['bbox'], annos['truncated'], annos['occluded'])
     assert lvl[:6].tolist() == [-1, 1, -1, 1, 0, 0]

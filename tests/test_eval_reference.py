@@ -1,6 +1,6 @@
 """The packed / numba evaluator against a plain per-frame Python transcription of the spec.
 
-The reference below follows kitti_facts.md section 5 literally (one frame at a time, Python lists, no
+The reference below follows the KITTI devkit's evaluate_object.cpp literally (one frame at a time, Python lists, no
 packing, no vectorised flags); it shares only the IoU functions, which test_eval_iou.py checks
 against brute force. Any bug in offsets, flag vectorisation or threshold handling shows up here.
 """

@@ -78,6 +78,7 @@ def test_missing_files(tmp_path):
         read_split(split)
 
 
+@pytest.mark.subprocess
 def test_cli_folder_evaluation(tmp_path):
     lab = _label_dir(tmp_path, ('000008', '000009'))
     _, dt = _perfect_008()

@@ -124,7 +124,8 @@ def test_full_config_loads_through_load_config():
     from pdmssd.config import load_config
     cfg = load_config(CFG_PATH)
     assert cfg.MODEL.BACKBONE_3D.SA_CONFIG.NPOINT_LIST[:4] == [4096, 1024, 512, 256]
-    assert cfg.MODEL.POINT_HEAD.LOSS_CONFIG.REFERENCE_RES_LOSS is False
+    assert cfg.MODEL.POINT_HEAD.LOSS_CONFIG.REFERENCE_RES_LOSS is True
+    assert cfg.MODEL.POINT_HEAD.LOSS_CONFIG.CORNER_LOSS_ANCHOR == 'predicted'
     net = M.build_detector(cfg.MODEL, len(cfg.CLASS_NAMES), num_point_features=4, class_names=cfg.CLASS_NAMES)
     assert sum(p.numel() for p in net.parameters()) == 2_697_642
 
@@ -339,6 +340,7 @@ def test_reference_residual_switch():
 
 
 # ----------------------------------------------------------------------------------------------- overfit
+@pytest.mark.slow
 def test_overfit_single_scene():
     torch.manual_seed(0)
     cfg = model_cfg(width=0.25, head_fc=[64, 64])

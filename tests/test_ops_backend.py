@@ -34,6 +34,7 @@ def run(mode, env_backend=None):
     return r
 
 
+@pytest.mark.subprocess
 def test_import_without_extension_falls_back_with_one_warning():
     r = run('hide_ext')
     assert r.returncode == 0, r.stderr
@@ -42,6 +43,7 @@ def test_import_without_extension_falls_back_with_one_warning():
     assert 'backend: torch' in msg and 'not available' in msg
 
 
+@pytest.mark.subprocess
 def test_env_forces_torch():
     r = run('normal', 'torch')
     assert r.returncode == 0, r.stderr
@@ -49,11 +51,13 @@ def test_env_forces_torch():
     assert backend == 'torch' and n == '1' and 'forced by PDMSSD_OPS_BACKEND=torch' in msg
 
 
+@pytest.mark.subprocess
 def test_env_ext_without_extension_is_an_error():
     r = run('hide_ext', 'ext')
     assert r.returncode != 0 and 'PDMSSD_OPS_BACKEND=ext' in r.stderr
 
 
+@pytest.mark.subprocess
 def test_invalid_env_value():
     r = run('normal', 'cuda')
     assert r.returncode != 0 and "PDMSSD_OPS_BACKEND='cuda'" in r.stderr
@@ -143,6 +147,7 @@ def test_op_without_cuda_kernel_uses_torch_quietly(fake_state, monkeypatch):
         assert _use('nms_bev') is False
 
 
+@pytest.mark.subprocess
 def test_import_without_torch_first_loads_the_extension():
     """The extension links against libc10/libtorch: pdmssd.ops must import torch before loading it."""
     import importlib.util

@@ -177,6 +177,7 @@ def test_pseudo_centres_with_few_covered_cells(joint_model):
     torch.testing.assert_close(bd['pdm_pseudo_centers'][1], bd['vote_xyz'][1])
 
 
+@pytest.mark.slow
 def test_joint_short_overfit_lowers_heatmap_loss():
     """A few Adam steps on one batch: the heatmap branch learns (its focal loss falls several-fold)."""
     model = _build(_model_section('joint'), seed=3).train()
@@ -213,7 +214,7 @@ def test_real_kitti_frame_joint_training_step(joint_model):
     """Frame 000008: one GT peak per car on the Car channel, and a finite joint-mode training step."""
     pts, gt = _kitti_000008()
     assert gt.shape == (6, 8) and torch.all(gt[:, 7] == 1)
-    from pdmssd.models.model_utils.centernet_utils import draw_heatmap_targets
+    from pdmssd.models.necks.heatmap_branch import draw_heatmap_targets
     hm = draw_heatmap_targets(gt[None], 3, (200, 176), PC_RANGE, (0.4, 0.4))
     assert (hm[0, 0] == 1).sum() == 6 and (hm[0, 1:] > 0).sum() == 0
     g = torch.Generator().manual_seed(0)
@@ -330,6 +331,7 @@ def _count(m):
     return sum(p.numel() for p in m.parameters())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('name,mode', [('pdm_ssd.yaml', 'joint'), ('pdm_ssd_aux.yaml', 'auxiliary')])
 def test_config_files_build(name, mode):
     cfg = load_config(os.path.join(CFG_DIR, name))
@@ -349,6 +351,7 @@ def test_config_files_build(name, mode):
         assert _count(model) > _count(ia_model) + _count(model.neck)
 
 
+@pytest.mark.slow
 def test_full_size_auxiliary_checkpoint_gives_ia_ssd_boxes():
     """pdm_ssd_aux.yaml weights -> IA-SSD built from ia_ssd.yaml: identical boxes on a 16384-point frame."""
     cfg = load_config(os.path.join(CFG_DIR, 'pdm_ssd_aux.yaml'))
@@ -378,14 +381,62 @@ def test_full_size_auxiliary_checkpoint_gives_ia_ssd_boxes():
      and m.point_head.cls_center_layers[0].in_features == 512 + 256),
     (['MODEL.NECK.STRUCTURE_SIZE', '3'], lambda m: m.neck.offsets.shape == (9, 2)),
     (['MODEL.NECK.SCALE_TYPE', 'anisotropic'], lambda m: m.neck.feature_filling.scale_branch[-1].out_features == 3),
-    (['MODEL.POINT_HEAD.NUM_PSEUDO_CENTERS', '128'], lambda m: m.point_head.model_cfg.NUM_PSEUDO_CENTERS == 128),
-    (['MODEL.NECK.HEATMAP.LOSS_REGION', 'all'], lambda m: m.neck.model_cfg.HEATMAP.LOSS_REGION == 'all'),
-    (['MODEL.POINT_HEAD.PEAK_MAXPOOL', 'True'], lambda m: m.point_head.model_cfg.PEAK_MAXPOOL is True),
 ])
 def test_ablation_keys_by_set(sets, check):
     cfg = load_config(os.path.join(CFG_DIR, 'pdm_ssd.yaml'), sets)
     model = M.build_detector(cfg.MODEL, 3, point_cloud_range=PC_RANGE, num_point_features=4, class_names=CLASSES)
     assert check(model)
+
+
+def test_num_pseudo_centers_sets_the_centre_count():
+    """NUM_PSEUDO_CENTERS 128: 256 votes + 128 pseudo centres reach the aggregation and the head."""
+    cfg = _model_section('joint')
+    cfg['POINT_HEAD']['NUM_PSEUDO_CENTERS'] = 128
+    model = _build(cfg).eval()
+    bd = _batch(SCENES)
+    with torch.no_grad():
+        model(bd)
+    assert bd['pdm_pseudo_centers'].shape == (2, 128, 3) and bd['centers_xyz'].shape == (2, 384, 3)
+    assert model.point_head.forward_ret_dict['center_cls_preds'].shape == (2 * 384, 3)
+
+
+def test_loss_region_all_keeps_targets_outside_the_mask():
+    """LOSS_REGION 'occupied' zeroes targets off the dilated mask; 'all' keeps them, and the loss sees every cell."""
+    losses, targets = {}, {}
+    for region in ('occupied', 'all'):
+        model = _build(_model_section('joint', HEATMAP={'LOSS_REGION': region})).train()
+        bd = _batch(SCENES)
+        model(bd)
+        targets[region] = model.neck.heatmap_targets(bd)
+        losses[region] = model.neck.get_loss(bd)[0].item()
+        mask = bd['pdm_bev_mask'][:, None]
+    assert targets['occupied'][~mask.expand_as(targets['occupied'])].abs().sum() == 0
+    assert targets['all'][~mask.expand_as(targets['all'])].sum() > 0
+    assert torch.equal(targets['all'] * mask, targets['occupied'])
+    assert losses['all'] != losses['occupied']
+
+
+def test_peak_maxpool_keeps_only_local_maxima():
+    """PEAK_MAXPOOL: the pseudo centres are 3x3 local maxima of the class-max heatmap; without it, the neighbours
+    of one strong blob take the top places."""
+    picks = {}
+    for maxpool in (False, True):
+        cfg = _model_section('joint')
+        cfg['POINT_HEAD'].update(NUM_PSEUDO_CENTERS=4, PEAK_MAXPOOL=maxpool)
+        model = _build(cfg)
+        grid = model.neck.grid
+        heat = torch.full((1, 3, grid.H, grid.W), -5.0)
+        heat[0, 0, 50:53, 60:63] = torch.tensor([[1.0, 2.0, 1.0], [2.0, 3.0, 2.0], [1.0, 2.0, 1.0]])   # one blob
+        heat[0, 1, 120, 30] = 0.5                                                                     # lone peaks
+        heat[0, 2, 10, 100] = 0.0
+        heat[0, 0, 180, 150] = -0.5
+        bd = {'vote_xyz': torch.zeros(1, 256, 3), 'pdm_heatmap': heat, 'pdm_bev_z': torch.zeros(1, grid.H, grid.W),
+              'pdm_bev_mask': torch.ones(1, grid.H, grid.W, dtype=torch.bool)}
+        model.point_head.build_centers(bd)
+        ix, iy, _ = grid.cell_of(bd['pdm_pseudo_centers'][0, :, :2])
+        picks[maxpool] = sorted(zip(iy.tolist(), ix.tolist()))
+    assert picks[True] == sorted([(51, 61), (120, 30), (10, 100), (180, 150)])
+    assert (51, 61) in picks[False] and sum(50 <= y <= 52 and 60 <= x <= 62 for y, x in picks[False]) == 4
 
 
 def test_bad_set_is_a_clear_error():

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from pdmssd.models.model_utils.centernet_utils import (centernet_focal_loss, draw_heatmap_targets,
-                                                       gaussian_radius, heatmap_peaks)
+from pdmssd.models.necks.heatmap_branch import (centernet_focal_loss, draw_heatmap_targets,
+                                               gaussian_radius, heatmap_peaks)
 from pdmssd.models.necks import PDMNeck
 
 KITTI_RANGE = [0, -40, -3, 70.4, 40, 1]

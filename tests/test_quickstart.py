@@ -52,6 +52,8 @@ def test_real_frame_is_shipped():
         assert os.path.isfile(os.path.join(qs.REAL_FRAME_ROOT, 'training', sub, qs.REAL_FRAME + ext))
 
 
+@pytest.mark.slow
+@pytest.mark.subprocess
 def test_smoke_end_to_end(tmp_path):
     out = tmp_path / 'qs'
     env = dict(os.environ, OMP_NUM_THREADS='1')

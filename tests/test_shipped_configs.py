@@ -39,6 +39,7 @@ def test_configs_are_shipped():
     assert {'ia_ssd.yaml', 'pdm_ssd.yaml', 'pdm_ssd_aux.yaml'} <= names
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('path', CONFIGS, ids=[os.path.basename(p) for p in CONFIGS])
 def test_config_trains_and_predicts(path, kitti_root):
     cfg = _load(path, kitti_root)

@@ -33,6 +33,7 @@ def test_failure_during_write_keeps_previous_checkpoint(tmp_path, monkeypatch):
     assert os.listdir(tmp_path) == ['checkpoint_epoch_1.pth']   # temp file cleaned up
 
 
+@pytest.mark.subprocess
 def test_process_killed_mid_write_leaves_previous_loadable(tmp_path):
     """A hard crash (os._exit mid-write, no cleanup) still leaves the old file intact; leftovers are ignored."""
     path = str(tmp_path / 'checkpoint_iter_5.pth')

@@ -151,6 +151,7 @@ def test_max_minutes_bound_writes_resumable_checkpoint(toy_yaml, tmp_path):
     assert r2['reason'] == 'max_iters' and [h[0] for h in r2['history']] == list(range(5))
 
 
+@pytest.mark.subprocess
 def test_command_line_errors_are_one_line(tmp_path):
     import subprocess
     import sys

@@ -14,6 +14,7 @@ import torch
 from conftest import load_tool
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+pytestmark = pytest.mark.slow     # real detectors trained for a few steps, twice per config
 
 
 _load_tool = load_tool

@@ -1,7 +1,6 @@
 """DistributedDataParallel: tools/train.py under torchrun with 2 CPU processes on gloo (identical weights on both
 ranks, NaN-skip agreement, rank-0 checkpoints, resume), plus sharding and SyncBN checks in-process."""
 import os
-import socket
 import subprocess
 import sys
 
@@ -10,12 +9,6 @@ import torch
 import yaml
 
 from test_train_standins import toy_cfg_dict
-
-
-def _free_port():
-    with socket.socket() as s:
-        s.bind(('127.0.0.1', 0))
-        return s.getsockname()[1]
 
 
 def test_sampler_shards_are_disjoint_and_padded():
@@ -46,6 +39,8 @@ torch.save({{'params': dict(res['model'].named_parameters()), 'history': res['hi
 '''
 
 
+@pytest.mark.slow
+@pytest.mark.subprocess
 def test_torchrun_train_tool_two_processes_and_resume(tmp_path):
     """tools/train.py --launcher pytorch under torchrun (2 CPU processes, gloo), then a resumed second launch."""
     tests = os.path.dirname(os.path.abspath(__file__))
@@ -60,11 +55,14 @@ def test_torchrun_train_tool_two_processes_and_resume(tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS='1')
 
     def launch(tag, *extra):
-        cmd = [sys.executable, '-m', 'torch.distributed.run', '--nproc_per_node', '2', '--master_port',
-               str(_free_port()), str(wrapper), tag, '--cfg_file', str(cfg), '--launcher', 'pytorch',
+        # --standalone: torchrun binds a free port itself (no pick-then-bind race between parallel test runs).
+        # Rank 1 waits in the first collective while rank 0 alone writes the config, TensorBoard files and the
+        # first checkpoint; on two loaded cores that can take minutes, hence the 10-minute collective timeout.
+        cmd = [sys.executable, '-m', 'torch.distributed.run', '--standalone', '--nproc_per_node', '2',
+               str(wrapper), tag, '--cfg_file', str(cfg), '--launcher', 'pytorch',
                '--output_dir', str(tmp_path / 'out'), '--workers', '0', '--no_progress', '--seed', '1',
-               '--skip_eval', '--dist_timeout', '1', '--batch_size', '4', *extra]
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=150, env=env)
+               '--skip_eval', '--dist_timeout', '10', '--batch_size', '4', *extra]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env)
         assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
         return [torch.load(tmp_path / f'rank{r}_{tag}.pt', weights_only=False) for r in (0, 1)]
 

@@ -1,4 +1,4 @@
-"""OPTIMIZATION schema, adam_onecycle exactly as iassd_facts §8, step decay / warm-up, LR scaling, op order."""
+"""OPTIMIZATION schema, adam_onecycle exactly as OpenPCDet's, step decay / warm-up, LR scaling, op order."""
 import logging
 import math
 

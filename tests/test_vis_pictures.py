@@ -177,6 +177,7 @@ def test_save_frame_pictures(tmp_path, frame):
                                    (0, -40, -3, 70.4, 40, 1))) == {'bev'}
 
 
+@pytest.mark.subprocess
 def test_open3d_is_lazy():
     code = ('import sys, pdmssd.vis, pdmssd.vis.open3d_viewer, pdmssd.api; '
             'assert "open3d" not in sys.modules and "matplotlib.pyplot" not in sys.modules')

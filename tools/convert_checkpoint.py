@@ -25,11 +25,11 @@ def model_state_for(cfg_file):
         return Detector(cfg_file, device='cpu').model.state_dict()
 
 
-def convert(src, dst, cfg_file=None):
+def convert(src, dst, cfg_file=None, allow_unsafe=None):
     """Convert ``src`` to ``dst``; returns the report dict."""
     from pdmssd.train import checkpoint as C
     from pdmssd.train import checkpoint_compat as X
-    ckpt = C.load_checkpoint_file(src)
+    ckpt = C.load_checkpoint_file(src, allow_unsafe=allow_unsafe)
     state = C.model_state_of(ckpt)
     if not isinstance(state, dict):
         raise SystemExit(f'{src}: no model_state dict in this file')
@@ -61,8 +61,11 @@ def main(argv=None):
     p.add_argument('dst', help='where to write the converted checkpoint')
     p.add_argument('--cfg_file', default=None, help='model config to check the converted keys and shapes against')
     p.add_argument('--report', default=None, help='also write the report as JSON here')
+    p.add_argument('--allow_unsafe_checkpoint', action='store_true', default=None,
+                   help='load checkpoints that only a full unpickle can read: this runs code the file may hold, '
+                        'so only for files you trust (same as PDMSSD_ALLOW_UNSAFE_CKPT=1; default: refuse)')
     args = p.parse_args(argv)
-    report = convert(args.src, args.dst, args.cfg_file)
+    report = convert(args.src, args.dst, args.cfg_file, allow_unsafe=args.allow_unsafe_checkpoint)
     print_report(report)
     if args.report:
         with open(args.report, 'w') as f:

@@ -39,6 +39,9 @@ def parse_args(argv=None):
     p.add_argument('--device', default='cpu', help="'cpu' or 'cuda'")
     p.add_argument('--batch_size', type=int, default=1, help='frames per forward pass')
     p.add_argument('--set', dest='set_cfgs', nargs='+', default=None, help='config overrides KEY VALUE ...')
+    p.add_argument('--allow_unsafe_checkpoint', action='store_true', default=None,
+                   help='load checkpoints that only a full unpickle can read: this runs code the file may hold, '
+                        'so only for files you trust (same as PDMSSD_ALLOW_UNSAFE_CKPT=1; default: refuse)')
     p.add_argument('--quiet', action='store_true', help='do not print every box')
     return p.parse_args(argv)
 
@@ -109,35 +112,65 @@ def format_prediction(pred):
     return lines
 
 
+class DemoResults(list):
+    """``(prediction dict, {output kind: path})`` per frame that ran; ``failed``: ``(file, error)`` per bad file."""
+
+    def __init__(self):
+        super().__init__()
+        self.failed = []
+
+
+def frame_ids_of(files):
+    """Frame id (output name) per file: the stem, or stem_ext where two files share a stem (x.bin and x.npy
+    would otherwise write one x.json)."""
+    stems = [os.path.splitext(os.path.basename(f))[0] for f in files]
+    return [st if stems.count(st) == 1 else f'{st}_{os.path.splitext(f)[1].lstrip(".").lower()}'
+            for st, f in zip(stems, files)]
+
+
 def main(argv=None):
-    """Run the demo. Returns a list of ``(prediction dict, {output kind: path})`` per frame."""
+    """Run the demo. Returns :class:`DemoResults`: a list of ``(prediction dict, {output kind: path})`` per frame,
+    and ``.failed``, the files that could not be read (a folder run goes on past them; a single bad file
+    raises)."""
     args = parse_args(argv)
     from pdmssd.api import Detector, prediction_to_kitti_annos
     from pdmssd.utils.point_io import list_point_files
 
     files = list_point_files(args.data_path, args.ext)
     det = Detector(args.cfg_file, ckpt=args.ckpt, device=args.device, set_list=args.set_cfgs,
-                   score_thresh=args.score_thresh, fuse=not args.no_fuse)
+                   score_thresh=args.score_thresh, fuse=not args.no_fuse,
+                   allow_unsafe_checkpoint=args.allow_unsafe_checkpoint)
     cfg_name = args.cfg_file or '(stored in checkpoint)'
     print(f'pdmssd demo: {len(files)} file(s), model {det.cfg.MODEL.NAME} from {cfg_name}, '
           f'checkpoint {args.ckpt or "none (random weights)"}, device {args.device}')
     os.makedirs(args.out_dir, exist_ok=True)
-    results = []
+    results = DemoResults()
+    ids_of = dict(zip(files, frame_ids_of(files)))
     t0 = time.perf_counter()
     for s in range(0, len(files), max(1, args.batch_size)):
-        chunk = files[s:s + max(1, args.batch_size)]
-        extras = [kitti_layout_extras(f) for f in chunk]
-        if len(chunk) == 1 or args.vis:
+        loaded = []                       # (file, extras, points) of the chunk's readable files
+        for f in files[s:s + max(1, args.batch_size)]:
+            try:
+                e = kitti_layout_extras(f)
+                loaded.append((f, e, fov_filter(det, det.load_points(f), e)))
+            except (OSError, ValueError) as err:          # PointFileError, bad calib/label: skip, report at the end
+                if len(files) == 1:
+                    raise
+                print(f'skipping {f}: {err}', file=sys.stderr)
+                results.failed.append((f, str(err)))
+        if not loaded:
+            continue
+        extras = [e for _, e, _ in loaded]
+        if len(loaded) == 1 or args.vis:
             # One frame per pass when pictures are wanted: the PDM maps and GT heatmap come from its batch_dict.
             preds = []
-            for f, e in zip(chunk, extras):
-                pts = fov_filter(det, det.load_points(f), e)
-                pred, batch = det.predict(pts, frame_id=os.path.splitext(os.path.basename(f))[0],
-                                          gt_boxes=e['gt_boxes'], gt_names=e['gt_names'], return_batch_dict=True)
+            for f, e, pts in loaded:
+                pred, batch = det.predict(pts, frame_id=ids_of[f], gt_boxes=e['gt_boxes'], gt_names=e['gt_names'],
+                                          return_batch_dict=True)
                 preds.append((pred, batch, pts))
         else:
-            pts_list = [fov_filter(det, det.load_points(f), e) for f, e in zip(chunk, extras)]
-            ids = [os.path.splitext(os.path.basename(f))[0] for f in chunk]
+            pts_list = [pts for _, _, pts in loaded]
+            ids = [ids_of[f] for f, _, _ in loaded]
             preds = [(p, None, pts) for p, pts in zip(det.predict_batch(pts_list, ids, args.batch_size), pts_list)]
         for (pred, batch, pts), e in zip(preds, extras):
             outputs = {}
@@ -168,9 +201,13 @@ def main(argv=None):
     written = sorted({os.path.dirname(p) for _, o in results for p in o.values()})
     print(f'done: {len(results)} frame(s) in {dt:.1f} s, {sum(len(r[0]["boxes"]) for r in results)} detections'
           + (f'; outputs in {", ".join(written)}' if written else ''))
+    if results.failed:
+        print(f'{len(results.failed)} of {len(files)} file(s) could not be read:', file=sys.stderr)
+        for f, err in results.failed:
+            print(f'  {f}: {err}', file=sys.stderr)
     return results
 
 
 if __name__ == '__main__':
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    main()
+    sys.exit(1 if main().failed else 0)

@@ -5,7 +5,9 @@
 
 Without --split-file every ``*.txt`` in --label-dir is evaluated. A listed frame without a
 prediction file counts as "no detections" (a warning gives the count); a missing label file is an
-error. Prints the official result blocks followed by the distance / point-count breakdowns.
+error, and so are a prediction folder without a file for any listed frame and prediction rows without
+a score (15 columns; --missing-score S evaluates them with score S). Prints the official result blocks
+followed by the distance / point-count breakdowns.
 """
 import argparse
 import sys
@@ -34,6 +36,8 @@ def parse_args(argv=None):
     p.add_argument('--points-cuts', type=float, nargs='*', default=[50, 200],
                    help='point-count bin edges (bins <=a, a<n<=b, ..., >last); needs --infos')
     p.add_argument('--no-breakdown', action='store_true', help='print only the official tables')
+    p.add_argument('--missing-score', type=float, default=None,
+                   help='score for 15-column prediction rows (no score); default: such rows are an error')
     args = p.parse_args(argv)
     if bool(args.label_dir) == bool(args.infos):
         p.error('give exactly one of --label-dir and --infos')
@@ -55,7 +59,7 @@ def main(argv=None):
         gt = read_labels(args.label_dir, frame_ids)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter('always')
-        dt, missing = read_predictions(args.pred_dir, frame_ids, warn=False)
+        dt, missing = read_predictions(args.pred_dir, frame_ids, warn=False, missing_score=args.missing_score)
         if args.score_thresh is not None:
             for a in dt:
                 keep = a['score'] >= args.score_thresh
@@ -85,4 +89,7 @@ def main(argv=None):
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except (OSError, ValueError) as err:      # bad folders / files: one line naming them, no traceback
+        sys.exit(f'error: {err}')

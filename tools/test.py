@@ -17,13 +17,9 @@ import re
 import sys
 import time
 
-TOOLS = os.path.dirname(os.path.abspath(__file__))
-if TOOLS not in sys.path:
-    sys.path.insert(0, TOOLS)
+from pdmssd.train import runs  # run folder, device, dataset and model builders shared with tools/train.py
 
-import train as train_tool  # noqa: E402  (shared builders and run-folder naming)
-
-REPO_ROOT = os.path.dirname(TOOLS)
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def parse_args(argv=None):
@@ -54,6 +50,9 @@ def parse_args(argv=None):
     p.add_argument('--dist_timeout', type=float, default=30.0)
     p.add_argument('--device', default=None, help="'cpu' or 'cuda' (default: cuda when available)")
     p.add_argument('--seed', type=int, default=0, help='seed of the (deterministic) evaluation data pipeline')
+    p.add_argument('--allow_unsafe_checkpoint', action='store_true', default=None,
+                   help='load checkpoints that only a full unpickle can read: this runs code the file may hold, '
+                        'so only for files you trust (same as PDMSSD_ALLOW_UNSAFE_CKPT=1; default: refuse)')
     p.add_argument('--no_fuse', action='store_true',
                    help='evaluate the model as trained, without folding BatchNorm into the weights (the fused '
                         'inference path gives the same predictions up to float rounding, faster)')
@@ -89,11 +88,11 @@ def main(argv=None):
     from pdmssd.utils import common_utils
 
     cfg = load_config(args.cfg_file, args.set_cfgs)
-    rank, world, device = train_tool.init_device(args)
+    rank, world, device = runs.init_device(args)
     per_gpu = int(cfg.OPTIMIZATION.BATCH_SIZE_PER_GPU) if args.batch_size is None else args.batch_size // world
     if per_gpu < 1:
         raise SystemExit(f'--batch_size {args.batch_size} is smaller than the number of processes ({world})')
-    run = train_tool.run_dir(args)
+    run = runs.run_dir(args)
     split = str(cfg.DATA_CONFIG.get('DATA_SPLIT', {}).get('test', 'test'))
     stamp = datetime.datetime.now().strftime('%Y%m%d-%H%M%S')
     log_dir = os.path.join(run, 'eval', 'eval_all_' + args.eval_tag if args.eval_all else '')
@@ -101,16 +100,16 @@ def main(argv=None):
     logger.info(f'command: {" ".join(sys.argv)}; device {device}; world size {world}; torch {torch.__version__}')
 
     try:
-        test_set = train_tool.build_dataset(cfg, False, logger, args.data_path)
+        test_set = runs.build_dataset(cfg, False, logger, args.data_path)
         loader, _ = build_loader(test_set, per_gpu, shuffle=False, seed=args.seed, rank=rank, world_size=world,
                                  workers=args.workers, pin_memory=device.type == 'cuda')
-        model = train_tool.build_model(cfg, test_set).to(device)
-        to_device = train_tool.get_to_device()
+        model = runs.build_model(cfg, test_set).to(device)
+        to_device = runs.get_to_device()
         eval_metric = cfg.MODEL.get('POST_PROCESSING', {}).get('EVAL_METRIC')
         results = {}
 
         def evaluate(path):
-            ckpt = ckpt_utils.load_checkpoint_file(path, logger)
+            ckpt = ckpt_utils.load_checkpoint_file(path, logger, args.allow_unsafe_checkpoint)
             logger.info(f'{path}: {describe_checkpoint(ckpt)}')
             ckpt_utils.load_model_state(model, ckpt_utils.model_state_of(ckpt), strict_shapes=True, logger=logger,
                                         source=path)
@@ -167,8 +166,13 @@ def main(argv=None):
                 if e >= args.start_epoch and os.path.basename(path) not in done:
                     todo.append((e, path))
             for e, path in sorted(todo):
-                out = evaluate(path)
                 done.add(os.path.basename(path))
+                try:
+                    out = evaluate(path)
+                except ckpt_utils.CheckpointError as err:   # one bad file must not end the whole evaluation
+                    logger.error(f'cannot evaluate {path}: {err}')
+                    results.setdefault('failed', {})[path] = str(err)
+                    continue                                 # not recorded as done: a later run retries it
                 if rank == 0:
                     with open(record, 'a') as f:
                         f.write(os.path.basename(path) + '\n')
@@ -183,6 +187,9 @@ def main(argv=None):
             time.sleep(args.poll_seconds)
         if not done:
             logger.warning(f'no checkpoint_epoch_*.pth found in {ckpt_dir}')
+        if results.get('failed'):
+            logger.warning(f'{len(results["failed"])} checkpoint(s) could not be evaluated: '
+                           + ', '.join(sorted(results['failed'])))
         if tb_log is not None:
             tb_log.close()
         return results
@@ -192,7 +199,9 @@ def main(argv=None):
 
 if __name__ == '__main__':
     from pdmssd.config import ConfigError
+    from pdmssd.train.checkpoint import CheckpointError
     try:
-        main()
-    except (ConfigError, FileNotFoundError) as err:
+        res = main()
+    except (ConfigError, FileNotFoundError, CheckpointError) as err:
         sys.exit(f'error: {err}')
+    sys.exit(1 if res.get('failed') else 0)     # --eval_all went past unreadable checkpoints: say so

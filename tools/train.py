@@ -14,6 +14,9 @@ import os
 import sys
 import time
 
+# the builders live in the package (tools/test.py and the benchmarks use them too); re-exported for scripts
+from pdmssd.train.runs import build_dataset, build_model, get_to_device, init_device, run_dir  # noqa: F401
+
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -31,9 +34,15 @@ def parse_args(argv=None):
     p.add_argument('--ckpt', default=None, help='training checkpoint to resume EXACTLY (model, optimizer, '
                                                 'schedule, RNG, data position)')
     p.add_argument('--no_auto_resume', action='store_true', help='do not resume from the run folder\'s newest ckpt')
+    p.add_argument('--overwrite_run', action='store_true',
+                   help='with --no_auto_resume: train afresh in a run folder that already holds checkpoints '
+                        '(they are overwritten / deleted by retention); without it that is refused')
     p.add_argument('--pretrained_model', default=None,
                    help='weights to start from; tensors with other names/shapes (e.g. another class count) '
                         'are skipped and logged')
+    p.add_argument('--allow_unsafe_checkpoint', action='store_true', default=None,
+                   help='load checkpoints that only a full unpickle can read: this runs code the file may hold, '
+                        'so only for files you trust (same as PDMSSD_ALLOW_UNSAFE_CKPT=1; default: refuse)')
     p.add_argument('--allow_schedule_change', action='store_true',
                    help='resume even if NUM_EPOCHS / batch / LR settings changed the schedule (warns)')
     p.add_argument('--set', dest='set_cfgs', default=None, nargs=argparse.REMAINDER,
@@ -61,40 +70,18 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-# ----------------------------------------------------------------------------------------- builders
-# Module-level so that tests can substitute stand-ins; the real ones come from DATA and the model owners.
-def build_dataset(cfg, training, logger, root_path=None):
-    """The dataset of ``cfg.DATA_CONFIG`` (the loader is ours: pdmssd.train.data_order.build_loader)."""
-    from pdmssd.datasets import build_dataloader
-    dataset, _, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=1, dist=False, workers=0,
-                                     training=training, root_path=root_path, logger=logger)
-    logger.info(f'{"training" if training else "evaluation"} set: {type(dataset).__name__}, {len(dataset)} frames')
-    return dataset
-
-
-def build_model(cfg, dataset):
-    from pdmssd.models import build_detector
-    return build_detector(cfg.MODEL, num_class=len(cfg.CLASS_NAMES), dataset=dataset)
-
-
-def get_to_device():
-    from pdmssd.models import load_data_to_device
-    return load_data_to_device
-
-
-def run_dir(args, cfg_file=None):
-    name = os.path.splitext(os.path.basename(cfg_file or args.cfg_file))[0]
-    return os.path.join(os.path.abspath(args.output_dir), name, args.extra_tag)
-
-
-def init_device(args):
-    """(rank, world size, device): torchrun's process group with --launcher pytorch, else one process."""
-    import torch
-    from pdmssd.train import dist as dist_utils
-    if args.launcher == 'pytorch':
-        rank, world, _, device = dist_utils.init_dist_pytorch(args.dist_backend, args.dist_timeout)
-        return rank, world, device
-    return 0, 1, torch.device(args.device or ('cuda' if torch.cuda.is_available() else 'cpu'))
+def refuse_overwrite(args, ckpt_dir):
+    """--no_auto_resume in a run folder with checkpoints would overwrite that run (retention may delete its
+    files): a ResumeError unless --overwrite_run says so."""
+    from pdmssd.train.checkpoint import ResumeError, list_checkpoints
+    if not args.no_auto_resume or args.ckpt or args.overwrite_run or not os.path.isdir(ckpt_dir):
+        return
+    found = list_checkpoints(ckpt_dir)
+    if found:
+        raise ResumeError(f'{os.path.dirname(ckpt_dir)} already holds {len(found)} checkpoint(s) (newest '
+                          f'{os.path.basename(found[-1])}); --no_auto_resume would train afresh over them. Use '
+                          f'another --extra_tag / --output_dir, resume (drop --no_auto_resume), or pass '
+                          f'--overwrite_run to overwrite this run.')
 
 
 def setup(args):
@@ -125,6 +112,7 @@ def setup(args):
 
     out = run_dir(args)
     ckpt_dir = os.path.join(out, 'ckpt')
+    refuse_overwrite(args, ckpt_dir)
     os.makedirs(ckpt_dir, exist_ok=True)
     stamp = datetime.datetime.now().strftime('%Y%m%d-%H%M%S')
     logger = common_utils.create_logger(os.path.join(out, f'log_train_{stamp}.txt'), rank=rank)
@@ -170,7 +158,8 @@ def main(argv=None):
                     f'frames; total batch {total_batch_size(optim_cfg, world)} '
                     f'({optim_cfg.BATCH_SIZE_PER_GPU}/gpu x {world} x accumulation {optim_cfg.GRAD_ACCUMULATION})')
         if args.pretrained_model:
-            ckpt_utils.load_pretrained(model, args.pretrained_model, logger=logger)
+            ckpt_utils.load_pretrained(model, args.pretrained_model, logger=logger,
+                                       allow_unsafe=args.allow_unsafe_checkpoint)
 
         optimizer = build_optimizer(model, optim_cfg, world)
         batches = -(-sampler.per_rank // int(optim_cfg.BATCH_SIZE_PER_GPU))
@@ -180,17 +169,25 @@ def main(argv=None):
         policy = 'stop' if args.stop_on_nan else optim_cfg.NAN_POLICY
         guard = NanGuard(policy, optim_cfg.NAN_MAX_CONSECUTIVE, logger)
 
-        ckpt_path = args.ckpt
-        if ckpt_path is None and not args.no_auto_resume:
-            found = ckpt_utils.list_checkpoints(s['ckpt_dir'])
-            ckpt_path = found[-1] if found else None
-            if ckpt_path:
-                logger.info(f'auto-resume: newest checkpoint in the run folder is {ckpt_path} '
-                            f'(--no_auto_resume to start afresh)')
-        ckpt = None
-        if ckpt_path:
-            ckpt = ckpt_utils.load_checkpoint_file(ckpt_path, logger) if rank == 0 else None
-            ckpt = dist_utils.broadcast_object(ckpt)   # only rank 0 reads the file (F12)
+        ckpt_path, ckpt, load_error = None, None, None
+        if rank == 0:   # only rank 0 reads the file; the others get it (or the error) by broadcast
+            for stale in ckpt_utils.remove_stale_temp_files(s['ckpt_dir']):
+                logger.info(f'removed {stale}, left by a checkpoint write that was killed')
+            try:
+                if args.ckpt is not None:
+                    ckpt_path = args.ckpt
+                    ckpt = ckpt_utils.load_checkpoint_file(ckpt_path, logger, args.allow_unsafe_checkpoint)
+                elif not args.no_auto_resume:
+                    ckpt_path, ckpt = ckpt_utils.load_newest_checkpoint(s['ckpt_dir'], logger,
+                                                                        args.allow_unsafe_checkpoint)
+                    if ckpt_path:
+                        logger.info(f'auto-resume from {ckpt_path}, the newest readable checkpoint of the run '
+                                    f'folder (--no_auto_resume to start afresh)')
+            except (ckpt_utils.CheckpointError, FileNotFoundError) as err:
+                load_error = err
+        ckpt_path, ckpt, load_error = dist_utils.broadcast_object((ckpt_path, ckpt, load_error))
+        if load_error is not None:
+            raise load_error
 
         if world > 1:
             model = dist_utils.wrap_ddp(model, device, sync_bn=args.sync_bn,
@@ -254,11 +251,11 @@ def main(argv=None):
 
 if __name__ == '__main__':
     from pdmssd.config import ConfigError
-    from pdmssd.train.checkpoint import ResumeError
+    from pdmssd.train.checkpoint import CheckpointError, ResumeError
     from pdmssd.train.nan_guard import NonFiniteLossError
     try:
         main()
     except NonFiniteLossError:
         sys.exit(3)            # already logged with frame ids and loss terms
-    except (ConfigError, ResumeError, FileNotFoundError) as err:
+    except (ConfigError, ResumeError, FileNotFoundError, CheckpointError) as err:
         sys.exit(f'error: {err}')

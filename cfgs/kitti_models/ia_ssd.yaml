@@ -1,7 +1,9 @@
 # IA-SSD (Zhang et al., CVPR 2022) on KITTI, 3 classes. Numbers of the official config (see
 # shared docs reference/iassd_facts.md); 2,697,642 trainable parameters.
-# Deviations from the reference code are switched by LOSS_CONFIG.REFERENCE_RES_LOSS and
-# LOSS_CONFIG.CORNER_LOSS_ANCHOR (set them to true / 'predicted' to train exactly as the reference).
+# The losses are the reference's, as trained for the published numbers (REFERENCE_RES_LOSS: True,
+# CORNER_LOSS_ANCHOR: predicted). The two fixes (residual loss over positives only; corner loss decoded with the
+# GT class's mean size) are switches: --set MODEL.POINT_HEAD.LOSS_CONFIG.REFERENCE_RES_LOSS False
+# MODEL.POINT_HEAD.LOSS_CONFIG.CORNER_LOSS_ANCHOR gt (docs/pdm_ssd.md, "Loss switches").
 CLASS_NAMES: ['Car', 'Pedestrian', 'Cyclist']
 
 DATA_CONFIG:
@@ -66,8 +68,8 @@ MODEL:
             CENTERNESS_REGULARIZATION_SA: True
             CORNER_LOSS_REGULARIZATION: True
             BOX_REG_BETA: 0.1111111111111111
-            REFERENCE_RES_LOSS: False
-            CORNER_LOSS_ANCHOR: gt
+            REFERENCE_RES_LOSS: True
+            CORNER_LOSS_ANCHOR: predicted
             LOSS_WEIGHTS:
                 vote_weight: 1.0
                 ins_aware_weight: [0.0, 1.0, 1.0]

@@ -8,7 +8,7 @@ from .collate import collate_batch
 from .dataset_template import DatasetTemplate
 from .kitti import KittiDataset
 from .custom import CustomDataset
-from .dataloader import build_dataloader, worker_init_fn
+from .dataloader import build_dataloader, build_dataset, worker_init_fn
 
-__all__ = ['DatasetTemplate', 'KittiDataset', 'CustomDataset', 'build_dataloader', 'worker_init_fn',
+__all__ = ['DatasetTemplate', 'KittiDataset', 'CustomDataset', 'build_dataset', 'build_dataloader', 'worker_init_fn',
            'collate_batch']

@@ -1,4 +1,6 @@
-"""``build_dataloader`` and the per-worker RNG initialisation."""
+"""Dataset construction (``build_dataset``), the OpenPCDet-signature ``build_dataloader``, and the one per-worker RNG
+initialisation of the package (``worker_init_fn``, also used by ``pdmssd.train.data_order.build_loader``, the
+loader of training and evaluation)."""
 import math
 
 import numpy as np
@@ -6,17 +8,33 @@ import torch
 from torch.utils.data import DataLoader, DistributedSampler, Sampler, get_worker_info
 
 from pdmssd.registry import DATASETS
+from pdmssd.utils.common_utils import derive_seed, set_random_seed
 
-__all__ = ['build_dataloader', 'worker_init_fn', 'OrderedDistributedSampler']
+__all__ = ['build_dataset', 'build_dataloader', 'worker_init_fn', 'OrderedDistributedSampler']
 
 
-def worker_init_fn(worker_id):
-    """Give the worker's dataset copy its own stream from (seed, rank, worker id, epoch); also seed the
-    worker's global numpy RNG from torch's per-worker seed (for third-party code that uses it)."""
+def worker_init_fn(worker_id, base_seed=None, rank=0, epoch=0):
+    """Seed a dataloader worker (``functools.partial`` it to pass ``base_seed`` / ``rank``).
+
+    With ``base_seed``: Python, numpy and torch of the worker are seeded from (base seed, rank, epoch, worker id).
+    Without: numpy's global RNG gets torch's per-worker seed (for third-party code that uses it). Either way a
+    dataset with ``reseed`` (DatasetTemplate) gets its own stream from (seed, rank, worker id, epoch).
+    """
+    if base_seed is not None:
+        set_random_seed(derive_seed(base_seed, rank, epoch, worker_id) % (2 ** 32))
+    else:
+        np.random.seed(int(torch.initial_seed()) % (2 ** 32))
     info = get_worker_info()
-    np.random.seed(int(torch.initial_seed()) % (2 ** 32))
     if info is not None and hasattr(info.dataset, 'reseed'):
         info.dataset.reseed(worker_id)
+
+
+def build_dataset(dataset_cfg, class_names, training=True, root_path=None, logger=None, seed=None):
+    """The dataset ``DATASETS.get(dataset_cfg.DATASET)`` of a ``DATA_CONFIG``."""
+    if 'DATASET' not in dataset_cfg:
+        raise KeyError(f"DATA_CONFIG has no 'DATASET' key; available datasets: {DATASETS.keys()}")
+    return DATASETS.get(dataset_cfg['DATASET'])(dataset_cfg, class_names=class_names, training=training,
+                                                root_path=root_path, logger=logger, seed=seed)
 
 
 class OrderedDistributedSampler(Sampler):
@@ -49,10 +67,7 @@ def build_dataloader(dataset_cfg, class_names, batch_size, dist=False, root_path
     ``sampler.set_epoch(e)`` before each epoch. ``total_epochs`` is accepted for OpenPCDet
     compatibility and unused.
     """
-    if 'DATASET' not in dataset_cfg:
-        raise KeyError(f"DATA_CONFIG has no 'DATASET' key; available datasets: {DATASETS.keys()}")
-    dataset = DATASETS.get(dataset_cfg['DATASET'])(dataset_cfg, class_names=class_names, training=training,
-                                                   root_path=root_path, logger=logger, seed=seed)
+    dataset = build_dataset(dataset_cfg, class_names, training, root_path, logger, seed)
     if dist:
         sampler = (DistributedSampler(dataset, shuffle=True, seed=0 if seed is None else int(seed))
                    if training else OrderedDistributedSampler(dataset))

@@ -22,7 +22,7 @@ import torch.utils.data as torch_data
 from pdmssd.config import ConfigError, Key, resolve_keys
 from .augmentor import DATA_AUGMENTOR_KEYS, DataAugmentor
 from .collate import collate_batch
-from .points_io import NONFINITE_POLICIES
+from pdmssd.utils.point_io import NONFINITE_POLICIES
 from .point_feature_encoder import POINT_FEATURE_ENCODING_KEYS, PointFeatureEncoder
 from .processor import EMPTY_FRAME_POLICIES, DataProcessor
 

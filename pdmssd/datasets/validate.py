@@ -52,7 +52,7 @@ def _load_frame(root, fmt, split, fid, num_features):
     from .kitti.calibration import Calibration
     from .kitti.kitti_infos import annos_to_lidar_boxes, frame_paths
     from .kitti.kitti_label import read_label
-    from .points_io import read_points_bin
+    from pdmssd.utils.point_io import read_points_bin
     paths = frame_paths(root, 'testing' if split == 'test' else 'training', fid)
     pts = read_points_bin(paths['velodyne'], num_features, nonfinite='error')
     if split == 'test':

@@ -99,12 +99,14 @@ def atomic_torch_save(obj, path):
 
 UNSAFE_CKPT_ENV = 'PDMSSD_ALLOW_UNSAFE_CKPT'
 UNSAFE_CKPT_FLAG = '--allow_unsafe_checkpoint'
-UNSAFE_CKPT_HELP = (f'load checkpoints that only a full unpickle can read (this can run code stored in the file: '
-                    f'only for files you trust); same as {UNSAFE_CKPT_ENV}=1')
 
 
 class CheckpointError(RuntimeError):
     """A file cannot be read as a checkpoint (corrupt, not a checkpoint, or refused as unsafe); names the file."""
+
+
+class UnsafeCheckpointError(CheckpointError):
+    """The file is a pickle that only a full (code-running) unpickle can rebuild, and that was not allowed."""
 
 
 def unsafe_checkpoints_allowed(allow_unsafe=None):
@@ -131,10 +133,18 @@ def checkpoint_safe_globals():
     return out
 
 
-def _refused_global(err):
-    """The ``module.name`` the safe loader refused to rebuild, or None when the file is simply not a pickle."""
-    match = re.search(r'GLOBAL ([\w.]+)', str(err))
-    return match.group(1) if match else None
+def _safe_load_refusal(err):
+    """Why the safe loader stopped: ``'it holds <module.name>'`` for an object type it may not rebuild, another
+    reason line of torch's message, or None when the file is no pickle at all (an unknown opcode)."""
+    text = str(err)
+    match = re.search(r'GLOBAL ([\w.]+)', text)
+    if match:
+        return f'it holds {match.group(1)}'
+    if 'Unsupported operand' in text:
+        return None
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and 'weights_only' not in ln
+             and not ln.startswith(('Weights only load failed', 'Please file an issue', '(1)', '(2)'))]
+    return lines[0].replace('WeightsUnpickler error: ', '')[:200] if lines else 'it holds objects of other types'
 
 
 def load_checkpoint_file(path, logger=None, allow_unsafe=None):
@@ -149,24 +159,24 @@ def load_checkpoint_file(path, logger=None, allow_unsafe=None):
     if not os.path.isfile(path):
         raise FileNotFoundError(f'checkpoint not found: {path}')
     if os.path.getsize(path) == 0:
-        raise CheckpointError(f'{path}: empty file, not a checkpoint')
+        raise CheckpointError(f'{path}: not a readable checkpoint (empty file)')
     try:
         with torch.serialization.safe_globals(checkpoint_safe_globals()):
             return torch.load(path, map_location='cpu', weights_only=True)
     except pickle.UnpicklingError as err:
-        refused = _refused_global(err)
-        if refused is None:
-            raise CheckpointError(f'{path}: not a checkpoint written by torch.save (no valid pickle data)') from None
-        err_line = f'it holds {refused}, which only a full unpickle can rebuild'
+        reason = _safe_load_refusal(err)
+        if reason is None:
+            raise CheckpointError(f'{path}: not a readable checkpoint (no pickle data torch.save writes)') from None
     except (EOFError, RuntimeError, OSError, KeyError, ValueError, IndexError, TypeError, AttributeError) as err:
         # what torch.load raises on truncated zips, random bytes and text files (e.g. KeyError: 101)
-        raise CheckpointError(f'{path}: not a readable checkpoint (truncated, corrupt or not written by '
-                              f'torch.save): {type(err).__name__}: {str(err).splitlines()[0][:200] if str(err) else ""}'
-                              ) from None
+        detail = str(err).splitlines()[0][:200] if str(err) else ''
+        raise CheckpointError(f'{path}: not a readable checkpoint (truncated or corrupt file, or not written by '
+                              f'torch.save): {type(err).__name__}: {detail}') from None
     if not unsafe_checkpoints_allowed(allow_unsafe):
-        raise CheckpointError(f'{path}: refused to load: {err_line}, and unpickling can run code stored in the file. '
-                              f'If you trust this file, pass {UNSAFE_CKPT_FLAG} (or set {UNSAFE_CKPT_ENV}=1).')
-    msg = f'{path}: {err_line}; unpickling the whole file ({UNSAFE_CKPT_FLAG} / {UNSAFE_CKPT_ENV}=1 given)'
+        raise UnsafeCheckpointError(f'{path}: refused to load: {reason}, which only a full unpickle can rebuild, '
+                                    f'and unpickling can run code stored in the file. If you trust this file, pass '
+                                    f'{UNSAFE_CKPT_FLAG} (or set {UNSAFE_CKPT_ENV}=1).')
+    msg = f'{path}: {reason}; unpickling the whole file ({UNSAFE_CKPT_FLAG} / {UNSAFE_CKPT_ENV}=1 given)'
     if logger is not None:
         logger.warning(msg)
     else:
@@ -201,6 +211,33 @@ def list_checkpoints(ckpt_dir):
     """Training checkpoints in ``ckpt_dir`` sorted oldest -> newest by (modification time, name)."""
     files = [f for f in glob.glob(os.path.join(ckpt_dir, 'checkpoint_*.pth')) if _CKPT_RE.search(f)]
     return sorted(files, key=lambda f: (os.path.getmtime(f), f))
+
+
+def load_newest_checkpoint(ckpt_dir, logger=None, allow_unsafe=None):
+    """Auto-resume: ``(path, ckpt)`` of the newest training checkpoint in ``ckpt_dir`` that reads, or
+    ``(None, None)`` when there is none. Newer files that do not read (truncated or corrupt, e.g. a copy cut short)
+    are skipped with a warning naming them; a file refused as unsafe is an error (no silent fallback past it)."""
+    for path in reversed(list_checkpoints(ckpt_dir)):
+        try:
+            return path, load_checkpoint_file(path, logger, allow_unsafe)
+        except UnsafeCheckpointError:
+            raise
+        except CheckpointError as err:
+            msg = f'auto-resume: skipping unreadable checkpoint ({err}); trying the previous one'
+            if logger is not None:
+                logger.warning(msg)
+            else:
+                warnings.warn(msg)
+    return None, None
+
+
+def remove_stale_temp_files(ckpt_dir):
+    """Delete the temporary files that writes killed mid-way left in ``ckpt_dir`` (:func:`atomic_torch_save`
+    names them ``.<target>.<random>.tmp``). Call it before training starts writing. Returns the removed paths."""
+    stale = glob.glob(os.path.join(glob.escape(ckpt_dir), '.*.pth.*.tmp'))
+    for path in stale:
+        os.remove(path)
+    return sorted(stale)
 
 
 def enforce_retention(ckpt_dir, max_keep, keep=()):
@@ -269,9 +306,9 @@ def model_state_of(ckpt):
     return ckpt.get('model_state', ckpt) if isinstance(ckpt, dict) else ckpt
 
 
-def load_pretrained(model, path, logger=None):
+def load_pretrained(model, path, logger=None, allow_unsafe=None):
     """``--pretrained_model``: load weights only, skipping tensors whose name/shape don't fit (logged)."""
-    ckpt = load_checkpoint_file(path, logger)
+    ckpt = load_checkpoint_file(path, logger, allow_unsafe)
     if logger is not None:
         logger.info(f'{path}: {describe_checkpoint(ckpt)}')
     return load_model_state(model, model_state_of(ckpt), strict_shapes=False, logger=logger, source=path)

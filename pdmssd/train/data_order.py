@@ -18,7 +18,8 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from pdmssd.utils.common_utils import derive_seed, worker_init_fn
+from pdmssd.datasets.dataloader import worker_init_fn
+from pdmssd.utils.common_utils import derive_seed
 
 _EVAL_EPOCH = -1   # epoch tag of evaluation seeds (fixed across epochs: eval is deterministic)
 

@@ -1,6 +1,6 @@
 """The ``OPTIMIZATION`` config section, optimizers and learning-rate schedules.
 
-``adam_onecycle`` reproduces OpenPCDet / IA-SSD (``reference/iassd_facts.md`` §8) exactly:
+``adam_onecycle`` reproduces OpenPCDet's (the schedule IA-SSD trains with) exactly:
 * torch Adam with betas (β1, 0.99), eps 1e-8 and Adam's own weight decay 0;
 * **decoupled** weight decay: before each Adam step every parameter of the two groups (non-BN, BN; biases and
   BN γ/β included) is scaled by ``1 - lr * WEIGHT_DECAY`` with the lr of that step;
@@ -163,7 +163,7 @@ class _Schedule:
 
 
 class OneCycle(_Schedule):
-    """OneCycle lr and Adam beta1 (iassd_facts §8). Steps past ``total_steps`` keep the final values."""
+    """OneCycle lr and Adam beta1 (OpenPCDet's adam_onecycle). Steps past ``total_steps`` keep the final values."""
 
     def __init__(self, optimizer, total_steps, lr_max, moms, div_factor, pct_start):
         super().__init__(optimizer)

@@ -6,8 +6,8 @@ Reproducibility contract (see docs/training.md):
   it needs); ops without a deterministic kernel then raise instead of silently differing run to run.
 * :func:`get_rng_state` / :func:`set_rng_state` capture and restore every global RNG as plain tensors and
   ints, so a checkpoint holding them loads with ``torch.load(weights_only=True)``.
-* :func:`worker_init_fn` gives each dataloader worker a distinct seed from (base seed, rank, epoch, worker id)
-  instead of the identical numpy state forked workers would otherwise share.
+* :func:`derive_seed` mixes (seed, rank, epoch, worker id, ...) into one seed; ``pdmssd.datasets.worker_init_fn``
+  seeds dataloader workers with it instead of the identical numpy state forked workers would otherwise share.
 """
 import logging
 import os
@@ -52,11 +52,6 @@ def derive_seed(*parts):
         z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & mask
         x = z ^ (z >> 31)
     return x >> 1
-
-
-def worker_init_fn(worker_id, base_seed=0, rank=0, epoch=0):
-    """Seed a dataloader worker from (base seed, rank, epoch, worker id). Use with ``functools.partial``."""
-    set_random_seed(derive_seed(base_seed, rank, epoch, worker_id) % (2 ** 32))
 
 
 # ----------------------------------------------------------------------------------------- RNG states

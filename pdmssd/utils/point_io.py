@@ -1,28 +1,44 @@
-"""Point-cloud file readers (``.bin``, ``.npy``, ``.pcd``) and a folder/sequence iterator.
+"""Point-cloud file readers (``.bin``, ``.npy``, ``.pcd``) and a folder/sequence iterator: the one implementation
+used by the datasets (KITTI, custom, GT database, validator) and by the API / demo.
 
 Every reader returns a float32 array of shape (N, 3 + C): x, y, z in the LiDAR frame, then the
 extra per-point features (for KITTI: reflectance). Readers never return a silently wrong cloud: a
-truncated file, an unknown PCD encoding or a corrupt header raises :class:`PointFileError` naming
-the file and the problem.
+missing, truncated or corrupt file, an unknown PCD encoding or a corrupt header raises :class:`PointFileError`
+naming the file and the problem.
+
+One rule for non-finite values (every format): rows with NaN/inf in any column are dropped with a logged warning
+naming the file (``nonfinite='drop'``, the default; organised PCD clouds store missing returns as NaN) or raise
+(``'error'``); see ``NONFINITE_POINTS`` in docs/data.md.
+
+``.bin`` files have no header, so a file of another layout (5 columns, float64) would be read as valid-looking
+floats; :func:`check_points_plausible` catches that: coordinates beyond 10 km are an error, a negative 4th
+column (reflectance) on many rows a warning; both name the file and say what to pass instead.
 
 ``.pcd`` support: ``DATA ascii``, ``DATA binary`` and ``DATA binary_compressed`` (LZF, column
 layout), fields of any ``SIZE``/``TYPE``/``COUNT``. By default the output keeps ``x y z`` plus the
 intensity field if there is one (``intensity``, ``i``, ``reflectance`` or ``reflectivity``);
-``fields=[...]`` picks other columns. Rows with a non-finite x, y or z (organised clouds store
-missing returns as NaN) are dropped.
+``fields=[...]`` picks other columns.
 """
 import glob
+import logging
 import os
 import struct
 
 import numpy as np
 
-__all__ = ['PointFileError', 'read_points', 'read_bin', 'read_npy', 'read_pcd', 'write_pcd',
+__all__ = ['PointFileError', 'MissingPointFileError', 'NONFINITE_POLICIES', 'filter_nonfinite_points',
+           'check_points_plausible', 'read_points', 'read_points_bin', 'read_points_npy', 'read_pcd', 'write_pcd',
            'parse_pcd_header', 'lzf_decompress', 'lzf_compress', 'list_point_files', 'iter_point_clouds',
            'SUPPORTED_EXTENSIONS', 'INTENSITY_NAMES']
 
+logger = logging.getLogger('pdmssd.points')
+
 SUPPORTED_EXTENSIONS = ('.bin', '.npy', '.pcd')
 INTENSITY_NAMES = ('intensity', 'i', 'reflectance', 'reflectivity')
+NONFINITE_POLICIES = ('drop', 'error')
+BIN_DTYPES = ('float32', 'float64')
+MAX_ABS_COORD = 1e4        # metres: no LiDAR return is 10 km away; beyond it the bytes are not float32 x/y/z
+IMPLAUSIBLE_FRACTION = 0.01
 _PCD_TYPES = {('F', 4): np.float32, ('F', 8): np.float64,
               ('I', 1): np.int8, ('I', 2): np.int16, ('I', 4): np.int32, ('I', 8): np.int64,
               ('U', 1): np.uint8, ('U', 2): np.uint16, ('U', 4): np.uint32, ('U', 8): np.uint64}
@@ -32,54 +48,121 @@ class PointFileError(ValueError):
     """A point-cloud file cannot be read; the message names the file and the problem."""
 
 
+class MissingPointFileError(PointFileError, FileNotFoundError):
+    """The point-cloud file does not exist (also a FileNotFoundError)."""
+
+
 # ----------------------------------------------------------------------------------------- dispatch
-def read_points(path, num_features=None, fields=None):
+def read_points(path, num_features=None, fields=None, nonfinite='drop', dtype='float32'):
     """Read one point-cloud file, choosing the reader from the extension.
 
     Args:
-        path: ``.bin`` (float32 rows of ``num_features``, default 4), ``.npy`` or ``.pcd`` file.
+        path: ``.bin`` (rows of ``num_features`` values, default 4, of ``dtype``), ``.npy`` or ``.pcd`` file.
         num_features: values per point of a ``.bin`` file (ignored for the other formats).
         fields: ``.pcd`` field names to return (default: x, y, z and intensity if present).
+        nonfinite: ``'drop'`` or ``'error'`` for rows with NaN/inf.
+        dtype: value type of a ``.bin`` file, ``'float32'`` (KITTI) or ``'float64'``.
     Returns:
         (N, 3 + C) float32 array.
     """
     path = os.fspath(path)
     ext = os.path.splitext(path)[1].lower()
     if ext == '.bin':
-        return read_bin(path, num_features or 4)
+        return read_points_bin(path, num_features or 4, nonfinite=nonfinite, dtype=dtype)
     if ext == '.npy':
-        return read_npy(path)
+        return read_points_npy(path, nonfinite=nonfinite)
     if ext == '.pcd':
-        return read_pcd(path, fields=fields)
+        return read_pcd(path, fields=fields, nonfinite=nonfinite)
     raise PointFileError(f'{path}: unsupported point-cloud extension {ext!r}; '
                          f'supported: {", ".join(SUPPORTED_EXTENSIONS)}')
 
 
 def _check_exists(path):
     if not os.path.isfile(path):
-        raise PointFileError(f'{path}: no such file')
+        raise MissingPointFileError(f'{path}: no such file')
+
+
+def filter_nonfinite_points(points, source, policy='drop'):
+    """Remove rows with NaN/inf (policy 'drop': logged warning naming ``source``) or raise ('error').
+
+    Args:
+        points: (N, C) float array.
+        source: file/frame name for the message.
+    Returns (N', C) with only finite rows.
+    """
+    if policy not in NONFINITE_POLICIES:
+        raise ValueError(f'non-finite point policy must be one of {NONFINITE_POLICIES}, got {policy!r}')
+    finite = np.isfinite(points).all(axis=1)
+    bad = int((~finite).sum())
+    if bad == 0:
+        return points
+    if policy == 'error':
+        raise PointFileError(f'{source}: {bad} of {len(points)} points contain NaN/inf '
+                             f'(first bad row {int(np.flatnonzero(~finite)[0])})')
+    logger.warning('%s: dropped %d of %d points containing NaN/inf', source, bad, len(points))
+    return points[finite]
+
+
+def check_points_plausible(points, source, num_features, dtype='float32'):
+    """Catch a ``.bin`` read with the wrong layout (more columns than ``num_features``, float64 as float32).
+
+    Raises :class:`PointFileError` when more than 1 % of the x/y/z values are beyond 10 km (or most are NaN/inf);
+    warns (logged) when more than 1 % of the points have a negative 4th column, which is reflectance in KITTI-style files and then
+    never negative (the typical sign of a 5-column file read as 4 columns). Returns ``points``.
+    """
+    if len(points) == 0:
+        return points
+    # element counts (no per-row reductions: those cost more than reading the file); NaN compares False
+    n = len(points)
+    xyz = points[:, :3]
+    huge = np.count_nonzero(np.abs(xyz) > MAX_ABS_COORD) / (3 * n)
+    nonfinite = 1 - np.count_nonzero(np.isfinite(xyz)) / (3 * n)
+    hint = (f'check the layout: this reader took {num_features} {dtype} values per point (pass num_features / '
+            f'NUM_SRC_FEATURES for more columns, dtype=\'float64\' for double values)')
+    if huge > IMPLAUSIBLE_FRACTION or (n >= 100 and nonfinite > 0.5):
+        raise PointFileError(f'{source}: implausible points: {huge:.0%} of the x/y/z values are beyond '
+                             f'{MAX_ABS_COORD:g} m and {nonfinite:.0%} are NaN/inf; {hint}')
+    if num_features >= 4:
+        negative = np.count_nonzero(points[:, 3] < 0) / n
+        if negative > IMPLAUSIBLE_FRACTION:
+            logger.warning('%s: %.0f%% of the points have a negative 4th value (reflectance is >= 0); %s',
+                           source, 100 * negative, hint)
+    return points
 
 
 # ----------------------------------------------------------------------------------------- .bin / .npy
-def read_bin(path, num_features=4):
-    """KITTI-style raw float32 file: N rows of ``num_features`` values. Returns (N, num_features) float32.
+def read_points_bin(path, num_features=4, nonfinite='drop', dtype='float32', check=True):
+    """Read a KITTI-style ``.bin``: little-endian values of ``dtype``, ``num_features`` per point, no header.
 
-    The format itself is read by DATA's ``read_points_bin`` (one implementation of the KITTI layout);
-    rows holding NaN/inf are dropped with a logged warning.
+    Returns float32 (N, num_features). Raises :class:`PointFileError` (naming the file) when the file is missing,
+    its byte size is not a multiple of the row size (truncated/corrupt or another feature count), or the values
+    are implausible (:func:`check_points_plausible`, unless ``check=False``). Non-finite rows: see
+    :func:`filter_nonfinite_points`.
     """
-    from pdmssd.datasets.points_io import read_points_bin
     path = os.fspath(path)
     _check_exists(path)
     if int(num_features) < 3:
         raise PointFileError(f'{path}: num_features must be >= 3 (x, y, z), got {num_features}')
-    try:
-        return read_points_bin(path, int(num_features))
-    except ValueError as err:
-        raise PointFileError(str(err)) from None
+    if dtype not in BIN_DTYPES:
+        raise PointFileError(f'{path}: dtype must be one of {BIN_DTYPES}, got {dtype!r}')
+    num_features = int(num_features)
+    itemsize = np.dtype(dtype).itemsize
+    size = os.path.getsize(path)
+    row = itemsize * num_features
+    if size % row != 0:
+        raise PointFileError(f'{path}: size {size} bytes is not a multiple of {row} ({num_features} {dtype} per '
+                             f'point); the file is truncated, corrupt or has another number of features')
+    pts = np.fromfile(path, dtype=np.dtype(dtype).newbyteorder('<')).reshape(-1, num_features)
+    with np.errstate(over='ignore'):
+        pts = pts.astype(np.float32, copy=False)
+    if check:
+        check_points_plausible(pts, path, num_features, dtype)
+    return filter_nonfinite_points(pts, path, nonfinite)
 
 
-def read_npy(path):
-    """NumPy ``.npy`` file holding an (N, 3 + C) numeric array. Returns float32."""
+def read_points_npy(path, nonfinite='drop'):
+    """NumPy ``.npy`` file holding an (N, 3 + C) real numeric array (or a structured one with x, y, z fields).
+    Returns float32; non-finite rows: see :func:`filter_nonfinite_points`."""
     path = os.fspath(path)
     _check_exists(path)
     try:
@@ -87,12 +170,12 @@ def read_npy(path):
     except (ValueError, OSError, EOFError) as err:
         raise PointFileError(f'{path}: not a readable .npy array file ({err})') from None
     if arr.dtype.names is not None:      # structured array: take x, y, z (+ intensity) by name
-        return _structured_to_points(arr.reshape(-1), path, None)
+        return _structured_to_points(arr.reshape(-1), path, None, nonfinite)
     if arr.ndim != 2 or arr.shape[1] < 3:
         raise PointFileError(f'{path}: expected an (N, 3+C) array, got shape {arr.shape}')
     if not np.issubdtype(arr.dtype, np.number) or np.issubdtype(arr.dtype, np.complexfloating):
         raise PointFileError(f'{path}: expected a real numeric array, got dtype {arr.dtype}')
-    return np.ascontiguousarray(arr, dtype=np.float32)
+    return filter_nonfinite_points(np.ascontiguousarray(arr, dtype=np.float32), path, nonfinite)
 
 
 # ----------------------------------------------------------------------------------------- .pcd
@@ -166,13 +249,14 @@ def _pcd_columns(header):
     return cols
 
 
-def read_pcd(path, fields=None):
+def read_pcd(path, fields=None, nonfinite='drop'):
     """Read a PCD file (ascii, binary or binary_compressed).
 
     Args:
         fields: names of the fields to return, in order (default ``x, y, z`` + intensity if present).
+        nonfinite: rows with NaN/inf, see :func:`filter_nonfinite_points`.
     Returns:
-        (N, len(fields)) float32 array; rows with non-finite x, y or z are dropped.
+        (N, len(fields)) float32 array.
     """
     path = os.fspath(path)
     _check_exists(path)
@@ -193,7 +277,7 @@ def read_pcd(path, fields=None):
         table = np.frombuffer(body, dtype=dtype, count=n)
     else:
         table = _read_pcd_compressed(body, n, cols, header['count'], path)
-    return _structured_to_points(table, path, fields)
+    return _structured_to_points(table, path, fields, nonfinite)
 
 
 def _read_pcd_ascii(body, n, cols, path):
@@ -252,7 +336,7 @@ def _read_pcd_compressed(body, n, cols, counts, path):
     return table
 
 
-def _structured_to_points(table, path, fields):
+def _structured_to_points(table, path, fields, nonfinite='drop'):
     names = list(table.dtype.names)
     if fields is None:
         missing = [c for c in 'xyz' if c not in names]
@@ -267,8 +351,7 @@ def _structured_to_points(table, path, fields):
             raise PointFileError(f'{path}: requested field(s) {unknown} not in the file; fields are {names}')
     pts = np.stack([np.asarray(table[f], dtype=np.float32) for f in fields], axis=1) if len(table) \
         else np.zeros((0, len(fields)), dtype=np.float32)
-    finite = np.isfinite(pts[:, :3]).all(axis=1)
-    return np.ascontiguousarray(pts[finite])
+    return np.ascontiguousarray(filter_nonfinite_points(pts, path, nonfinite))
 
 
 # ----------------------------------------------------------------------------------------- LZF

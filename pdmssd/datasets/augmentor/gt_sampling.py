@@ -1,4 +1,4 @@
-"""``gt_sampling``: GT-database copy-paste (OpenPCDet ``DataBaseSampler`` semantics, kitti_facts §3.3).
+"""``gt_sampling``: GT-database copy-paste (OpenPCDet ``DataBaseSampler`` semantics).
 
 Per training frame, for each ``SAMPLE_GROUPS`` entry ``Class:n`` in order:
 1. k = n - (#scene GT of that class) with ``LIMIT_WHOLE_SCENE``, else n; skip if k <= 0.
@@ -20,7 +20,7 @@ import numpy as np
 from pdmssd.config import Key
 from pdmssd.registry import AUGMENTORS
 from pdmssd.utils import box_utils
-from ..points_io import read_points_bin
+from pdmssd.utils.point_io import read_points_bin
 
 __all__ = ['DataBaseSampler', 'parse_class_numbers']
 

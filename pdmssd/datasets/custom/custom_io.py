@@ -4,7 +4,8 @@
 
     DATA_PATH/
       ImageSets/train.txt, val.txt (, test.txt)   frame ids, one per line
-      points/<id>.bin | <id>.npy                  .bin: float32 (N, len(src_feature_list)); .npy: (N, 3+C)
+      points/<id>.bin | <id>.npy | <id>.pcd       .bin: float32 (N, len(src_feature_list)); .npy: (N, 3+C);
+                                                  .pcd: x y z (+ intensity) fields
       labels/<id>.txt                             one box per line: x y z dx dy dz heading class
 
 Labels are in the LiDAR frame: (x, y, z) is the box's geometric centre, dx/dy/dz its length/width/
@@ -15,7 +16,7 @@ import os
 
 import numpy as np
 
-from ..points_io import read_points_bin, read_points_npy
+from pdmssd.utils.point_io import read_pcd, read_points_bin, read_points_npy
 
 __all__ = ['read_custom_label', 'write_custom_label', 'find_point_file', 'read_custom_points']
 
@@ -70,19 +71,22 @@ def write_custom_label(path, boxes, names):
 
 
 def find_point_file(root, frame_id):
-    """Path of ``points/<id>.npy`` or ``points/<id>.bin`` (the .npy wins if both exist); FileNotFoundError."""
-    for ext in ('.npy', '.bin'):
+    """Path of ``points/<id>.npy``, ``.bin`` or ``.pcd`` (first found in that order); FileNotFoundError."""
+    for ext in ('.npy', '.bin', '.pcd'):
         p = os.path.join(root, 'points', f'{frame_id}{ext}')
         if os.path.isfile(p):
             return p
-    raise FileNotFoundError(f'frame {frame_id}: no point file {os.path.join(root, "points", frame_id)}.npy/.bin')
+    raise FileNotFoundError(f'frame {frame_id}: no point file {os.path.join(root, "points", frame_id)}.npy/.bin/.pcd')
 
 
 def read_custom_points(path, num_features, nonfinite='drop'):
-    """float32 (N, num_features) from a .bin (``num_features`` float32 per point) or .npy (checked)."""
+    """float32 (N, num_features) from a .bin (``num_features`` float32 per point), .npy or .pcd (checked)."""
     if path.endswith('.npy'):
         pts = read_points_npy(path, nonfinite=nonfinite)
-        if pts.shape[1] != num_features:
-            raise ValueError(f'{path}: has {pts.shape[1]} columns but src_feature_list names {num_features}')
-        return pts
-    return read_points_bin(path, num_features, nonfinite=nonfinite)
+    elif path.endswith('.pcd'):
+        pts = read_pcd(path, nonfinite=nonfinite)
+    else:
+        return read_points_bin(path, num_features, nonfinite=nonfinite)
+    if pts.shape[1] != num_features:
+        raise ValueError(f'{path}: has {pts.shape[1]} columns but src_feature_list names {num_features}')
+    return pts

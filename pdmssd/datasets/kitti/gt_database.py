@@ -1,7 +1,7 @@
 """GT database for copy-paste augmentation (``gt_database/*.bin`` + ``kitti_dbinfos_<split>.pkl``).
 
 For every non-DontCare object i of every frame of the split, the points of the **full** cloud (no FOV
-filter) inside the box by the ``points_in_boxes_cpu`` rule (1 cm BEV margin, kitti_facts §2.3) are
+filter) inside the box by the ``points_in_boxes_cpu`` rule (1 cm BEV margin, as OpenPCDet) are
 written to ``gt_database/<frame>_<name>_<i>.bin`` as float32 (n, 4) with xyz relative to the box
 centre. The dbinfos pkl maps class name -> list of
 ``{name, path, image_idx, gt_idx, box3d_lidar (7,), num_points_in_gt, difficulty, bbox (4,), score}``

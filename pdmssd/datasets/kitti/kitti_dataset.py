@@ -3,7 +3,7 @@
 Per frame (``get_input_dict``): velodyne points (optionally only those in the image_2 field of view),
 the calibration (re-read from ``calib/<id>.txt``, as OpenPCDet does), image shape from the infos,
 and for labelled splits the LiDAR GT boxes of every non-DontCare row (rebuilt from location /
-dimensions / rotation_y, kitti_facts §2.1) with their names. The rest is DatasetTemplate.
+dimensions / rotation_y) with their names. The rest is DatasetTemplate.
 """
 import copy
 import os

@@ -9,7 +9,7 @@ Each pkl is a list with one dict per frame::
                  difficulty (N,) int32, index (N,) int32 (0..M-1, -1 for DontCare),
                  gt_boxes_lidar (M,7) float32, num_points_in_gt (N,) int32 (-1 for DontCare)
 
-``num_points_in_gt`` counts FOV-filtered points inside the closed box hull (kitti_facts §2.3 row 1).
+``num_points_in_gt`` counts FOV-filtered points inside the closed box hull, as OpenPCDet's infos do.
 """
 import logging
 import os
@@ -101,16 +101,38 @@ def get_frame_info(root, split_dir, idx, has_label=True, count_points=True):
     return info
 
 
+class FrameErrors(ValueError):
+    """Frames that could not be read; the message lists every one (``<frame id>: <problem>``)."""
+
+    def __init__(self, what, errors, num_frames, max_listed=50):
+        self.errors = list(errors)
+        listed = '\n  '.join(self.errors[:max_listed])
+        more = f'\n  ... and {len(self.errors) - max_listed} more' if len(self.errors) > max_listed else ''
+        super().__init__(f'{len(self.errors)} of {num_frames} frames of {what} could not be read:\n  {listed}{more}')
+
+
 def get_infos(root, split_dir, ids, has_label=True, count_points=True, workers=4, desc='infos'):
-    """Infos of the frames ``ids`` (list of str), in order, computed with ``workers`` threads."""
+    """Infos of the frames ``ids`` (list of str), in order, computed with ``workers`` threads.
+
+    Every frame is tried: bad frames (missing or corrupt files) are collected and raised together as one
+    :class:`FrameErrors`, so one run lists everything to fix (as ``tools/validate_dataset.py`` does).
+    """
     from tqdm import tqdm
 
     def one(idx):
-        return get_frame_info(root, split_dir, idx, has_label, count_points)
+        try:
+            return get_frame_info(root, split_dir, idx, has_label, count_points), None
+        except (OSError, ValueError) as err:
+            return None, f'{idx}: {err}'
     if workers <= 1:
-        return [one(i) for i in tqdm(ids, desc=desc)]
-    with ThreadPoolExecutor(max_workers=workers) as ex:
-        return list(tqdm(ex.map(one, ids), total=len(ids), desc=desc))
+        done = [one(i) for i in tqdm(ids, desc=desc)]
+    else:
+        with ThreadPoolExecutor(max_workers=workers) as ex:
+            done = list(tqdm(ex.map(one, ids), total=len(ids), desc=desc))
+    errors = [err for _, err in done if err is not None]
+    if errors:
+        raise FrameErrors(f'{root}/{split_dir} ({desc})', errors, len(ids))
+    return [info for info, _ in done]
 
 
 def save_pickle(obj, path):

@@ -7,7 +7,7 @@ import struct
 
 import numpy as np
 
-from ..points_io import filter_nonfinite_points, read_points_bin  # noqa: F401 (re-export)
+from pdmssd.utils.point_io import filter_nonfinite_points, read_points_bin  # noqa: F401 (re-export)
 
 __all__ = ['read_points_bin', 'filter_nonfinite_points', 'read_image_shape', 'read_road_plane', 'read_split']
 

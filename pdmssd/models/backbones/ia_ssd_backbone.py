@@ -1,5 +1,5 @@
 """IA-SSD backbone: SA encoder with instance-aware (ctr-aware) down-sampling, vote layer, centroid aggregation
-(iassd_facts §2-§3).
+(IA-SSD, Zhang et al., CVPR 2022).
 
 The layer list is config driven (``SA_CONFIG``, parallel lists, one entry per layer, in OpenPCDet/IA-SSD style).
 A *stack* of (xyz, features) entries is kept: entry 0 is the input cloud and layer k writes entry k + 1.

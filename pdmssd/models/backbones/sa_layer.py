@@ -1,5 +1,5 @@
 """Set-abstraction layer with multi-scale grouping, D-FPS / ctr-aware top-k sampling and a confidence branch
-(iassd_facts §2.1, §3).
+(IA-SSD, Zhang et al., CVPR 2022).
 
 Padding policy when a stage asks for more points than it gets (``npoint > N``): the sampled index list is the
 sampler's result over all N points followed by cyclic repeats (entry j >= N repeats entry j % N). This is the rule
@@ -120,7 +120,7 @@ class SAModuleMSG(nn.Module):
                 raise ValueError('SAModuleMSG: a gather-only stage (no RADIUS) cannot take external centres')
             new_features = ops.gather_operation(features.contiguous(), idx) if features is not None else \
                 xyz.new_zeros((xyz.shape[0], 0, idx.shape[1]))
-        elif pointwise.current_layout() == 'rows':
+        elif pointwise.current_layout(self.training) == 'rows':
             return (new_xyz,) + self._msg_rows(xyz, features, new_xyz)
         else:
             new_features = self._group_channels_first(xyz, features, new_xyz)
@@ -145,28 +145,53 @@ class SAModuleMSG(nn.Module):
             scales.append(mlp(grouped).max(dim=-1)[0])
         return torch.cat(scales, dim=1)
 
-    def _first_layer_rows(self, layer, xyz_rows, feat_rows, new_xyz, nb, count):
-        """First MLP layer of one scale on grouped rows: (B*M*K, W1) pre-activations.
+    # Inference runs each scale in blocks of about this many grouped rows, so that a block's activations stay in
+    # cache from one layer to the next (the layers are memory-bound at the small widths of the first stages).
+    BLOCK_ROWS = 32768
 
-        W [x_j - c; f_j] + b is split as (W_f f_j + b) + W_x (x_j - c): the feature part is computed once per
-        source point (N rows instead of M*K) and the grouping gathers those rows, i.e. it writes exactly what the
-        next matmul reads; the xyz part stays relative to the centre, so no large coordinates cancel.
+    @staticmethod
+    def _first_layer_rows(layer, xyz_rows, point_part, ctr, flat, empty):
+        """First MLP layer of one scale for L centres: (L*K, W1) pre-activations.
+
+        W [x_j - c; f_j] + b is split as (W_f f_j + b) + W_x (x_j - c): the feature part ``point_part`` is computed
+        once per source point (N rows instead of M*K) and the grouping gathers those rows, i.e. it writes exactly
+        what the next matmul reads; the xyz part stays relative to the centre, so no large coordinates cancel.
+
+        Args:
+            xyz_rows: (B*N, 3) source xyz; point_part: (B*N, W1) W_f f_j + b of every source point, or None when
+                the sources have no features; ctr: (L, 3) centres; flat: (L, K) neighbour rows into the B*N
+                sources; empty: (L,) balls without any neighbour.
         """
-        B, M, K = nb.shape
-        n = xyz_rows.shape[0] // B
-        w = layer.weight.reshape(layer.weight.shape[0], -1)                       # (W1, 3 + C)
-        flat = (nb.long() + torch.arange(B, device=nb.device).view(B, 1, 1) * n).reshape(-1)
-        rel = (xyz_rows.index_select(0, flat).view(B * M, K, 3) - new_xyz.reshape(B * M, 1, 3)).view(-1, 3)
-        if feat_rows is None:
-            pre = F.linear(rel, w[:, :3], layer.bias)
+        L, K = flat.shape
+        w_xyz = layer.weight.reshape(layer.weight.shape[0], -1)[:, :3]
+        idx = flat.reshape(-1)
+        rel = (xyz_rows.index_select(0, idx).view(L, K, 3) - ctr.view(L, 1, 3)).view(-1, 3)
+        if point_part is None:
+            pre = F.linear(rel, w_xyz, layer.bias)
         else:
-            point_part = F.linear(feat_rows, w[:, 3:], layer.bias)              # (B*N, W1)
-            pre = torch.addmm(point_part.index_select(0, flat), rel, w[:, :3].t())
-        empty = count == 0
+            pre = torch.addmm(point_part.index_select(0, idx), rel, w_xyz.t())
         if bool(empty.any()):  # an empty ball sees zero input (see _group_channels_first)
             fill = layer.bias if layer.bias is not None else pre.new_zeros(pre.shape[1])
-            pre = torch.where(empty.view(B * M, 1, 1), fill.to(pre.dtype), pre.view(B * M, K, -1)).view(-1, pre.shape[1])
+            pre = torch.where(empty.view(L, 1, 1), fill.to(pre.dtype), pre.view(L, K, -1)).view(-1, pre.shape[1])
         return pre
+
+    def _scale_rows(self, mlp, xyz_rows, feat_rows, new_xyz, nb, count):
+        """One scale on the rows layout: (B*M, C_out) max-pooled features (in blocks of centres at inference)."""
+        B, M, K = nb.shape
+        first = mlp[0]
+        w = first.weight.reshape(first.weight.shape[0], -1)
+        point_part = F.linear(feat_rows, w[:, 3:], first.bias) if feat_rows is not None else None
+        n = xyz_rows.shape[0] // B
+        flat = (nb.long() + torch.arange(B, device=nb.device).view(B, 1, 1) * n).view(B * M, K)
+        ctr, empty = new_xyz.reshape(B * M, 3), (count == 0).view(B * M)
+
+        def block(sl):
+            rows = self._first_layer_rows(first, xyz_rows, point_part, ctr[sl], flat[sl], empty[sl])
+            return pointwise.neighbour_max(pointwise.mlp_rows(mlp, rows, start=1), K)
+        if torch.is_grad_enabled():   # autograd keeps every activation anyway: one block
+            return block(slice(None))
+        step = max(1, self.BLOCK_ROWS // K)
+        return torch.cat([block(slice(i, i + step)) for i in range(0, B * M, step)])
 
     def _msg_rows(self, xyz, features, new_xyz):
         """Rows layout (see pdmssd.models.model_utils.pointwise): every scale, the aggregation and the confidence
@@ -178,8 +203,7 @@ class SAModuleMSG(nn.Module):
         for radius, k, mlp in zip(self.radii, self.nsamples, self.mlps):
             nb, count = ops.ball_query(radius, k, xyz.detach().contiguous(), new_xyz.detach().contiguous(),
                                        return_count=True)
-            rows = self._first_layer_rows(mlp[0], xyz_rows, feat_rows, new_xyz, nb, count)
-            scales.append(pointwise.neighbour_max(pointwise.mlp_rows(mlp, rows, start=1), k))
+            scales.append(self._scale_rows(mlp, xyz_rows, feat_rows, new_xyz, nb, count))
         feats = torch.cat(scales, dim=1) if len(scales) > 1 else scales[0]      # (B*M, C)
         if self.aggregation_layer is not None:
             feats = pointwise.mlp_rows(self.aggregation_layer, feats)

@@ -1,4 +1,5 @@
-"""Vote layer: shifts seed points towards object centres with a clamped predicted offset (iassd_facts §2.2, k=4)."""
+"""Vote layer: shifts seed points towards object centres with a clamped predicted offset (IA-SSD's contextual
+centroid prediction, layer 4 of its backbone)."""
 import torch
 import torch.nn as nn
 

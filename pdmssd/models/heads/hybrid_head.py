@@ -19,7 +19,7 @@ import torch.nn.functional as F
 
 from pdmssd.config import ConfigError, Key
 from pdmssd.models.heads.ia_ssd_head import IASSD_Head
-from pdmssd.models.model_utils.centernet_utils import heatmap_peaks
+from pdmssd.models.necks.heatmap_branch import heatmap_peaks
 from pdmssd.models.model_utils.pointwise import mlp_rows
 from pdmssd.registry import HEADS
 

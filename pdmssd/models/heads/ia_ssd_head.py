@@ -1,4 +1,4 @@
-"""IA-SSD detection head: cls / box FC branches on the centre features, targets and every loss of iassd_facts §4-§6.
+"""IA-SSD detection head: cls / box FC branches on the centre features, targets and every loss of IA-SSD (Zhang et al., CVPR 2022).
 
 Subclassing (PDM-SSD's hybrid head): override :meth:`IASSD_Head.get_center_features` to build the FC input
 (e.g. concatenate BEV features, apply attention; pass the widened ``input_channels`` to ``__init__``), extend
@@ -55,12 +55,13 @@ LOSS_CONFIG_KEYS = {
                                         'this by the next layer\'s sampler name; same result for IA-SSD)'),
     'CORNER_LOSS_REGULARIZATION': Key(True, 'add the corner loss'),
     'BOX_REG_BETA': Key(1.0 / 9.0, 'smooth-L1 beta of the centre/size residual loss'),
-    'REFERENCE_RES_LOSS': Key(False, 'True = reference angle-residual loss (mean over ALL centres, negatives pulled to '
-                              'residual 0 of bin 0; iassd_facts §10 #1). False = sum over positives / max(P, 1) of '
-                              'the residual of the GT bin'),
-    'CORNER_LOSS_ANCHOR': Key('gt', "mean size used to decode boxes for the corner loss: 'gt' = the GT class (as the "
-                              "regression targets), 'predicted' = the predicted class (reference, §10 #9)",
-                              choices=['gt', 'predicted']),
+    'REFERENCE_RES_LOSS': Key(True, 'True (reference, the published recipe) = heading-residual loss as a mean over '
+                              'ALL centres times sum(w+): non-positives are pulled to residual 0 of bin 0 and '
+                              'positives are diluted by 1/(B*Nc). False = sum over positives / max(P, 1) of the '
+                              'residual of the GT bin (docs/pdm_ssd.md, "Loss switches")'),
+    'CORNER_LOSS_ANCHOR': Key('predicted', "mean size used to decode boxes for the corner loss: 'predicted' = the "
+                              "predicted class (reference, the published recipe), 'gt' = the GT class (as the "
+                              "regression targets)", choices=['gt', 'predicted']),
 }
 
 
@@ -298,7 +299,7 @@ class IASSD_Head(nn.Module):
         bin_t = box_labels[:, 6].long()
         loss_bin = F.cross_entropy(bin_logits[pos], bin_t[pos], reduction='sum') * inv
         if lc.REFERENCE_RES_LOSS:
-            # Reference (§10 #1): mean over every centre (non-positives have bin 0 / residual 0 labels) x sum of w+.
+            # Reference: mean over every centre (non-positives have bin 0 / residual 0 labels) x sum of w+.
             res_sel = torch.gather(bin_res, 1, bin_t[:, None])[:, 0]
             loss_res = L.smooth_l1(res_sel - box_labels[:, 7], 1.0).mean() * (n_pos * inv)
         else:

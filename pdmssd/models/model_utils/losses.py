@@ -1,4 +1,4 @@
-"""Loss terms shared by the IA-SSD head and heads derived from it (iassd_facts §6).
+"""Loss terms shared by the IA-SSD head and heads derived from it (IA-SSD, Zhang et al., CVPR 2022).
 
 Every function returns a finite value when it gets no positives (an empty selection gives 0 with a gradient path, so
 a step with no positive point is still a valid step).

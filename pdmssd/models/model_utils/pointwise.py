@@ -1,31 +1,46 @@
 """Shared MLPs on a rows layout: activations as (L, C) matrices, one row per point (or per grouped neighbour).
 
-A 1x1 convolution over (B, C, M, K) is a matrix product over the B*M*K positions. On that NCHW layout it runs
-at about half the machine's matmul rate (and its backward through the slow im2col path); on rows it is one
-``addmm`` per layer, BatchNorm sees channels-last data, ReLU runs in place and the neighbour max-pool reduces
-contiguous blocks of K rows. The maths is the same; only the summation order inside the products differs.
+A 1x1 convolution over (B, C, M, K) is a matrix product over the B*M*K positions. On the NCHW layout torch runs
+it at about half the machine's matmul rate (at 1 thread and batch < 16 through its unblocked slow path); on rows
+it is one ``addmm`` per layer, BatchNorm sees channels-last data, ReLU runs in place (or inside the matmul: oneDNN's
+fused linear + bias + ReLU, for the BatchNorm-folded model) and the neighbour max-pool reduces contiguous blocks of
+K rows. The maths is the same; only the summation order inside the products differs.
 
 The modules are the usual ``nn.Sequential`` of Conv1d/Conv2d (1x1) / Linear, BatchNorm1d/2d and ReLU, so
 parameters, state-dict names and BatchNorm running statistics stay exactly those of the channels-first code.
+Which layout the point backbone uses is a policy (:func:`current_layout`): rows for inference, channels first for
+training unless ``PDMSSD_MLP_LAYOUT=rows``.
 """
 import contextlib
+import os
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 _LINEAR = (nn.Conv1d, nn.Conv2d, nn.Linear)
-LAYOUTS = ('rows', 'channels_first')
-_layout = ['rows']
+_ROWS_NATIVE = (nn.Linear, nn.BatchNorm1d, nn.ReLU, nn.Identity)
+LAYOUTS = ('auto', 'rows', 'channels_first')
+_layout = [os.environ.get('PDMSSD_MLP_LAYOUT', 'auto').strip().lower() or 'auto']
+if _layout[0] not in LAYOUTS:
+    raise ValueError(f'PDMSSD_MLP_LAYOUT={_layout[0]!r} is not one of {LAYOUTS}')
 
 
-def current_layout():
-    """'rows' (default) or 'channels_first' (the original NCHW code path, kept as the reference for tests and the
-    benchmark's before/after comparison)."""
+def current_layout(training=False):
+    """Layout the point backbone's shared MLPs run on: 'rows' or 'channels_first' (the original NCHW code).
+
+    The policy (``set_layout`` / ``use_layout`` / env ``PDMSSD_MLP_LAYOUT``) is 'auto' by default: rows for
+    inference, channels first for training. Training on rows is the same maths and ~1.2x faster on CPU, but its
+    float rounding differs, and short chaotic training runs (a few steps at a high learning rate) then end
+    elsewhere; 'auto' keeps training bit-identical to the code before the rows layout existed.
+    """
+    if _layout[0] == 'auto':
+        return 'channels_first' if training else 'rows'
     return _layout[0]
 
 
 def set_layout(name):
+    """'auto', 'rows' or 'channels_first' (see :func:`current_layout`)."""
     if name not in LAYOUTS:
         raise ValueError(f'set_layout: {name!r} is not one of {LAYOUTS}')
     _layout[0] = name
@@ -33,13 +48,13 @@ def set_layout(name):
 
 @contextlib.contextmanager
 def use_layout(name):
-    """Run the shared MLPs of the point backbone on ``name`` ('rows' / 'channels_first') inside the block."""
-    old = current_layout()
+    """Run the point backbone's shared MLPs on ``name`` inside the block (see :func:`current_layout`)."""
+    old = _layout[0]
     set_layout(name)
     try:
         yield
     finally:
-        set_layout(old)
+        _layout[0] = old
 
 
 def linear_rows(layer, x):
@@ -68,10 +83,28 @@ def batchnorm_rows(bn, x):
                         bn.weight, bn.bias, use_batch_stats, factor, bn.eps)
 
 
+_onednn_enabled = [True]
+_fused_linear_relu = [None]   # None: not probed yet; then whether this torch build has the kernel
+_fused_conv_relu = [None]
+
+
+@contextlib.contextmanager
+def onednn_fusion(enabled):
+    """Allow (default) or forbid the oneDNN fused linear/conv + ReLU kernels inside the block (the unfused ops
+    give the same result; e.g. FLOP counters only see aten matmuls)."""
+    old = _onednn_enabled[0]
+    _onednn_enabled[0] = bool(enabled)
+    try:
+        yield
+    finally:
+        _onednn_enabled[0] = old
+
+
 def _onednn_linear_relu_ok(x):
     """Whether oneDNN's fused linear + bias + ReLU kernel may run on ``x``: CPU float32, no autograd (the
     kernel has no backward), and the op exists in this torch build (checked once; any failure falls back)."""
-    if x.device.type != 'cpu' or x.dtype != torch.float32 or (torch.is_grad_enabled() and x.requires_grad):
+    if not _onednn_enabled[0] or x.device.type != 'cpu' or x.dtype != torch.float32 \
+            or (torch.is_grad_enabled() and x.requires_grad):
         return False
     if _fused_linear_relu[0] is None:
         try:
@@ -82,8 +115,6 @@ def _onednn_linear_relu_ok(x):
             _fused_linear_relu[0] = False
     return _fused_linear_relu[0]
 
-
-_fused_linear_relu = [None]
 
 
 def linear_relu_rows(layer, x):
@@ -102,6 +133,8 @@ def mlp_rows(seq, x, start=0):
     BatchNorm do not keep their outputs). A linear layer directly followed by ReLU (the fused model) runs as one
     kernel without autograd.
     """
+    if start == 0 and all(isinstance(m, _ROWS_NATIVE) for m in seq) and not _onednn_linear_relu_ok(x):
+        return seq(x)   # Linear / BatchNorm1d take rows as they are: the module call (and its hooks) as before
     layers = [m for m in list(seq)[start:] if not isinstance(m, nn.Identity)]
     i = 0
     while i < len(layers):
@@ -124,8 +157,8 @@ def mlp_rows(seq, x, start=0):
 
 def _onednn_conv_relu_ok(x, conv):
     """Like :func:`_onednn_linear_relu_ok` for oneDNN's fused conv2d + bias + ReLU."""
-    if x.device.type != 'cpu' or x.dtype != torch.float32 or torch.is_grad_enabled() or conv.groups != 1 \
-            or not isinstance(conv.padding, tuple):
+    if not _onednn_enabled[0] or x.device.type != 'cpu' or x.dtype != torch.float32 or torch.is_grad_enabled() \
+            or conv.groups != 1 or not isinstance(conv.padding, tuple):
         return False
     if _fused_conv_relu[0] is None:
         try:
@@ -137,12 +170,12 @@ def _onednn_conv_relu_ok(x, conv):
     return _fused_conv_relu[0]
 
 
-_fused_conv_relu = [None]
-
 
 def conv2d_stack(seq, x):
     """Run an nn.Sequential of Conv2d / BatchNorm2d / ReLU / Identity on x (B, C, H, W). Without autograd a
     Conv2d directly followed by ReLU (the fused model) runs as one oneDNN kernel; otherwise module by module."""
+    if not any(isinstance(m, nn.Conv2d) and _onednn_conv_relu_ok(x, m) for m in seq):
+        return seq(x)
     layers = [m for m in seq if not isinstance(m, nn.Identity)]
     i = 0
     while i < len(layers):

@@ -1,5 +1,5 @@
 """Post-processing of per-point box predictions: sigmoid scores, score threshold, rotated BEV NMS, recall records
-(iassd_facts §7). The config schema ``POST_PROCESSING_KEYS`` is shared by every detector of the package.
+(as IA-SSD's OpenPCDet config). The config schema ``POST_PROCESSING_KEYS`` is shared by every detector of the package.
 """
 import torch
 

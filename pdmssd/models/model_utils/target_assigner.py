@@ -1,4 +1,4 @@
-"""Point-to-GT-box target assignment for IA-SSD-style heads (iassd_facts §5).
+"""Point-to-GT-box target assignment for IA-SSD-style heads (IA-SSD, Zhang et al., CVPR 2022).
 
 All functions work on batched, detached coordinates ``points (B, N, 3)`` and ``gt_boxes (B, M, 8)`` (box + 1-based
 class id; rows with class id <= 0 are padding and never match anything). The point-in-box test is
@@ -51,7 +51,7 @@ def points_in_boxes(points, boxes7):
 
 
 def centerness(points, boxes):
-    """Centerness of points w.r.t. their boxes (iassd_facts §5.2).
+    """Centerness of points w.r.t. their boxes (the soft mask of IA-SSD's centroid-aware sampling).
 
     Args:
         points: (K, 3); boxes: (K, 7) the box assigned to each point.

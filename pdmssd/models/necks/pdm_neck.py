@@ -21,9 +21,8 @@ import torch
 import torch.nn as nn
 
 from pdmssd.config import Key, resolve_keys
-from pdmssd.models.model_utils.centernet_utils import centernet_focal_loss, draw_heatmap_targets
 from pdmssd.models.necks.feature_filling import FeatureFilling
-from pdmssd.models.necks.heatmap_branch import HeatmapBranch
+from pdmssd.models.necks.heatmap_branch import HeatmapBranch, centernet_focal_loss, draw_heatmap_targets
 from pdmssd.models.necks.point_dilation import (BEVGrid, dilate_cells, occupancy_map, project_points,
                                                 structuring_offsets)
 from pdmssd.registry import NECKS

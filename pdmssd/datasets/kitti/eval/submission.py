@@ -188,25 +188,53 @@ def read_labels(label_dir, frame_ids):
     return out
 
 
-def read_predictions(pred_dir, frame_ids, warn=True):
+class PredictionFolderError(ValueError):
+    """A prediction folder cannot be evaluated as it is (no file for any frame, rows without a score)."""
+
+
+def read_predictions(pred_dir, frame_ids, warn=True, missing_score=None):
     """Prediction annos per frame id. A missing file means "no detections" (empty annos).
 
-    Returns (annos_list, missing_ids); with ``warn`` a KittiEvalWarning reports the count.
+    Args:
+        missing_score: what a 15-column row (no score) means. None (default): an error, because the metric ranks
+            detections by score and an unscored row would silently rank last; a number: use it as the score of
+            every such row (warning with the row count; all those rows then tie).
+    Returns (annos_list, missing_ids); with ``warn`` a KittiEvalWarning reports the count of missing files.
+    Raises :class:`PredictionFolderError` when no listed frame has a prediction file (a wrong or empty folder),
+    or when rows have no score and ``missing_score`` is None.
     """
+    from .kitti_eval import KittiEvalWarning
     if not os.path.isdir(pred_dir):
         raise FileNotFoundError(f'prediction folder not found: {pred_dir}')
-    out, missing = [], []
+    out, missing, unscored = [], [], {}
     for f in frame_ids:
         path = os.path.join(pred_dir, f'{f}.txt')
         if os.path.isfile(path):
             a = read_label(path)
+            no_score = a['score'] == -1.0          # read_label's mark of a 15-column row
+            if no_score.any():
+                unscored[path] = int(no_score.sum())
+                if missing_score is not None:
+                    a['score'] = np.where(no_score, float(missing_score), a['score'])
         else:
             a = empty_annos()
             missing.append(f)
         a['frame_id'] = f
         out.append(a)
+    if frame_ids and len(missing) == len(frame_ids):
+        raise PredictionFolderError(f'{pred_dir}: none of the {len(frame_ids)} frames has a prediction file '
+                                    f'<frame_id>.txt (e.g. {missing[0]}.txt): wrong or empty folder?')
+    if unscored:
+        rows, first = sum(unscored.values()), next(iter(unscored))
+        what = (f'{pred_dir}: {rows} prediction rows in {len(unscored)} files have 15 columns, i.e. no score '
+                f'(e.g. {first})')
+        if missing_score is None:
+            raise PredictionFolderError(what + '; KITTI predictions need the 16th (score) column. To evaluate '
+                                               'score-less files anyway give them one score (kitti_eval.py '
+                                               '--missing-score 1.0)')
+        warnings.warn(what + f'; they are scored {missing_score} (all tie, so AP has one operating point)',
+                      KittiEvalWarning, stacklevel=2)
     if missing and warn:
-        from .kitti_eval import KittiEvalWarning
         warnings.warn(f'{len(missing)} of {len(frame_ids)} frames have no prediction file in {pred_dir} '
                       f'(treated as no detections), e.g. {missing[:5]}', KittiEvalWarning, stacklevel=2)
     return out, missing

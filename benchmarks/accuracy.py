@@ -1,0 +1,1079 @@
+"""Synthetic accuracy benchmark: IA-SSD, PDM-SSD(A) and PDM-SSD(J) trained under one recipe, with the ablations.
+
+    python benchmarks/accuracy.py                          # full run (resumable), writes docs/results.md
+    python benchmarks/accuracy.py --budget-minutes 100     # stops cleanly after ~100 min; run it again to go on
+    python benchmarks/accuracy.py --quick                  # ~2 min smoke run, report in <out>/quick_*/
+
+Every training is a ``tools/train.py`` run folder (resumed from its newest checkpoint); every evaluation is
+cached as JSON next to it, so running the command again skips finished work and continues unfinished runs.
+The report (tables, learning curves) is always rewritten from the cached results. See docs/benchmark.md.
+"""
+import argparse
+import contextlib
+import copy
+import datetime
+import json
+import math
+import os
+import re
+import subprocess
+import sys
+import time
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+
+BENCH = os.path.dirname(os.path.abspath(__file__))
+REPO = os.path.dirname(BENCH)
+sys.path.insert(0, REPO)
+sys.path.insert(0, BENCH)
+
+from overfit_ap import gt_as_detections, load_tool  # noqa: E402
+
+CFG_DIR = os.path.join(REPO, 'cfgs', 'kitti_models')
+CLASSES = ('Car', 'Pedestrian', 'Cyclist')
+DIFFS = ('easy', 'moderate', 'hard')
+HEADLINE = 'Car_3d/moderate_R40'
+POINT_CUTS = (50, 150, 400)
+DISTANCE_CUTS = (20.0, 40.0)
+REACH_RADIUS = 1.0       # metres (BEV) between a GT centre and the nearest pseudo centre / vote
+NMS_KEY = 'MODEL.POST_PROCESSING.NMS_CONFIG.NMS_THRESH'
+NMS_VALUES = (0.01, 0.1)
+_TOOLS = {}
+
+
+def tool(name):
+    """``tools/<name>.py`` as a module, imported once."""
+    if name not in _TOOLS:
+        _TOOLS[name] = load_tool(name)
+    return _TOOLS[name]
+
+
+# ------------------------------------------------------------------------------------------------ scale
+@dataclass(frozen=True)
+class Scale:
+    """Benchmark size: data, training budget per run, seeds, evaluation extent."""
+    name: str
+    train_frames: int
+    val_frames: int
+    curve_val_frames: int    # val frames (the first ones) the learning-curve checkpoints are evaluated on
+    steps: int               # optimizer steps per run (the one-cycle schedule ends there)
+    seeds: tuple
+    curve_points: int        # checkpoints per main run (evenly spaced in steps; the last is the final one)
+    lidar_columns: int       # azimuth columns of the synthetic LiDAR
+    ablation_values: int     # non-default values per ablation (None = all)
+    latency_frames: int
+    latency_repeats: int
+    data_seed: int = 0
+
+
+FULL = Scale('full', train_frames=1200, val_frames=300, curve_val_frames=100, steps=1200, seeds=(0, 1),
+             curve_points=6, lidar_columns=2048, ablation_values=None, latency_frames=5, latency_repeats=5)
+QUICK = Scale('quick', train_frames=6, val_frames=3, curve_val_frames=3, steps=4, seeds=(0,),
+              curve_points=2, lidar_columns=1024, ablation_values=1, latency_frames=1, latency_repeats=2)
+
+
+# ------------------------------------------------------------------------------------------------ runs
+@dataclass(frozen=True)
+class Spec:
+    """One model variant: a shipped CPU config plus ``--set`` overrides."""
+    name: str
+    label: str
+    cfg: str
+    sets: tuple = ()
+    group: str = 'main'
+
+    @property
+    def cfg_file(self):
+        return os.path.join(CFG_DIR, f'{self.cfg}.yaml')
+
+
+MAIN = (Spec('ia_ssd', 'IA-SSD', 'ia_ssd_cpu'),
+        Spec('pdm_a', 'PDM-SSD(A)', 'pdm_ssd_cpu', ('MODEL.NECK.MODE', 'auxiliary')),
+        Spec('pdm_j', 'PDM-SSD(J)', 'pdm_ssd_cpu'))
+ABLATION_BASE = MAIN[2]
+_RES, _ANCHOR = 'MODEL.POINT_HEAD.LOSS_CONFIG.REFERENCE_RES_LOSS', 'MODEL.POINT_HEAD.LOSS_CONFIG.CORNER_LOSS_ANCHOR'
+# table -> [(row label, {config key: value})]; the row matching the base config is the main PDM-SSD(J) run
+ABLATIONS = {
+    'sh': [(f'degree {d}', {'MODEL.NECK.SH_DEGREE': d}) for d in (2, 3, 4)],
+    'fusion': [(f, {'MODEL.NECK.FUSION': f}) for f in ('split', 'straight')],
+    'loss': [('reference', {_RES: True, _ANCHOR: 'predicted'}), ('fixed', {_RES: False, _ANCHOR: 'gt'})],
+}
+ABLATION_TITLES = {'sh': 'SH degree (Table 5, joint)', 'fusion': 'Fusion (Table 6, joint)',
+                   'loss': 'Loss switches (joint)'}
+
+
+def cfg_get(cfg, dotted):
+    for part in dotted.split('.'):
+        cfg = cfg[int(part)] if isinstance(cfg, list) else cfg[part]
+    return cfg
+
+
+def set_value(v):
+    """A ``--set`` string for a Python value."""
+    return json.dumps(v) if isinstance(v, (list, tuple)) else str(v)
+
+
+def ablation_rows(scale):
+    """{table: [(row label, Spec)]}: the base run for the row of the base config's values, new specs otherwise."""
+    from pdmssd.config import load_config
+    base_cfg = load_config(ABLATION_BASE.cfg_file, list(ABLATION_BASE.sets))
+    tables = {}
+    for table, rows in ABLATIONS.items():
+        out, extra = [], 0
+        for label, settings in rows:
+            if all(cfg_get(base_cfg, k) == v for k, v in settings.items()):
+                out.append((label, ABLATION_BASE))
+                continue
+            if scale.ablation_values is not None and extra >= scale.ablation_values:
+                continue
+            extra += 1
+            sets = tuple(x for k, v in settings.items() for x in (k, set_value(v)))
+            slug = re.sub(r'[^a-z0-9]+', '_', label.lower()).strip('_')
+            out.append((label, Spec(f'{ABLATION_BASE.name}_{table}_{slug}', f'{ABLATION_BASE.label} {label}',
+                                    ABLATION_BASE.cfg, ABLATION_BASE.sets + sets, table)))
+        tables[table] = out
+    return tables
+
+
+def all_specs(scale):
+    """Main specs first, then every ablation spec that is not a main run."""
+    specs = list(MAIN)
+    for rows in ablation_rows(scale).values():
+        specs += [s for _, s in rows if s not in specs]
+    return specs
+
+
+# ------------------------------------------------------------------------------------------------ context
+@dataclass
+class Ctx:
+    """Paths, scale, deadline and caches of one invocation."""
+    args: argparse.Namespace
+    scale: Scale
+    out: str
+    data_dir: str
+    work: str
+    report: str
+    curves_png: str
+    deadline: float
+    batch: int
+    cache: dict = field(default_factory=dict)
+
+    @property
+    def steps_per_epoch(self):
+        return -(-self.scale.train_frames // self.batch)
+
+    @property
+    def epochs(self):
+        return -(-self.scale.steps // self.steps_per_epoch)
+
+    @property
+    def total_steps(self):
+        """The step budget of every run: whole epochs, so that the one-cycle schedule ends with the run."""
+        return self.epochs * self.steps_per_epoch
+
+    def curve_steps(self, spec):
+        if spec.group != 'main':
+            return [self.total_steps]
+        c = max(1, self.scale.curve_points)
+        return sorted({max(1, round(self.total_steps * k / c)) for k in range(1, c + 1)})
+
+    def minutes_left(self):
+        return (self.deadline - time.time()) / 60.0
+
+    def run_id(self, spec, seed):
+        return f'{spec.name}_seed{seed}'
+
+    def result_dir(self, spec, seed):
+        return os.path.join(self.work, 'results', self.run_id(spec, seed))
+
+    def train_dir(self, spec, seed):
+        return os.path.join(self.work, 'train', spec.cfg, self.run_id(spec, seed))
+
+
+def make_ctx(args):
+    scale = QUICK if args.quick else FULL
+    if args.steps or args.seeds:
+        scale = Scale(**{**scale.__dict__, **({'steps': args.steps} if args.steps else {}),
+                         **({'seeds': tuple(args.seeds)} if args.seeds else {})})
+    out = os.path.abspath(args.out)
+    data_tag = f'synthetic_{scale.train_frames}t_{scale.val_frames}v_seed{scale.data_seed}_{scale.lidar_columns}col'
+    work = os.path.join(out, f'{scale.name}_{scale.train_frames}f_{scale.steps}steps')
+    to_docs = args.write_docs or not args.quick
+    report_dir = os.path.join(REPO, 'docs') if to_docs else work
+    budget = args.budget_minutes if args.budget_minutes is not None else float('inf')
+    batch = int(spec_cfg(MAIN[0]).OPTIMIZATION.BATCH_SIZE_PER_GPU)   # the CPU configs' (one for all: the recipe)
+    return Ctx(args, scale, out, os.path.join(out, 'data', data_tag), work, os.path.join(report_dir, 'results.md'),
+               os.path.join(report_dir, 'results_curves.png'), time.time() + budget * 60.0, batch)
+
+
+# ------------------------------------------------------------------------------------------------ json cache
+def read_json(path, default=None):
+    if not os.path.isfile(path):
+        return default
+    with open(path) as f:
+        return json.load(f)
+
+
+def write_json(path, obj):
+    """Atomic write (a kill leaves the old file or the new one, never half of one)."""
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    tmp = path + '.tmp'
+    with open(tmp, 'w') as f:
+        json.dump(obj, f, indent=1, default=_json_default)
+    os.replace(tmp, path)
+
+
+def _json_default(v):
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    raise TypeError(type(v).__name__)
+
+
+def clean_metrics(d):
+    """Numbers only (NaN -> None), for the JSON cache."""
+    out = {}
+    for k, v in (d or {}).items():
+        if isinstance(v, (int, float, np.generic)) and not isinstance(v, bool):
+            v = float(v)
+            out[k] = v if math.isfinite(v) else None
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ data
+def make_data(ctx):
+    """Synthetic train/val frames with infos and the GT database, generated once (stamped)."""
+    s = ctx.scale
+    stamp_path = os.path.join(ctx.data_dir, 'benchmark_stamp.json')
+    stamp = {'train': s.train_frames, 'val': s.val_frames, 'seed': s.data_seed, 'columns': s.lidar_columns}
+    have = read_json(stamp_path, {})
+    if all(have.get(k) == v for k, v in stamp.items()):
+        return False
+    from pdmssd.datasets.synthetic.generate import generate_dataset
+    t0 = time.time()
+    stats = generate_dataset(ctx.data_dir, s.train_frames, s.val_frames, seed=s.data_seed,
+                             workers=max(1, os.cpu_count() or 1), num_columns=s.lidar_columns)
+    with quiet(os.path.join(ctx.data_dir, 'infos_log.txt')):
+        load_tool('create_kitti_infos').main(['--data-path', ctx.data_dir, '--workers', '1',
+                                              '--splits', 'train', 'val'])
+    write_json(stamp_path, {**stamp, 'stats': stats, 'minutes': (time.time() - t0) / 60})
+    print(f'  data: {stats["frames"]} frames, {stats["mean_points"]:.0f} points/frame, {stats["labels"]} labels '
+          f'in {(time.time() - t0) / 60:.1f} min -> {ctx.data_dir}', flush=True)
+    return True
+
+
+@contextlib.contextmanager
+def quiet(log_path):
+    """Send what the tools print (loggers, progress bars, warnings) to ``log_path`` instead of the console."""
+    os.makedirs(os.path.dirname(log_path), exist_ok=True)
+    import logging
+    with open(log_path, 'a') as f:
+        try:
+            with contextlib.redirect_stdout(f), contextlib.redirect_stderr(f), warnings.catch_warnings():
+                warnings.simplefilter('ignore')
+                yield
+        finally:   # the tools' loggers hold handlers on this file: drop them before it closes
+            for name in ('', *logging.root.manager.loggerDict):
+                lg = logging.getLogger(name or None)
+                for h in list(getattr(lg, 'handlers', [])):
+                    if getattr(h, 'stream', None) is f:
+                        lg.removeHandler(h)
+
+
+# ------------------------------------------------------------------------------------------------ recipe
+def recipe_sets():
+    """Overrides that give every model the same recipe: IA-SSD's GT-sampling groups (the PDM configs paste 15 cars
+    instead of 20); batch, optimizer and schedule are already shared by the CPU configs (checked by
+    :func:`check_same_recipe`)."""
+    from pdmssd.config import load_config
+    cfg = load_config(MAIN[0].cfg_file)
+    augs = cfg.DATA_CONFIG.DATA_AUGMENTOR.AUG_CONFIG_LIST
+    i = [a.NAME for a in augs].index('gt_sampling')
+    return [f'DATA_CONFIG.DATA_AUGMENTOR.AUG_CONFIG_LIST.{i}.SAMPLE_GROUPS', json.dumps(list(augs[i].SAMPLE_GROUPS))]
+
+
+def spec_cfg(spec, extra=()):
+    from pdmssd.config import load_config
+    return load_config(spec.cfg_file, recipe_sets() + list(spec.sets) + list(extra))
+
+
+def check_same_recipe(specs):
+    """Fail unless every spec resolves to the same data pipeline, optimization and post-processing (the recipe)."""
+    from pdmssd.config import to_plain
+    ref = None
+    for spec in specs:
+        cfg = spec_cfg(spec)
+        recipe = {'DATA_CONFIG': to_plain(cfg.DATA_CONFIG), 'OPTIMIZATION': to_plain(cfg.OPTIMIZATION),
+                  'MODEL.POST_PROCESSING': to_plain(cfg.MODEL.POST_PROCESSING)}
+        if ref is None:
+            ref = (spec, recipe)
+        elif recipe != ref[1]:
+            diff = [k for k in recipe if recipe[k] != ref[1][k]]
+            raise SystemExit(f'{spec.name} and {ref[0].name} differ in {diff}: the comparison needs one recipe')
+
+
+# ------------------------------------------------------------------------------------------------ training
+def train_record(ctx, spec, seed):
+    return read_json(os.path.join(ctx.result_dir(spec, seed), 'train.json'), {'segments': [], 'done': False})
+
+
+def steps_reached(rec):
+    return max([s['it'] for s in rec['segments']], default=0)
+
+
+def train_argv(ctx, spec, seed):
+    return ['--cfg_file', spec.cfg_file, '--data_path', ctx.data_dir, '--output_dir', os.path.join(ctx.work, 'train'),
+            '--extra_tag', ctx.run_id(spec, seed), '--batch_size', str(ctx.batch), '--epochs', str(ctx.epochs),
+            '--workers', '0', '--seed', str(seed), '--device', ctx.args.device, '--skip_eval', '--no_progress',
+            '--log_interval', '50', '--ckpt_save_interval', str(ctx.epochs), '--max_ckpt_save_num', '1000']
+
+
+def train_run(ctx, spec, seed):
+    """Train one run to the step budget in segments that end at its curve steps (one checkpoint each).
+    Returns True when the run is finished, False when the time budget stopped it."""
+    path = os.path.join(ctx.result_dir(spec, seed), 'train.json')
+    rec = train_record(ctx, spec, seed)
+    if rec['done']:
+        return True
+    train_tool = tool('train')
+    sets = recipe_sets() + list(spec.sets)
+    for target in ctx.curve_steps(spec):
+        if steps_reached(rec) >= target:
+            continue
+        left = ctx.minutes_left()
+        if left <= 0:
+            return False
+        t0 = time.time()
+        argv = train_argv(ctx, spec, seed) + ['--max_iters', str(target)]
+        if math.isfinite(left):
+            argv += ['--max_minutes', f'{left:.3f}']
+        with quiet(os.path.join(ctx.train_dir(spec, seed), 'console.txt')):
+            ret = train_tool.main(argv + ['--set', *sets])
+        it = int(ret['state'].it)
+        rec['segments'].append({'it': it, 'minutes': (time.time() - t0) / 60, 'reason': ret['reason'],
+                                'checkpoint': os.path.basename(ret['last_ckpt'] or '')})
+        rec['done'] = it >= ctx.total_steps
+        write_json(path, rec)
+        print(f'    {ctx.run_id(spec, seed)}: step {it}/{ctx.total_steps} '
+              f'({rec["segments"][-1]["minutes"]:.1f} min, {ret["reason"]})', flush=True)
+        if it < target:
+            return False
+    return rec['done']
+
+
+def minutes_at(rec):
+    """{step: cumulative wall minutes of the training calls} at the end of each segment."""
+    out, total = {}, 0.0
+    for s in rec['segments']:
+        total += s['minutes']
+        out[s['it']] = total
+    return out
+
+
+def checkpoints(ctx, spec, seed):
+    """{step: checkpoint path} of a run folder (iteration checkpoints by name, epoch ones by epoch x steps)."""
+    ckpt_dir = os.path.join(ctx.train_dir(spec, seed), 'ckpt')
+    found = {}
+    for name in sorted(os.listdir(ckpt_dir)) if os.path.isdir(ckpt_dir) else []:
+        m = re.fullmatch(r'checkpoint_(epoch|iter)_(\d+)\.pth', name)
+        if m:
+            it = int(m.group(2)) * (ctx.steps_per_epoch if m.group(1) == 'epoch' else 1)
+            found[it] = os.path.join(ckpt_dir, name)
+    return found
+
+
+# ------------------------------------------------------------------------------------------------ evaluation
+def val_dataset(ctx, cfg, frames=None):
+    """The synthetic val split (its first ``frames`` frames), built once per size."""
+    key = ('val', frames)
+    if key not in ctx.cache:
+        import logging
+        from pdmssd.train.runs import build_dataset
+        ds = build_dataset(cfg, False, logging.getLogger('pdmssd.accuracy'), ctx.data_dir)
+        if frames is not None and frames < len(ds.infos):
+            ds.infos = ds.infos[:frames]
+        ctx.cache[key] = ds
+    return ctx.cache[key]
+
+
+def load_model(cfg, dataset, ckpt_path):
+    """Model of ``cfg`` with the weights of a training checkpoint, in eval mode (not fused)."""
+    from pdmssd.train import checkpoint as ckpt_utils
+    from pdmssd.train.runs import build_model
+    model = build_model(cfg, dataset)
+    ckpt = ckpt_utils.load_checkpoint_file(ckpt_path)
+    ckpt_utils.load_model_state(model, ckpt_utils.model_state_of(ckpt), strict_shapes=True)
+    return model.eval(), int(ckpt.get('it', -1))
+
+
+class CentreReach:
+    """Forward hook on the detection head: for every GT box, whether its centre cell lies in the dilated BEV map
+    (``pdm_bev_mask``), and whether a unique top-K pseudo centre / a vote lies within ``radius`` (BEV distance).
+
+    For PDM-SSD(A), whose inference skips the neck, the hook runs the neck to get the map (pseudo centres exist only
+    in joint mode). ``frames[frame_id]`` = dict of (M,) bool arrays (None where not applicable), in GT row order.
+    """
+
+    def __init__(self, model, radius=REACH_RADIUS):
+        self.model, self.radius, self.frames = model, radius, {}
+
+    def __call__(self, module, args, output):
+        bd = args[0]
+        neck = getattr(self.model, 'neck', None)
+        if neck is not None and 'pdm_bev_mask' not in bd:
+            neck(bd)
+        for b in range(int(bd['batch_size'])):
+            gt = bd['gt_boxes'][b]
+            gt = gt[gt[:, 7] > 0]
+            xy = gt[:, :2]
+            rec = {'vote': self._near(xy, bd['vote_xyz'][b]), 'covered': None, 'pseudo': None}
+            if neck is not None:
+                ix, iy, inside = neck.grid.cell_of(xy)
+                rec['covered'] = (bd['pdm_bev_mask'][b][iy.long(), ix.long()] & inside).cpu().numpy()
+            if 'pdm_pseudo_centers' in bd:
+                keep = bd['pdm_pseudo_unique'][b]
+                rec['pseudo'] = self._near(xy, bd['pdm_pseudo_centers'][b][keep])
+            self.frames[str(bd['frame_id'][b])] = rec
+
+    def _near(self, xy, centres):
+        if len(xy) == 0:
+            return np.zeros(0, bool)
+        if len(centres) == 0:
+            return np.zeros(len(xy), bool)
+        import torch
+        d = torch.cdist(xy.double(), centres[:, :2].double())
+        return (d.min(dim=1).values <= self.radius).cpu().numpy()
+
+
+def reach_table(dataset, frames, class_names):
+    """Per points-in-box bin: GT count and the fractions covered / reached by a pseudo centre / by a vote.
+    GT: the three classes, KITTI difficulty easy to hard (level >= 0)."""
+    from pdmssd.datasets.kitti.eval.breakdown import points_bins
+    pts, cols = [], {'covered': [], 'pseudo': [], 'vote': []}
+    for info in dataset.infos:
+        fid = str(info['point_cloud']['lidar_idx'])
+        a = info['annos']
+        names = np.asarray(a['name']).astype(str)
+        sel = np.isin(names, class_names)
+        rec = frames.get(fid)
+        if rec is None or len(rec['vote']) != int(sel.sum()):
+            continue          # frame not seen, or GT rows that do not line up with the infos: left out
+        use = np.asarray(a['difficulty'])[sel] >= 0
+        pts.append(np.asarray(a['num_points_in_gt'])[sel][use])
+        for k in cols:
+            cols[k].append(None if rec[k] is None else np.asarray(rec[k])[use])
+    pts = np.concatenate(pts) if pts else np.zeros(0)
+    rows = []
+    for label, lo, hi in points_bins(POINT_CUTS):
+        m = (pts > lo) & (pts <= hi)
+        row = {'bin': label, 'num_gt': int(m.sum())}
+        for k, parts in cols.items():
+            row[k] = None if not parts or any(p is None for p in parts) or not m.any() else \
+                float(np.concatenate(parts)[m].mean())
+        rows.append(row)
+    return rows
+
+
+def add_points_in_det(dataset, det_annos):
+    """``num_points_in_det`` per detection (FOV points in the box hull, the ``num_points_in_gt`` rule), so that the
+    points breakdown puts each false positive in its own bin."""
+    from pdmssd.utils import box_utils
+    for info, d in zip(dataset.infos, det_annos):
+        boxes = np.asarray(d.get('boxes_lidar', np.zeros((0, 7))), np.float64).reshape(-1, 7)
+        if len(boxes) == 0:
+            d['num_points_in_det'] = np.zeros(0, np.int64)
+            continue
+        idx = str(info['point_cloud']['lidar_idx'])
+        pts = dataset.get_lidar(idx)[:, :3].astype(np.float64)
+        calib = dataset.get_calib(idx)
+        pts = pts[calib.fov_flag(pts, np.asarray(info['image']['image_shape']))]
+        d['num_points_in_det'] = box_utils.points_in_boxes_hull_count(pts, boxes).astype(np.int64)
+
+
+def evaluate(ctx, spec, ckpt_path, frames=None, extra_sets=(), breakdown=False):
+    """KITTI metric of one checkpoint on the val split (or its first ``frames`` frames), through the package's
+    eval loop on the fused inference model. With ``breakdown``: AP/recall by points in box and by distance, and
+    the centre-reach diagnostic. Returns a JSON-ready dict."""
+    import torch
+    from pdmssd.datasets.kitti.eval.breakdown import BreakdownConfig
+    from pdmssd.models import load_data_to_device
+    from pdmssd.models.model_utils.fuse import fuse_for_inference
+    from pdmssd.train.data_order import build_loader
+    from pdmssd.train.eval_loop import eval_one_epoch
+    cfg = spec_cfg(spec, extra_sets)
+    dataset = val_dataset(ctx, cfg, frames)
+    model, it = load_model(cfg, dataset, ckpt_path)
+    model = fuse_for_inference(model)
+    hook = CentreReach(model)
+    handle = model.point_head.register_forward_hook(hook) if breakdown else None
+    loader = build_loader(dataset, ctx.batch, shuffle=False, seed=0, workers=0)[0]
+    t0 = time.time()
+    with warnings.catch_warnings():
+        warnings.simplefilter('ignore')
+        _, res, annos = eval_one_epoch(model, loader, dataset, cfg.CLASS_NAMES, load_data_to_device,
+                                       torch.device('cpu'))
+        if handle is not None:
+            handle.remove()
+        out = {'it': it, 'frames': len(dataset), 'metrics': clean_metrics(res),
+               'boxes_per_frame': sum(len(a['name']) for a in annos) / max(1, len(annos))}
+        if breakdown:
+            add_points_in_det(dataset, annos)
+            bcfg = BreakdownConfig(distance_cuts=DISTANCE_CUTS, points_cuts=POINT_CUTS, points=True)
+            out['breakdown'] = clean_metrics(dataset.evaluation(annos, cfg.CLASS_NAMES, breakdown=bcfg)[1])
+            out['reach'] = reach_table(dataset, hook.frames, cfg.CLASS_NAMES)
+            n = ctx.scale.curve_val_frames
+            if n < len(dataset):
+                out['curve_metrics'] = clean_metrics(subset_metrics(dataset, annos, n, cfg.CLASS_NAMES))
+    out['seconds'] = time.time() - t0
+    return out
+
+
+def subset_metrics(dataset, annos, n, class_names):
+    """The metric on the first ``n`` frames from detections already made (no forward pass)."""
+    sub = copy.copy(dataset)
+    sub.infos = dataset.infos[:n]
+    return sub.evaluation(annos[:n], class_names)[1]
+
+
+def cached(path, compute):
+    """The JSON at ``path``, computed and written first if missing."""
+    val = read_json(path)
+    if val is None:
+        val = compute()
+        write_json(path, val)
+    return val
+
+
+def other_nms(cfg):
+    return [v for v in NMS_VALUES if not math.isclose(v, float(cfg_get(cfg, NMS_KEY)))]
+
+
+def evaluate_run(ctx, spec, seed):
+    """Every evaluation of a finished run, cached: final (with breakdowns), learning-curve checkpoints (main
+    runs) and the other NMS threshold (main runs). Returns False when the budget ran out first."""
+    rdir = ctx.result_dir(spec, seed)
+    ckpts = checkpoints(ctx, spec, seed)
+    final = ckpts.get(ctx.total_steps) or (ckpts[max(ckpts)] if ckpts else None)
+    if final is None:
+        return True
+    todo = [('final.json', lambda: evaluate(ctx, spec, final, breakdown=True))]
+    if spec.group == 'main':
+        for thr in other_nms(spec_cfg(spec)):
+            todo.append((f'nms_{thr:g}.json', lambda thr=thr: evaluate(ctx, spec, final,
+                                                                       extra_sets=(NMS_KEY, str(thr)))))
+        for it, path in sorted(ckpts.items()):
+            if it != ctx.total_steps and it in ctx.curve_steps(spec):   # not the checkpoints of budget stops
+                todo.append((f'curve_{it}.json', lambda path=path: evaluate(ctx, spec, path,
+                                                                            frames=ctx.scale.curve_val_frames)))
+    for name, compute in todo:
+        if os.path.isfile(os.path.join(rdir, name)):
+            continue
+        if ctx.minutes_left() <= 0:
+            return False
+        val = cached(os.path.join(rdir, name), compute)
+        print(f'    {ctx.run_id(spec, seed)}: {name[:-5]} evaluated ({val["seconds"]:.0f} s): '
+              f'{HEADLINE} {fmt1(val["metrics"].get(HEADLINE))}', flush=True)
+    return True
+
+
+def ceiling(ctx):
+    """KITTI metric of the val GT boxes as detections: what a perfect detector gets here."""
+    def compute():
+        cfg = spec_cfg(MAIN[0])
+        with warnings.catch_warnings():
+            warnings.simplefilter('ignore')
+            return {'metrics': clean_metrics(gt_as_detections(val_dataset(ctx, cfg), list(cfg.CLASS_NAMES)))}
+    return cached(os.path.join(ctx.work, 'results', 'ceiling.json'), compute)
+
+
+# ------------------------------------------------------------------------------------------------ cost (Table 8)
+def inference_params(model):
+    """Parameters used at inference (PDM-SSD(A) leaves its neck out)."""
+    total = sum(p.numel() for p in model.parameters())
+    neck = getattr(model, 'neck', None)
+    if neck is not None and getattr(model, 'pdm_mode', 'joint') == 'auxiliary':
+        total -= sum(p.numel() for p in neck.parameters())
+    return total
+
+
+def measure_cost(ctx, runs):
+    """Params, dense FLOPs and CPU batch-1 latency (fused inference path) of trained models, interleaved run by
+    run (model_bench's method) on the first val frames."""
+    import torch
+    import model_bench as mb
+    from pdmssd.models import load_data_to_device
+    from pdmssd.models.model_utils.fuse import fuse_for_inference
+    from pdmssd.train.data_order import build_loader
+    fns, info = {}, {}
+    for spec, seed in runs:
+        cfg = spec_cfg(spec)
+        dataset = val_dataset(ctx, cfg)
+        model, _ = load_model(cfg, dataset, checkpoints(ctx, spec, seed)[ctx.total_steps])
+        fused = fuse_for_inference(model)
+        loader = build_loader(dataset, 1, shuffle=False, seed=0, workers=0)[0]
+        batches = []
+        for i, batch in enumerate(loader):
+            if i >= ctx.scale.latency_frames:
+                break
+            load_data_to_device(batch, torch.device('cpu'))
+            batch.pop('gt_boxes', None)
+            batches.append(batch)
+        rid = ctx.run_id(spec, seed)
+        info[rid] = {'params_train': sum(p.numel() for p in model.parameters()),
+                     'params_inference': inference_params(model),
+                     'gflops': mb.dense_flops(model, batches[0], 'channels_first') / 1e9}
+        for i, b in enumerate(batches):
+            fns[(rid, i)] = mb.predictor(fused, b, 'rows')
+    med = mb.interleaved(fns, ctx.scale.latency_repeats)
+    for rid in info:
+        info[rid]['latency_ms'] = 1e3 * float(np.mean([v for (r, _), v in med.items() if r == rid]))
+    return {'runs': sorted(info), 'threads': torch.get_num_threads(), 'cost': info}
+
+
+def update_cost(ctx):
+    """Table 8 data of the finished main runs, (re-)measured when that set of runs changed."""
+    runs = [(s, seed) for s in MAIN for seed in ctx.scale.seeds if train_record(ctx, s, seed)['done']]
+    path = os.path.join(ctx.work, 'results', 'cost.json')
+    have = read_json(path)
+    want = sorted(ctx.run_id(s, seed) for s, seed in runs)
+    if runs and (have is None or have['runs'] != want) and ctx.minutes_left() > 0:
+        t0 = time.time()
+        write_json(path, measure_cost(ctx, runs))
+        print(f'  cost (Table 8) measured for {len(runs)} model(s) in {time.time() - t0:.0f} s', flush=True)
+
+
+# ------------------------------------------------------------------------------------------------ statistics
+def per_seed(ctx, spec, getter, name='final.json'):
+    """[value per seed] of ``getter(cached json)`` over the seeds whose result exists (None values dropped)."""
+    vals = []
+    for seed in ctx.scale.seeds:
+        d = read_json(os.path.join(ctx.result_dir(spec, seed), name))
+        v = getter(d) if d is not None else None
+        if v is not None:
+            vals.append(float(v))
+    return vals
+
+
+def fmt1(v, scale=1.0, prec=1):
+    return '–' if v is None else f'{v * scale:.{prec}f}'
+
+
+def stat(vals, scale=1.0, prec=1):
+    """'mean (min–max)' over seeds; the value alone for one seed; '–' for none."""
+    if not vals:
+        return '–'
+    v = np.asarray(vals, np.float64) * scale
+    if len(v) == 1:
+        return f'{v[0]:.{prec}f}'
+    return f'{v.mean():.{prec}f} ({v.min():.{prec}f}–{v.max():.{prec}f})'
+
+
+def metric(key, section='metrics'):
+    return lambda d: (d.get(section) or {}).get(key)
+
+
+# ------------------------------------------------------------------------------------------------ report
+def md_table(header, rows):
+    lines = ['| ' + ' | '.join(header) + ' |', '|' + '---|' * len(header)]
+    lines += ['| ' + ' | '.join(str(c) for c in r) + ' |' for r in rows]
+    return lines
+
+
+def table_ap(ctx):
+    """Table 2: 3D / BEV AP_R11 and AP_R40 by class and difficulty."""
+    header = ['model', 'metric'] + [f'{c[:3]} {d[:3]}' for c in CLASSES for d in DIFFS]
+    rows = []
+    ceil = ceiling(ctx)['metrics'] if os.path.isfile(ctx.data_dir + '/kitti_infos_val.pkl') else {}
+    for kind, rp, loose in (('3d', 'R11', ''), ('3d', 'R40', ''), ('bev', 'R11', ''), ('bev', 'R40', ''),
+                            ('3d', 'R40', '_loose'), ('bev', 'R40', '_loose')):
+        keys = [f'{c}_{kind}/{d}_{rp}{loose}' for c in CLASSES for d in DIFFS]
+        name = f'{kind.upper()} AP_{rp}' + (' loose' if loose else '')
+        for spec in MAIN:
+            rows.append([spec.label, name] + [stat(per_seed(ctx, spec, metric(k))) for k in keys])
+        rows.append(['*GT as detections*', name] + [fmt1(ceil.get(k)) for k in keys])
+    return md_table(header, rows)
+
+
+def table_recall(ctx):
+    """Table 4: class-agnostic recall of the GT boxes by the final detections at 3D IoU 0.5 and 0.7."""
+    rows = [[s.label] + [stat(per_seed(ctx, s, metric(f'recall/rcnn_{t}')), 100) for t in ('0.5', '0.7')] +
+            [stat(per_seed(ctx, s, lambda d: d.get('boxes_per_frame')), prec=1)] for s in MAIN]
+    return md_table(['model', 'recall @ IoU 0.5', 'recall @ IoU 0.7', 'boxes / frame'], rows)
+
+
+HEAD_KEYS = [('Car 3D mod', 'Car_3d/moderate_R40'), ('Car BEV mod', 'Car_bev/moderate_R40'),
+             ('Ped 3D mod', 'Pedestrian_3d/moderate_R40'), ('Cyc 3D mod', 'Cyclist_3d/moderate_R40')]
+
+
+def headline_cells(ctx, spec, name='final.json'):
+    return [stat(per_seed(ctx, spec, metric(k), name)) for _, k in HEAD_KEYS]
+
+
+def table_ablation(ctx, rows):
+    header = ['variant', 'run'] + [f'{h} AP_R40' for h, _ in HEAD_KEYS] + ['recall @ 0.7', 'seeds']
+    out = []
+    for label, spec in rows:
+        n = len(per_seed(ctx, spec, lambda d: d.get('it')))
+        out.append([label, f'`{spec.name}`'] + headline_cells(ctx, spec) +
+                   [stat(per_seed(ctx, spec, metric('recall/rcnn_0.7')), 100), n])
+    return md_table(header, out)
+
+
+def table_nms(ctx):
+    header = ['model', 'NMS thresh'] + [f'{h} AP_R40' for h, _ in HEAD_KEYS] + ['boxes / frame']
+    rows = []
+    for spec in MAIN:
+        default = float(cfg_get(spec_cfg(spec), NMS_KEY))
+        for thr in NMS_VALUES:
+            name = 'final.json' if math.isclose(thr, default) else f'nms_{thr:g}.json'
+            tag = f'{thr:g}' + (' (config)' if name == 'final.json' else '')
+            rows.append([spec.label, tag] + headline_cells(ctx, spec, name) +
+                        [stat(per_seed(ctx, spec, lambda d: d.get('boxes_per_frame'), name))])
+    return md_table(header, rows)
+
+
+def table_breakdown(ctx, kind):
+    """AP_R40 (moderate, strict IoU) and recall per points-in-box or distance bin, the three models side by side."""
+    from pdmssd.datasets.kitti.eval.breakdown import distance_bins, points_bins
+    bins = points_bins(POINT_CUTS) if kind == 'pts' else distance_bins(DISTANCE_CUTS)
+    header = ['class', 'bin', 'GT'] + [f'{s.label} 3D AP' for s in MAIN] + [f'{s.label} recall' for s in MAIN]
+    rows = []
+    for c in CLASSES:
+        for label, _, _ in bins:
+            ngt = per_seed(ctx, MAIN[0], metric(f'{c}_num_gt/moderate_{kind}_{label}', 'breakdown'))
+            rows.append([c, label, int(ngt[0]) if ngt else '–'] +
+                        [stat(per_seed(ctx, s, metric(f'{c}_3d/moderate_R40_{kind}_{label}', 'breakdown')))
+                         for s in MAIN] +
+                        [stat(per_seed(ctx, s, metric(f'{c}_recall_3d/moderate_{kind}_{label}', 'breakdown')), 100)
+                         for s in MAIN])
+    return md_table(header, rows)
+
+
+def sparse_difference(ctx):
+    """PDM-SSD(J) minus IA-SSD on the sparsest bin, seed by seed (same seed = same data order)."""
+    lines = []
+    label = f'0-{POINT_CUTS[0]}'
+    for c in CLASSES:
+        key = f'{c}_3d/moderate_R40_pts_{label}'
+        diffs = []
+        for seed in ctx.scale.seeds:
+            a, b = (read_json(os.path.join(ctx.result_dir(s, seed), 'final.json')) for s in (MAIN[2], MAIN[0]))
+            va, vb = (None if d is None else d['breakdown'].get(key) for d in (a, b))
+            if va is not None and vb is not None:
+                diffs.append(va - vb)
+        lines.append(f'- {c}, ≤ {POINT_CUTS[0]} points: PDM-SSD(J) − IA-SSD 3D AP_R40 = {stat(diffs)} over '
+                     f'{len(diffs)} seed pair(s)' + (f' (per seed: {", ".join(f"{d:+.1f}" for d in diffs)})'
+                                                     if diffs else ''))
+    return lines
+
+
+def table_reach(ctx):
+    """Neck diagnostic per points-in-box bin."""
+    from pdmssd.datasets.kitti.eval.breakdown import points_bins
+    header = ['points in box', 'GT'] + [f'{s.label} covered' for s in MAIN[1:]] + \
+        [f'{MAIN[2].label} pseudo ≤ {REACH_RADIUS:g} m'] + [f'{s.label} vote ≤ {REACH_RADIUS:g} m' for s in MAIN]
+    rows = []
+    for i, (label, _, _) in enumerate(points_bins(POINT_CUTS)):
+        def cell(spec, k):
+            return stat(per_seed(ctx, spec, lambda d: (d.get('reach') or [{}] * 4)[i].get(k)), 100)
+        ngt = per_seed(ctx, MAIN[0], lambda d: (d.get('reach') or [{}] * 4)[i].get('num_gt'))
+        rows.append([label, int(ngt[0]) if ngt else '–'] + [cell(s, 'covered') for s in MAIN[1:]] +
+                    [cell(MAIN[2], 'pseudo')] + [cell(s, 'vote') for s in MAIN])
+    return md_table(header, rows)
+
+
+def table_cost(ctx):
+    data = read_json(os.path.join(ctx.work, 'results', 'cost.json'))
+    header = ['model', 'params (training)', 'params (inference)', 'dense GFLOPs', 'CPU latency, batch 1 [ms]']
+    rows = []
+    for spec in MAIN:
+        def vals(k):
+            return [v[k] for r, v in (data or {}).get('cost', {}).items() if r.startswith(spec.name + '_seed')]
+        p, q = vals('params_train'), vals('params_inference')
+        rows.append([spec.label, f'{int(p[0]):,}' if p else '–', f'{int(q[0]):,}' if q else '–',
+                     stat(vals('gflops'), prec=2), stat(vals('latency_ms'), prec=0)])
+    note = f'{data["threads"]} torch thread(s)' if data else 'not measured yet'
+    return md_table(header, rows), note
+
+
+def progress(ctx, specs):
+    """(finished runs, all runs, lines describing what is done / left, estimated minutes left)."""
+    done, lines, left_min = 0, [], 0.0
+    rates = {}
+    for spec in specs:
+        for seed in ctx.scale.seeds:
+            rec = train_record(ctx, spec, seed)
+            if rec['segments']:
+                rates.setdefault(spec.name, []).append(sum(s['minutes'] for s in rec['segments']) /
+                                                       max(1, steps_reached(rec)))
+    fallback = float(np.median([r for v in rates.values() for r in v])) if rates else 1.0 / 60
+    for spec in specs:
+        for seed in ctx.scale.seeds:
+            rec = train_record(ctx, spec, seed)
+            it = steps_reached(rec)
+            evaluated = os.path.isfile(os.path.join(ctx.result_dir(spec, seed), 'final.json'))
+            done += rec['done'] and evaluated
+            state = 'done' if rec['done'] and evaluated else ('trained, evaluation left' if rec['done'] else
+                                                              f'step {it}/{ctx.total_steps}' if it else 'not started')
+            lines.append(f'{ctx.run_id(spec, seed):<28} {state}')
+            rate = float(np.mean(rates[spec.name])) if spec.name in rates else fallback
+            left_min += (ctx.total_steps - min(it, ctx.total_steps)) * rate
+    return done, len(specs) * len(ctx.scale.seeds), lines, left_min
+
+
+def git_commit():
+    try:
+        sha = subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], cwd=REPO, capture_output=True, text=True,
+                             timeout=10).stdout.strip()
+        dirty = subprocess.run(['git', 'status', '--porcelain', '--untracked-files=no'], cwd=REPO,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return (sha or 'unknown') + (' (with uncommitted changes)' if dirty else '')
+    except (OSError, subprocess.SubprocessError):
+        return 'unknown'
+
+
+def header_lines(ctx, specs):
+    import model_bench as mb
+    s = ctx.scale
+    inv = read_json(os.path.join(ctx.work, 'invocations.json'), [])
+    wall = sum(r['minutes'] for r in inv)
+    done, total, _, left = progress(ctx, specs)
+    cmd = 'python benchmarks/accuracy.py' + (' ' + ' '.join(ctx.args.argv) if ctx.args.argv else '')
+    commits = sorted({r['commit'] for r in inv}) or [git_commit()]
+    gen = read_json(os.path.join(ctx.data_dir, 'benchmark_stamp.json'), {})
+    return [
+        '# Synthetic benchmark results', '',
+        '_Written by `benchmarks/accuracy.py`; do not edit by hand. What it measures and how: docs/benchmark.md._',
+        '',
+        f'- command: `{cmd}`',
+        f'- git commit: {", ".join(commits)}',
+        f'- machine: {mb.machine_line()}; OMP_NUM_THREADS={os.environ.get("OMP_NUM_THREADS", "unset")}; '
+        f'{ctx.args.jobs} run(s) at a time',
+        f'- wall time: {wall:.1f} min over {len(inv)} invocation(s) (last finished '
+        f'{datetime.datetime.now().strftime("%Y-%m-%d %H:%M")})',
+        f'- progress: {done}/{total} runs trained and evaluated' +
+        ('' if done == total else f'; about {left:.0f} min of training left (run the command again to continue)'),
+        f'- data: synthetic KITTI-format scans (`generate_dataset`, seed {s.data_seed}, {s.lidar_columns} LiDAR '
+        f'columns): {s.train_frames} train / {s.val_frames} val frames' +
+        (f' ({gen["stats"]["mean_points"]:.0f} points, {gen["stats"]["labels"] / max(1, gen["stats"]["frames"]):.1f}'
+         f' label rows per frame)' if 'stats' in gen else ''),
+        f'- recipe (every model): the configs\' adam_onecycle, batch {ctx.batch}, {ctx.epochs} epoch(s) = '
+        f'{ctx.total_steps} optimizer steps per run, GT sampling `{recipe_sets()[1]}`, augmentation of the '
+        f'configs; seeds {", ".join(map(str, s.seeds))}',
+        '- models: `ia_ssd_cpu.yaml` (IA-SSD), `pdm_ssd_cpu.yaml` with `MODEL.NECK.MODE auxiliary` (PDM-SSD(A)), '
+        '`pdm_ssd_cpu.yaml` (PDM-SSD(J)); ablations change one key of PDM-SSD(J)',
+        '- cells: mean (min–max) over seeds; AP in %, KITTI official metric on the val split', '']
+
+
+def write_report(ctx, specs):
+    """docs/results.md (or the quick run's copy) from the cached results, and the learning-curve PNG."""
+    L = header_lines(ctx, specs)
+    L += ['## Table 2: 3D and BEV average precision', '',
+          'Strict IoU (Car 0.7, Pedestrian / Cyclist 0.5); *loose*: Car 0.5, Pedestrian / Cyclist 0.25. '
+          '*GT as detections* is the metric\'s ceiling on these val frames (the GT boxes scored as detections).', '']
+    L += table_ap(ctx) + ['']
+    L += ['## Table 4: recall', '', 'Fraction of the GT boxes (3 classes, every difficulty) matched by a final '
+          'detection at 3D IoU 0.5 / 0.7, in %.', ''] + table_recall(ctx) + ['']
+    for table, rows in ablation_rows(ctx.scale).items():
+        L += [f'## {ABLATION_TITLES[table]}', ''] + table_ablation(ctx, rows) + ['']
+    L += ['## 3D NMS threshold', '', 'The same trained models evaluated at both thresholds (no retraining).', '']
+    L += table_nms(ctx) + ['']
+    cost, note = table_cost(ctx)
+    L += ['## Table 8: model cost', '', f'Trained models; FLOPs as `benchmarks/model_bench.py` counts them (dense '
+          f'aten ops, one val frame); latency: fused inference path, median per frame over the first '
+          f'{ctx.scale.latency_frames} val frame(s), runs interleaved, {note}.', ''] + cost + ['']
+    L += ['## Sparse objects: AP and recall by LiDAR points in the box', '',
+          'Moderate GT, strict IoU, AP_R40 and recall (in %) per bin (docs/evaluation.md, breakdown semantics); '
+          'every detection carries its own point count, so false positives fall in their own bin.', '']
+    L += table_breakdown(ctx, 'pts') + [''] + sparse_difference(ctx) + ['']
+    L += ['## AP and recall by distance', '', 'Camera BEV range of the box, metres.', '']
+    L += table_breakdown(ctx, 'dist') + ['']
+    L += ['## Neck diagnostic: are the sparse objects reached?', '',
+          f'GT boxes of the three classes (difficulty easy to hard) per points-in-box bin: *covered* = the box centre\'s '
+          f'BEV cell is in the dilated map (`pdm_bev_mask`); *pseudo* = a unique top-K pseudo centre '
+          f'(`pdm_pseudo_centers`) lies within {REACH_RADIUS:g} m (BEV); *vote* = a vote (`vote_xyz`) does. In %.',
+          ''] + table_reach(ctx) + ['']
+    plotted = plot_curves(ctx)
+    L += ['## Learning curves', '']
+    if plotted:
+        L += [f'![learning curves]({os.path.basename(ctx.curves_png)})', '',
+              f'{HEADLINE} and the 3-class mean (3D AP_R40 moderate) on the first {ctx.scale.curve_val_frames} val '
+              f'frames against optimizer steps and training minutes (wall time of the training calls), one line '
+              f'per main run.', '']
+        L += curve_rows(ctx) + ['']
+    else:
+        L += ['No checkpoints evaluated yet.', '']
+    os.makedirs(os.path.dirname(ctx.report), exist_ok=True)
+    with open(ctx.report, 'w') as f:
+        f.write('\n'.join(L) + '\n')
+    return ctx.report
+
+
+# ------------------------------------------------------------------------------------------------ curves
+def curve(ctx, spec, seed):
+    """[(step, minutes, metrics)] on the curve frames, from the curve evaluations and the final one."""
+    rdir = ctx.result_dir(spec, seed)
+    mins = minutes_at(train_record(ctx, spec, seed))
+    pts = []
+    for name in sorted(os.listdir(rdir)) if os.path.isdir(rdir) else []:
+        d = read_json(os.path.join(rdir, name)) if re.fullmatch(r'curve_\d+\.json|final\.json', name) else None
+        if d is not None:
+            m = d.get('curve_metrics') or d['metrics']
+            pts.append((d['it'], mins.get(d['it']), m))
+    return sorted(pts, key=lambda p: p[0])
+
+
+def mean_ap(m):
+    vals = [m.get(f'{c}_3d/moderate_R40') for c in CLASSES]
+    return None if any(v is None for v in vals) else float(np.mean(vals))
+
+
+def plot_curves(ctx):
+    """Learning-curve PNG (AP vs steps and vs minutes); False when there is nothing to plot."""
+    from pdmssd.vis.common import new_figure, save_png
+    series = [(s, seed, curve(ctx, s, seed)) for s in MAIN for seed in ctx.scale.seeds]
+    series = [x for x in series if x[2]]
+    if not series:
+        return False
+    fig = new_figure(1200, 800)
+    axes = fig.subplots(2, 2)
+    colours = {'ia_ssd': '#1f77b4', 'pdm_a': '#ff7f0e', 'pdm_j': '#2ca02c'}
+    for spec, seed, pts in series:
+        style = dict(color=colours.get(spec.name), marker='o', linestyle='-' if seed == ctx.scale.seeds[0] else '--',
+                     label=f'{spec.label} seed {seed}')
+        for row, get in enumerate((lambda m: m.get(HEADLINE), mean_ap)):
+            xs = [(p[0], p[1], get(p[2])) for p in pts]
+            axes[row][0].plot([x[0] for x in xs], [x[2] for x in xs], **style)
+            timed = [x for x in xs if x[1] is not None]
+            axes[row][1].plot([x[1] for x in timed], [x[2] for x in timed], **style)
+    for row, name in enumerate(('Car 3D AP_R40 moderate', 'mean 3D AP_R40 moderate (3 classes)')):
+        for col, xl in enumerate(('optimizer steps', 'training minutes')):
+            ax = axes[row][col]
+            ax.set_xlabel(xl)
+            ax.set_ylabel(name)
+            ax.set_ylim(bottom=0)
+            ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    save_png(fig, ctx.curves_png)
+    return True
+
+
+def curve_rows(ctx):
+    """The plotted points as a table (so that the numbers are in the text, too)."""
+    rows = []
+    for spec in MAIN:
+        for seed in ctx.scale.seeds:
+            for it, minutes, m in curve(ctx, spec, seed):
+                rows.append([spec.label, seed, it, fmt1(minutes), fmt1(m.get(HEADLINE)), fmt1(mean_ap(m))])
+    return md_table(['model', 'seed', 'step', 'minutes', 'Car 3D AP_R40 mod', 'mean 3D AP_R40 mod'], rows)
+
+
+# ------------------------------------------------------------------------------------------------ main
+def work_order(ctx, specs):
+    """Seed-major: every main model of seed 0, then of seed 1, ..., then the ablations the same way; so that a
+    budget-stopped run has the main comparison first."""
+    main = [(s, seed) for seed in ctx.scale.seeds for s in specs if s.group == 'main']
+    abl = [(s, seed) for seed in ctx.scale.seeds for s in specs if s.group != 'main']
+    return main + abl
+
+
+def do_run(ctx, spec, seed):
+    """Train and evaluate one run; False when the budget stopped it."""
+    ok = train_run(ctx, spec, seed) and evaluate_run(ctx, spec, seed)
+    if not ok:
+        print(f'  time budget reached at {ctx.run_id(spec, seed)}; run the same command again to continue',
+              flush=True)
+    return ok
+
+
+def _pool_item(payload):
+    ctx, spec, seed, threads = payload
+    import torch
+    torch.set_num_threads(threads)
+    return do_run(ctx, spec, seed)
+
+
+def do_runs(ctx, order):
+    """All runs in ``order``: one after the other, or ``--jobs`` at a time in worker processes (each with its share
+    of the CPU threads). Returns True when every run finished."""
+    jobs = max(1, ctx.args.jobs)
+    if jobs == 1:
+        return all(do_run(ctx, spec, seed) for spec, seed in order)   # stops at the first budget stop
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    threads = max(1, (os.cpu_count() or 1) // jobs)
+    bare = Ctx(ctx.args, ctx.scale, ctx.out, ctx.data_dir, ctx.work, ctx.report, ctx.curves_png, ctx.deadline,
+               ctx.batch)
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context('spawn')) as pool:
+        return all(list(pool.map(_pool_item, [(bare, spec, seed, threads) for spec, seed in order])))
+
+
+def record_invocation(ctx, t0):
+    path = os.path.join(ctx.work, 'invocations.json')
+    inv = read_json(path, [])
+    inv.append({'started': datetime.datetime.fromtimestamp(t0).isoformat(timespec='seconds'),
+                'minutes': (time.time() - t0) / 60, 'commit': git_commit()})
+    write_json(path, inv)
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split('\n')[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('--quick', action='store_true', help='tiny data, few steps, 1 seed, one value per ablation '
+                   '(~2 min); writes <out>/quick_*/results.md unless --write-docs')
+    p.add_argument('--budget-minutes', type=float, default=None,
+                   help='stop starting new work after this many minutes (training stops mid-run with a '
+                        'resumable checkpoint); run the command again to continue')
+    p.add_argument('--out', default=os.path.join(REPO, 'output', 'accuracy'), help='data, runs and cached results')
+    p.add_argument('--write-docs', action='store_true', help='write docs/results.md also for --quick')
+    p.add_argument('--steps', type=int, default=None, help='override the optimizer steps per run (new run folders)')
+    p.add_argument('--seeds', type=int, nargs='+', default=None, help='override the training seeds')
+    p.add_argument('--device', default='cpu', help="training device ('cpu' or 'cuda'); evaluation and latency "
+                   "are always measured on the CPU")
+    p.add_argument('--jobs', type=int, default=1, help='runs trained at the same time (worker processes sharing '
+                   'the CPU threads); minutes in the curves are then those of a shared machine')
+    p.add_argument('--report-only', action='store_true', help='only rewrite the report from the cached results')
+    args = p.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    t0 = time.time()
+    ctx = make_ctx(args)
+    specs = all_specs(ctx.scale)
+    check_same_recipe(specs)
+    order = work_order(ctx, specs)
+    done, total, lines, left = progress(ctx, specs)
+    print(f'accuracy benchmark ({ctx.scale.name}): {len(specs)} variants x {len(ctx.scale.seeds)} seed(s), '
+          f'{ctx.total_steps} steps each; {done}/{total} runs done, ~{left:.0f} min of training left; work in '
+          f'{ctx.work}', flush=True)
+    for ln in lines:
+        print('  ' + ln)
+    finished = True
+    try:
+        if not args.report_only:
+            make_data(ctx)
+            finished = do_runs(ctx, order)
+            if finished:
+                update_cost(ctx)
+    finally:
+        if not args.report_only:
+            record_invocation(ctx, t0)
+        path = write_report(ctx, specs)
+    done, total, _, left = progress(ctx, specs)
+    print(f'\n{done}/{total} runs done' + ('' if done == total else f', ~{left:.0f} min of training left') +
+          f'; this invocation {(time.time() - t0) / 60:.1f} min; report: {path}')
+    for spec in MAIN:
+        print(f'  {spec.label:<12} {HEADLINE} {stat(per_seed(ctx, spec, metric(HEADLINE)))}   '
+              f'recall@0.7 {stat(per_seed(ctx, spec, metric("recall/rcnn_0.7")), 100)}')
+    return {'finished': finished and done == total, 'report': path, 'done': done, 'total': total}
+
+
+if __name__ == '__main__':
+    main()

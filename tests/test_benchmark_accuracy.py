@@ -1,0 +1,104 @@
+"""benchmarks/accuracy.py: run plan, recipe, formatting; and the --quick run end to end, stopped by its budget,
+resumed, and run again with nothing left to do."""
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+
+import pytest
+
+from conftest import REPO_ROOT
+
+sys.path.insert(0, os.path.join(REPO_ROOT, 'benchmarks'))
+import accuracy as acc  # noqa: E402
+
+SCRIPT = os.path.join(REPO_ROOT, 'benchmarks', 'accuracy.py')
+SECTIONS = ('## Table 2', '## Table 4', '## SH degree (Table 5', '## Fusion (Table 6', '## Loss switches',
+            '## 3D NMS threshold', '## Table 8', '## Sparse objects', '## AP and recall by distance',
+            '## Neck diagnostic', '## Learning curves')
+
+
+def test_full_plan_has_every_variant():
+    specs = {s.name: s for s in acc.all_specs(acc.FULL)}
+    assert list(specs)[:3] == ['ia_ssd', 'pdm_a', 'pdm_j']
+    assert specs['pdm_a'].sets == ('MODEL.NECK.MODE', 'auxiliary')
+    extra = {n: s.sets for n, s in specs.items() if s.group != 'main'}
+    assert extra == {
+        'pdm_j_sh_degree_2': ('MODEL.NECK.SH_DEGREE', '2'),
+        'pdm_j_sh_degree_4': ('MODEL.NECK.SH_DEGREE', '4'),
+        'pdm_j_fusion_straight': ('MODEL.NECK.FUSION', 'straight'),
+        'pdm_j_loss_fixed': ('MODEL.POINT_HEAD.LOSS_CONFIG.REFERENCE_RES_LOSS', 'False',
+                             'MODEL.POINT_HEAD.LOSS_CONFIG.CORNER_LOSS_ANCHOR', 'gt')}
+    rows = acc.ablation_rows(acc.FULL)
+    assert [label for label, _ in rows['sh']] == ['degree 2', 'degree 3', 'degree 4']
+    assert dict(rows['sh'])['degree 3'] is acc.ABLATION_BASE       # the config's own value is the main run
+    assert len(acc.all_specs(acc.QUICK)) == 6                       # 3 models + one value per ablation
+
+
+def test_every_variant_has_the_same_recipe():
+    specs = acc.all_specs(acc.FULL)
+    acc.check_same_recipe(specs)                  # raises SystemExit on a difference
+    cfg = acc.spec_cfg(specs[0])
+    groups = [a for a in cfg.DATA_CONFIG.DATA_AUGMENTOR.AUG_CONFIG_LIST if a.NAME == 'gt_sampling'][0].SAMPLE_GROUPS
+    assert list(groups) == json.loads(acc.recipe_sets()[1])
+    assert acc.spec_cfg(specs[3]).MODEL.NECK.SH_DEGREE == 2
+
+
+def test_step_plan_and_curve_steps():
+    args = acc.parse_args(['--out', '/tmp/unused'])
+    ctx = acc.make_ctx(args)
+    assert ctx.steps_per_epoch == 600 and ctx.total_steps == 1200 and ctx.report.endswith('docs/results.md')
+    assert ctx.curve_steps(acc.MAIN[0]) == [200, 400, 600, 800, 1000, 1200]
+    assert ctx.curve_steps(acc.all_specs(acc.FULL)[-1]) == [1200]          # ablations: final checkpoint only
+    quick = acc.make_ctx(acc.parse_args(['--quick', '--out', '/tmp/unused']))
+    assert quick.total_steps == 6 and not quick.report.startswith(os.path.join(REPO_ROOT, 'docs'))
+
+
+def test_statistics_format():
+    assert acc.stat([]) == '–'
+    assert acc.stat([0.5], 100) == '50.0'
+    assert acc.stat([10.0, 14.0]) == '12.0 (10.0–14.0)'
+
+
+def _run(out, *extra, timeout=600):
+    env = dict(os.environ, OMP_NUM_THREADS='1')
+    t0 = time.time()
+    proc = subprocess.run([sys.executable, SCRIPT, '--quick', '--out', str(out), *extra], capture_output=True,
+                          text=True, env=env, timeout=timeout)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc.stdout, time.time() - t0
+
+
+@pytest.mark.slow
+@pytest.mark.subprocess
+def test_quick_run_stops_resumes_and_skips_finished_work(tmp_path):
+    out = tmp_path / 'acc'
+    # 1) a budget far too small: it stops cleanly with an unfinished run and still writes its report
+    text, _ = _run(out, '--budget-minutes', '0.25')
+    assert 'time budget reached' in text
+    (work,) = [p for p in out.iterdir() if p.name.startswith('quick_')]
+    report = work / 'results.md'
+    assert re.search(r'progress: [0-5]/6 runs', report.read_text())
+
+    # 2) no budget: continues and finishes every run
+    text, _ = _run(out)
+    assert '6/6 runs done' in text
+    md = report.read_text()
+    for heading in SECTIONS:
+        assert heading in md, heading
+    assert 'progress: 6/6 runs trained and evaluated' in md
+    assert (work / 'results_curves.png').stat().st_size > 10_000
+    assert not (out.parent / 'docs').exists()
+    # every table has numbers (a value cell), none is empty
+    for part in md.split('\n## ')[1:]:
+        assert re.search(r'\| -?\d+(\.\d+)?( \(|\s*\|)', part), part[:200]
+    assert '| PDM-SSD(J) | 3D AP_R40 |' in md and '| IA-SSD | 0.1 |' in md
+
+    # 3) again: nothing to train or evaluate, done quickly
+    stamps = {p: p.stat().st_mtime for p in (work / 'results').rglob('*.json')}
+    text, seconds = _run(out, timeout=300)
+    assert '6/6 runs done' in text and ' step ' not in text and 'evaluated' not in text
+    assert seconds < 90
+    assert stamps == {p: p.stat().st_mtime for p in stamps}
