@@ -852,7 +852,7 @@ def header_lines(ctx, specs):
         f'- git commit: {", ".join(commits)}',
         f'- machine: {mb.machine_line()}; OMP_NUM_THREADS={os.environ.get("OMP_NUM_THREADS", "unset")}; '
         f'{ctx.args.jobs} run(s) at a time',
-        f'- wall time: {wall:.1f} min over {len(inv)} invocation(s) (last finished '
+        f'- wall time: {wall:.1f} min over {len(inv)} invocation(s) (report written '
         f'{datetime.datetime.now().strftime("%Y-%m-%d %H:%M")})',
         f'- progress: {done}/{total} runs trained and evaluated' +
         ('' if done == total else f'; about {left:.0f} min of training left (run the command again to continue)'),
@@ -892,8 +892,8 @@ def write_report(ctx, specs):
     L += ['## AP and recall by distance', '', 'Camera BEV range of the box, metres.', '']
     L += table_breakdown(ctx, 'dist') + ['']
     L += ['## Neck diagnostic: are the sparse objects reached?', '',
-          f'GT boxes of the three classes (difficulty easy to hard) per points-in-box bin: *covered* = the box centre\'s '
-          f'BEV cell is in the dilated map (`pdm_bev_mask`); *pseudo* = a unique top-K pseudo centre '
+          f'GT boxes of the three classes (difficulty easy to hard) per points-in-box bin: *covered* = the box '
+          f'centre\'s BEV cell is in the dilated map (`pdm_bev_mask`); *pseudo* = a unique top-K pseudo centre '
           f'(`pdm_pseudo_centers`) lies within {REACH_RADIUS:g} m (BEV); *vote* = a vote (`vote_xyz`) does. In %.',
           ''] + table_reach(ctx) + ['']
     plotted = plot_curves(ctx)

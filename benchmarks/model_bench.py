@@ -22,7 +22,8 @@ medians are reported):
 FLOPs: ``torch.utils.flop_counter.FlopCounterMode`` over one forward pass counts the dense aten ops (1 multiply-add
 = 2 FLOPs). "dense GFLOPs" is the model's (reference path); the inference path executes fewer (its first MLP layer
 of each scale transforms the N source points instead of the M*K grouped copies), shown as "executed GFLOPs".
-The point ops outside aten (FPS, ball query, grouping) are not in either count.
+The point ops outside aten (FPS, ball query, grouping) are not in either count; FPS and ball query are estimated
+from the shapes seen at run time ("point-op GFLOPs", ~9 N npoint for D-FPS, ~8 N M per ball-query radius).
 """
 import argparse
 import copy
@@ -143,6 +144,29 @@ def dense_flops(model, batch, layout):
     with counter, torch.no_grad(), pointwise.use_layout(layout), pointwise.onednn_fusion(False):
         model(copy.copy(batch))
     return counter.get_total_flops()
+
+
+def ops_flops_estimate(model, batch):
+    """FLOP estimate of the point ops outside aten from the shapes of one forward: D-FPS ~ 9 N npoint (3 sub,
+    3 mul, 2 add, 1 min per point and step), ball query ~ 8 N M per radius (distance + compare)."""
+    from pdmssd import ops
+    total = [0.0]
+    orig_fps, orig_bq = ops.furthest_point_sample, ops.ball_query
+
+    def fps(xyz, npoint):
+        total[0] += 9.0 * xyz.shape[0] * xyz.shape[1] * npoint
+        return orig_fps(xyz, npoint)
+
+    def bq(radius, nsample, xyz, new_xyz, *a, **kw):
+        total[0] += 8.0 * xyz.shape[0] * xyz.shape[1] * new_xyz.shape[1]
+        return orig_bq(radius, nsample, xyz, new_xyz, *a, **kw)
+    ops.furthest_point_sample, ops.ball_query = fps, bq
+    try:
+        with torch.no_grad():
+            model(copy.copy(batch))
+    finally:
+        ops.furthest_point_sample, ops.ball_query = orig_fps, orig_bq
+    return total[0]
 
 
 def interleaved(fns, repeats, warmup=1):
@@ -272,7 +296,8 @@ def bench_inference(configs, threads_list, points, repeats):
             ref_run, new_run = predictor(model, batch, 'channels_first'), predictor(fused, batch, 'rows')
             db, ds = max_delta(ref_run(), new_run())
             meta[name] = dict(dense=dense_flops(model, batch, 'channels_first') / 1e9,
-                              executed=dense_flops(fused, batch, 'rows') / 1e9, db=db, ds=ds)
+                              executed=dense_flops(fused, batch, 'rows') / 1e9, db=db, ds=ds,
+                              ops=ops_flops_estimate(fused, batch) / 1e9)
             fns[(name, 'ref')], fns[(name, 'new')] = ref_run, new_run
         med = interleaved(fns, repeats)
         rate = 2 * MATMUL_N ** 3 / med['matmul'] / 1e9
@@ -280,6 +305,7 @@ def bench_inference(configs, threads_list, points, repeats):
             m = meta[name]
             floor = m['dense'] / rate
             rows.append(dict(config=name, threads=threads, rate=rate, dense=m['dense'], executed=m['executed'],
+                             ops=m['ops'],
                              ref_ms=med[(name, 'ref')] * 1e3, new_ms=med[(name, 'new')] * 1e3,
                              ref_x=med[(name, 'ref')] / floor, new_x=med[(name, 'new')] / floor,
                              db=m['db'], ds=m['ds']))
@@ -378,6 +404,10 @@ def report(args, inf, batch, sizes, train, stages, profiles=None):
          f'- machine: {machine_line()}',
          f'- date: {datetime.datetime.now().strftime("%Y-%m-%d %H:%M")}',
          f'- command: `python benchmarks/model_bench.py {" ".join(args.argv)}`'.replace('  ', ' ').rstrip(),
+         f'- load average (1 min) at start / end: {args.load[0]:.1f} / {args.load[1]:.1f} on {os.cpu_count()} '
+         f'cores' + (' -- **the machine was busy: other processes shared the cores, so these timings (threads > 1 '
+                     'worst of all) are not the machine\'s; rerun on a quiet machine**' if args.load[0] >
+                     0.5 + (os.cpu_count() or 1) / 2 else ''),
          f'- input: synthetic frames of {args.points} points (batch 1 unless stated), random weights, '
          f'{args.repeats} timed runs per variant (median), variants interleaved', '',
          '## Inference, batch 1', '',
@@ -391,11 +421,13 @@ def report(args, inf, batch, sizes, train, stages, profiles=None):
          'elsewhere) and max-pools contiguous blocks of K rows. `--no_fuse` (tools/test.py, tools/demo.py) or '
          '`Detector(..., fuse=False)` turns it off. torch.compile is not used: the model\'s point ops and '
          'data-dependent shapes break its graphs, and what remains is already at the matmul rate.', '',
-         '| config | threads | matmul GFLOP/s | dense GFLOPs | executed GFLOPs | reference ms | inference ms | '
+         '| config | threads | matmul GFLOP/s | dense GFLOPs | executed GFLOPs | point-op GFLOPs (est.) | '
+         'reference ms | inference ms | '
          'reference / floor | inference / floor | speed-up | max abs delta boxes | scores |',
-         '|---|---|---|---|---|---|---|---|---|---|---|---|']
+         '|---|---|---|---|---|---|---|---|---|---|---|---|---|']
     for r in inf:
         L.append(f'| {r["config"]} | {r["threads"]} | {r["rate"]:.0f} | {r["dense"]:.2f} | {r["executed"]:.2f} | '
+                 f'{r["ops"]:.2f} | '
                  f'{r["ref_ms"]:.0f} | {r["new_ms"]:.0f} | {r["ref_x"]:.2f}x | {r["new_x"]:.2f}x | '
                  f'{r["ref_ms"] / r["new_ms"]:.2f}x | {fmt_delta(r["db"])} | {fmt_delta(r["ds"])} |')
     top = max(r['threads'] for r in inf)
@@ -469,7 +501,8 @@ def main(argv=None):
         args.repeats, args.threads, args.sizes, args.train_steps = 1, args.threads[:1], [args.points], 1
         quick_points = args.points
     top = max(args.threads)
-    print(f'model_bench: {machine_line()}')
+    load_start = os.getloadavg()[0] if hasattr(os, 'getloadavg') else 0.0
+    print(f'model_bench: {machine_line()}; load average {load_start:.1f}')
     inf = bench_inference(configs, args.threads, args.points, args.repeats)
     for r in inf:
         print(f'  {r["config"]:<14} {r["threads"]} thr  matmul {r["rate"]:.0f} GFLOP/s  dense {r["dense"]:.2f} '
@@ -488,6 +521,7 @@ def main(argv=None):
               f'{r["new_fps"]:.2f} frames/s  ({r["new_fps"] / r["ref_fps"]:.2f}x)')
     cpu_sized = [c for c in train_configs if c in CPU_SIZED] or train_configs or configs
     profiles = {} if args.quick else bench_profiles(cpu_sized[0], configs[0], top, args.points, args.train_batch)
+    args.load = (load_start, os.getloadavg()[0] if hasattr(os, 'getloadavg') else 0.0)
     text = report(args, inf, batch, sizes, train, stages, profiles)
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)

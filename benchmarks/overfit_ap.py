@@ -1,7 +1,7 @@
 """Memorisation check: train on a few synthetic frames, evaluate on the SAME frames with the KITTI metric.
 
     python benchmarks/overfit_ap.py [--cfg_file cfgs/kitti_models/ia_ssd_cpu.yaml ...] [--frames 16] [--steps 1200]
-    python benchmarks/overfit_ap.py --quick            # ~1-2 minutes, used by the test suite
+    python benchmarks/overfit_ap.py --quick            # 3 frames, ~1.5 minutes per model, used by the test suite
 
 A detector whose targets, box coder, losses, decoding and NMS are right must detect its own training frames almost
 perfectly. Augmentation is off; the model's own recipe (optimizer, one-cycle schedule, losses) is used, with the
@@ -198,13 +198,13 @@ def main(argv=None):
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--out_dir', default=os.path.join(REPO, 'output', 'overfit'))
     p.add_argument('--log_interval', type=int, default=50)
-    p.add_argument('--quick', action='store_true', help='4 frames, 60 steps: a smoke run (~1-2 min)')
+    p.add_argument('--quick', action='store_true', help='3 frames, 240 steps, frozen input (~1.5 min per model)')
     p.add_argument('--resample', action='store_true', help="train on the config's random point subsets (see above)")
     p.add_argument('--json', default=None, help='also write the rows here')
     p.add_argument('--set', nargs='+', default=None, help='extra config overrides for every model')
     args = p.parse_args(argv)
     if args.quick:
-        args.frames, args.steps = 4, 60
+        args.frames, args.steps = 3, 240
     data_dir = os.path.join(args.out_dir, f'data_{args.frames}f_seed{args.seed}')
     make_frames(data_dir, args.frames, args.seed)
     rows = []

@@ -92,8 +92,9 @@ def test_gather_forward_backward_matches_cpu(c, n, m):
 def test_points_in_boxes_matches_cpu():
     xyz = frame(16384)
     g = torch.Generator().manual_seed(3)
-    boxes = torch.cat([torch.rand(2, 40, 3, generator=g) * torch.tensor([70.0, 80.0, 2.0]) - torch.tensor([0, 40.0, 2.0]),
-                       torch.rand(2, 40, 3, generator=g) * 4 + 0.5, torch.rand(2, 40, 1, generator=g) * 6.3], -1)
+    centres = torch.rand(2, 40, 3, generator=g) * torch.tensor([70.0, 80.0, 2.0]) - torch.tensor([0, 40.0, 2.0])
+    sizes = torch.rand(2, 40, 3, generator=g) * 4 + 0.5
+    boxes = torch.cat([centres, sizes, torch.rand(2, 40, 1, generator=g) * 6.3], -1)
     assert torch.equal(ops.points_in_boxes(xyz.cuda(), boxes.cuda()).cpu(), ops.points_in_boxes(xyz, boxes))
 
 

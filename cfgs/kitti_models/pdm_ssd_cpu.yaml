@@ -46,5 +46,10 @@ MODEL:
         NUM_PSEUDO_CENTERS: 64
 
 OPTIMIZATION:
+    # The recipe's LR (0.01) is for a total batch of 16 (the paper); at the CPU batch of 2 it is scaled by
+    # sqrt(2 / 16) to 0.0035. On 16 synthetic frames, 1200 steps, this lifted Car 3D AP_R40 moderate from 7.5 to
+    # 21.5 and recall at IoU 0.7 from 14 % to 41 % (benchmarks/overfit_ap.py --resample; docs/benchmark.md).
+    LR_SCALE_RULE: sqrt
+    LR_REFERENCE_BATCH: 16
     BATCH_SIZE_PER_GPU: 2
     NUM_EPOCHS: 20

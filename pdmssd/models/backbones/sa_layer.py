@@ -140,8 +140,11 @@ class SAModuleMSG(nn.Module):
             grouped = ops.grouping_operation(src_t, nb) - new_xyz.transpose(1, 2)[..., None]
             if features is not None and features.shape[1] > 0:
                 grouped = torch.cat([grouped, ops.grouping_operation(features.contiguous(), nb)], dim=1)
-            # An empty ball (never the case in the reference config) gives zero input, not point 0's data.
-            grouped = grouped * (count > 0)[:, None, :, None].to(grouped.dtype)
+            # An empty ball (never the case in the reference config) gives zero input, not point 0's data. The
+            # mask is applied only when needed: multiplying by 1 changes no bit, but costs a pass forward and back.
+            empty = count == 0
+            if bool(empty.any()):
+                grouped = grouped * (~empty)[:, None, :, None].to(grouped.dtype)
             scales.append(mlp(grouped).max(dim=-1)[0])
         return torch.cat(scales, dim=1)
 
