@@ -41,6 +41,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 from pdmssd.config import load_config  # noqa: E402
+from pdmssd.utils.common_utils import cpu_model_name  # noqa: E402
 import pdmssd.models as M  # noqa: E402
 from pdmssd.models.model_utils import pointwise  # noqa: E402
 from pdmssd.models.model_utils.fuse import fuse_for_inference  # noqa: E402
@@ -381,13 +382,7 @@ def bench_profiles(train_config, infer_config, threads, points, batch_size):
 
 # ------------------------------------------------------------------------------------------------ report
 def machine_line():
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open('/proc/cpuinfo') as f:
-            names = [ln.split(':', 1)[1].strip() for ln in f if ln.startswith('model name')]
-        cpu = names[0] if names else cpu
-    except OSError:
-        pass
+    cpu = cpu_model_name()
     from pdmssd import ops
     cap = torch.backends.cpu.get_cpu_capability() if hasattr(torch.backends, 'cpu') else '?'
     return (f'{cpu}, {os.cpu_count()} logical cores, ISA {cap}; torch {torch.__version__}, ops backend '

@@ -11,7 +11,6 @@ a batch size k as separate numbers (warm-up first, ``torch.cuda.synchronize`` ar
 import inspect
 import os
 import pickle
-import platform
 import statistics
 import time
 
@@ -20,6 +19,7 @@ import torch
 
 from pdmssd.train import dist as dist_utils
 from pdmssd.train.checkpoint import unwrap_model
+from pdmssd.utils.common_utils import cpu_model_name
 
 
 def _sync(device):
@@ -115,14 +115,7 @@ def hardware_description(device):
     if device is not None and device.type == 'cuda':
         hw = torch.cuda.get_device_name(device)
     else:
-        hw = platform.processor() or platform.machine()
-        try:
-            with open('/proc/cpuinfo') as f:
-                names = [ln.split(':', 1)[1].strip() for ln in f if ln.startswith('model name')]
-            hw = names[0] if names else hw
-        except OSError:
-            pass
-        hw += f' ({torch.get_num_threads()} torch threads)'
+        hw = f'{cpu_model_name()} ({torch.get_num_threads()} torch threads)'
     return f'{hw}; torch {torch.__version__}'
 
 

@@ -11,11 +11,24 @@ Reproducibility contract (see docs/training.md):
 """
 import logging
 import os
+import platform
 import random
 import sys
 
 import numpy as np
 import torch
+
+
+def cpu_model_name():
+    """The CPU's model name from /proc/cpuinfo (platform's guess where that file does not exist)."""
+    try:
+        with open('/proc/cpuinfo') as f:
+            for line in f:
+                if line.startswith('model name'):
+                    return line.split(':', 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def set_random_seed(seed):
