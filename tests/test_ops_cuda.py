@@ -57,20 +57,25 @@ def test_ball_query_matches_cpu(n, m, radius, k):
     assert torch.equal(idx_c.cpu(), idx) and torch.equal(cnt_c.cpu(), cnt)
 
 
+def _forward_backward_on_both(op, feats, idx, grad):
+    """(output, feature gradient) of ``op(feats, idx)`` on CPU and on CUDA, both as CPU tensors."""
+    out = {}
+    for dev in ('cpu', 'cuda'):
+        f = feats.to(dev).requires_grad_(True)
+        y = op(f, idx.to(dev))
+        y.backward(grad.to(dev))
+        out[dev] = (y.detach().cpu(), f.grad.cpu())
+    assert torch.equal(out['cuda'][0], out['cpu'][0])
+    torch.testing.assert_close(out['cuda'][1], out['cpu'][1], rtol=1e-5, atol=1e-5)
+
+
 @pytest.mark.parametrize('c,n,m,k', [(4, 16384, 4096, 32), (64, 4096, 1024, 32), (256, 256, 256, 32)])
 def test_grouping_forward_backward_matches_cpu(c, n, m, k):
     g = torch.Generator().manual_seed(1)
     feats = torch.randn(2, c, n, generator=g)
     idx = torch.randint(0, n, (2, m, k), generator=g, dtype=torch.int32)
     grad = torch.randn(2, c, m, k, generator=g)
-    out = {}
-    for dev in ('cpu', 'cuda'):
-        f = feats.to(dev).requires_grad_(True)
-        y = ops.grouping_operation(f, idx.to(dev))
-        y.backward(grad.to(dev))
-        out[dev] = (y.detach().cpu(), f.grad.cpu())
-    assert torch.equal(out['cuda'][0], out['cpu'][0])
-    torch.testing.assert_close(out['cuda'][1], out['cpu'][1], rtol=1e-5, atol=1e-5)
+    _forward_backward_on_both(ops.grouping_operation, feats, idx, grad)
 
 
 @pytest.mark.parametrize('c,n,m', [(64, 16384, 4096), (256, 512, 256)])
@@ -79,14 +84,7 @@ def test_gather_forward_backward_matches_cpu(c, n, m):
     feats = torch.randn(2, c, n, generator=g)
     idx = torch.randint(0, n, (2, m), generator=g, dtype=torch.int32)
     grad = torch.randn(2, c, m, generator=g)
-    out = {}
-    for dev in ('cpu', 'cuda'):
-        f = feats.to(dev).requires_grad_(True)
-        y = ops.gather_operation(f, idx.to(dev))
-        y.backward(grad.to(dev))
-        out[dev] = (y.detach().cpu(), f.grad.cpu())
-    assert torch.equal(out['cuda'][0], out['cpu'][0])
-    torch.testing.assert_close(out['cuda'][1], out['cpu'][1], rtol=1e-5, atol=1e-5)
+    _forward_backward_on_both(ops.gather_operation, feats, idx, grad)
 
 
 def test_points_in_boxes_matches_cpu():
