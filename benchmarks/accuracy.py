@@ -59,7 +59,8 @@ class Scale:
     val_frames: int
     curve_val_frames: int    # val frames (the first ones) the learning-curve checkpoints are evaluated on
     steps: int               # optimizer steps per run (the one-cycle schedule ends there)
-    seeds: tuple
+    seeds: tuple             # training seeds of the main runs
+    ablation_seeds: int      # how many of them (the first ones) each ablation variant is trained with
     curve_points: int        # checkpoints per main run (evenly spaced in steps; the last is the final one)
     lidar_columns: int       # azimuth columns of the synthetic LiDAR
     ablation_values: int     # non-default values per ablation (None = all)
@@ -68,9 +69,9 @@ class Scale:
     data_seed: int = 0
 
 
-FULL = Scale('full', train_frames=1200, val_frames=300, curve_val_frames=100, steps=1200, seeds=(0, 1),
+FULL = Scale('full', train_frames=1200, val_frames=300, curve_val_frames=100, steps=1200, seeds=(0, 1), ablation_seeds=1,
              curve_points=6, lidar_columns=2048, ablation_values=None, latency_frames=5, latency_repeats=5)
-QUICK = Scale('quick', train_frames=6, val_frames=3, curve_val_frames=3, steps=4, seeds=(0,),
+QUICK = Scale('quick', train_frames=6, val_frames=3, curve_val_frames=3, steps=4, seeds=(0,), ablation_seeds=1,
               curve_points=2, lidar_columns=1024, ablation_values=1, latency_frames=1, latency_repeats=2)
 
 
@@ -181,6 +182,10 @@ class Ctx:
 
     def minutes_left(self):
         return (self.deadline - time.time()) / 60.0
+
+    def seeds(self, spec):
+        """Training seeds of ``spec``: all for the main models, the first ``ablation_seeds`` for an ablation."""
+        return self.scale.seeds if spec.group == 'main' else self.scale.seeds[:max(1, self.scale.ablation_seeds)]
 
     def run_id(self, spec, seed):
         return f'{spec.name}_seed{seed}'
@@ -649,7 +654,7 @@ def update_cost(ctx):
 def per_seed(ctx, spec, getter, name='final.json'):
     """[value per seed] of ``getter(cached json)`` over the seeds whose result exists (None values dropped)."""
     vals = []
-    for seed in ctx.scale.seeds:
+    for seed in ctx.seeds(spec):
         d = read_json(os.path.join(ctx.result_dir(spec, seed), name))
         v = getter(d) if d is not None else None
         if v is not None:
@@ -804,14 +809,16 @@ def progress(ctx, specs):
     done, lines, left_min = 0, [], 0.0
     rates = {}
     for spec in specs:
-        for seed in ctx.scale.seeds:
+        for seed in ctx.seeds(spec):
             rec = train_record(ctx, spec, seed)
             if rec['segments']:
                 rates.setdefault(spec.name, []).append(sum(s['minutes'] for s in rec['segments']) /
                                                        max(1, steps_reached(rec)))
     fallback = float(np.median([r for v in rates.values() for r in v])) if rates else 1.0 / 60
+    n_runs = 0
     for spec in specs:
-        for seed in ctx.scale.seeds:
+        for seed in ctx.seeds(spec):
+            n_runs += 1
             rec = train_record(ctx, spec, seed)
             it = steps_reached(rec)
             evaluated = os.path.isfile(os.path.join(ctx.result_dir(spec, seed), 'final.json'))
@@ -821,7 +828,7 @@ def progress(ctx, specs):
             lines.append(f'{ctx.run_id(spec, seed):<28} {state}')
             rate = float(np.mean(rates[spec.name])) if spec.name in rates else fallback
             left_min += (ctx.total_steps - min(it, ctx.total_steps)) * rate
-    return done, len(specs) * len(ctx.scale.seeds), lines, left_min
+    return done, n_runs, lines, left_min
 
 
 def git_commit():
@@ -862,7 +869,8 @@ def header_lines(ctx, specs):
          f' label rows per frame)' if 'stats' in gen else ''),
         f'- recipe (every model): the configs\' adam_onecycle, batch {ctx.batch}, {ctx.epochs} epoch(s) = '
         f'{ctx.total_steps} optimizer steps per run, GT sampling `{recipe_sets()[1]}`, augmentation of the '
-        f'configs; seeds {", ".join(map(str, s.seeds))}',
+        f'configs; seeds {", ".join(map(str, s.seeds))} for the three main models, the first {s.ablation_seeds} '
+        f'of them for each ablation variant',
         '- models: `ia_ssd_cpu.yaml` (IA-SSD), `pdm_ssd_cpu.yaml` with `MODEL.NECK.MODE auxiliary` (PDM-SSD(A)), '
         '`pdm_ssd_cpu.yaml` (PDM-SSD(J)); ablations change one key of PDM-SSD(J)',
         '- cells: mean (min–max) over seeds; AP in %, KITTI official metric on the val split', '']
@@ -977,7 +985,7 @@ def work_order(ctx, specs):
     """Seed-major: every main model of seed 0, then of seed 1, ..., then the ablations the same way; so that a
     budget-stopped run has the main comparison first."""
     main = [(s, seed) for seed in ctx.scale.seeds for s in specs if s.group == 'main']
-    abl = [(s, seed) for seed in ctx.scale.seeds for s in specs if s.group != 'main']
+    abl = [(s, seed) for seed in ctx.scale.seeds for s in specs if s.group != 'main' and seed in ctx.seeds(s)]
     return main + abl
 
 
@@ -1050,7 +1058,7 @@ def main(argv=None):
     check_same_recipe(specs)
     order = work_order(ctx, specs)
     done, total, lines, left = progress(ctx, specs)
-    print(f'accuracy benchmark ({ctx.scale.name}): {len(specs)} variants x {len(ctx.scale.seeds)} seed(s), '
+    print(f'accuracy benchmark ({ctx.scale.name}): {len(specs)} variants, {len(order)} runs, '
           f'{ctx.total_steps} steps each; {done}/{total} runs done, ~{left:.0f} min of training left; work in '
           f'{ctx.work}', flush=True)
     for ln in lines:
