@@ -199,9 +199,10 @@ class Ctx:
 
 def make_ctx(args):
     scale = QUICK if args.quick else FULL
-    if args.steps or args.seeds:
-        scale = Scale(**{**scale.__dict__, **({'steps': args.steps} if args.steps else {}),
-                         **({'seeds': tuple(args.seeds)} if args.seeds else {})})
+    override = {k: v for k, v in (('steps', args.steps), ('seeds', tuple(args.seeds or ())),
+                                  ('ablation_seeds', args.ablation_seeds)) if v}
+    if override:
+        scale = Scale(**{**scale.__dict__, **override})
     out = os.path.abspath(args.out)
     data_tag = f'synthetic_{scale.train_frames}t_{scale.val_frames}v_seed{scale.data_seed}_{scale.lidar_columns}col'
     work = os.path.join(out, f'{scale.name}_{scale.train_frames}f_{scale.steps}steps')
@@ -1040,6 +1041,9 @@ def parse_args(argv=None):
     p.add_argument('--write-docs', action='store_true', help='write docs/results.md also for --quick')
     p.add_argument('--steps', type=int, default=None, help='override the optimizer steps per run (new run folders)')
     p.add_argument('--seeds', type=int, nargs='+', default=None, help='override the training seeds')
+    p.add_argument('--ablation-seeds', type=int, default=None,
+                   help='train each ablation variant with the first N seeds (default 1); a larger N adds runs to '
+                        'the same work folder')
     p.add_argument('--device', default='cpu', help="training device ('cpu' or 'cuda'); evaluation and latency "
                    "are always measured on the CPU")
     p.add_argument('--jobs', type=int, default=1, help='runs trained at the same time (worker processes sharing '
