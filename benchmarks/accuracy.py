@@ -6,7 +6,8 @@
 
 Every training is a ``tools/train.py`` run folder (resumed from its newest checkpoint); every evaluation is
 cached as JSON next to it, so running the command again skips finished work and continues unfinished runs.
-The report (tables, learning curves) is always rewritten from the cached results. See docs/benchmark.md.
+The report (tables, learning curves; ``accuracy_report.py``) is always rewritten from the cached results.
+See docs/benchmark.md.
 """
 import argparse
 import contextlib
@@ -69,8 +70,9 @@ class Scale:
     data_seed: int = 0
 
 
-FULL = Scale('full', train_frames=1200, val_frames=300, curve_val_frames=100, steps=1200, seeds=(0, 1), ablation_seeds=1,
-             curve_points=6, lidar_columns=2048, ablation_values=None, latency_frames=5, latency_repeats=5)
+FULL = Scale('full', train_frames=1200, val_frames=300, curve_val_frames=100, steps=1200, seeds=(0, 1),
+             ablation_seeds=2, curve_points=6, lidar_columns=2048, ablation_values=None, latency_frames=5,
+             latency_repeats=5)
 QUICK = Scale('quick', train_frames=6, val_frames=3, curve_val_frames=3, steps=4, seeds=(0,), ablation_seeds=1,
               curve_points=2, lidar_columns=1024, ablation_values=1, latency_frames=1, latency_repeats=2)
 
@@ -581,7 +583,7 @@ def evaluate_run(ctx, spec, seed):
             return False
         val = cached(os.path.join(rdir, name), compute)
         print(f'    {ctx.run_id(spec, seed)}: {name[:-5]} evaluated ({val["seconds"]:.0f} s): '
-              f'{HEADLINE} {fmt1(val["metrics"].get(HEADLINE))}', flush=True)
+              f'{HEADLINE} {val["metrics"].get(HEADLINE) or 0.0:.1f}', flush=True)
     return True
 
 
@@ -593,6 +595,45 @@ def ceiling(ctx):
             warnings.simplefilter('ignore')
             return {'metrics': clean_metrics(gt_as_detections(val_dataset(ctx, cfg), list(cfg.CLASS_NAMES)))}
     return cached(os.path.join(ctx.work, 'results', 'ceiling.json'), compute)
+
+
+# ------------------------------------------------------------------------------------------------ sim-to-real
+SCENE_FRAMES = 50        # synthetic val frames the real frame's scene statistics are compared with
+
+
+def best_main_run(ctx):
+    """(spec, seed) of the finished main run with the highest headline AP on the synthetic val split, or None."""
+    best = None
+    for spec in MAIN:
+        for seed in ctx.seeds(spec):
+            d = read_json(os.path.join(ctx.result_dir(spec, seed), 'final.json'))
+            v = None if d is None else d['metrics'].get(HEADLINE)
+            if v is not None and (best is None or v > best[0]):
+                best = (v, spec, seed)
+    return None if best is None else best[1:]
+
+
+def update_sim_to_real(ctx):
+    """``benchmarks/sim_to_real.py`` with the best main run (chosen on synthetic val, never on the real frame):
+    its detections on KITTI 000008 with pictures next to the report, and the scene statistics; cached until the
+    best run changes."""
+    import sim_to_real
+    best = best_main_run(ctx)
+    if best is None:
+        return
+    spec, seed = best
+    rid, path = ctx.run_id(spec, seed), os.path.join(ctx.work, 'results', 'sim_to_real.json')
+    have = read_json(path)
+    if have is not None and have.get('run') == rid:
+        return
+    t0 = time.time()
+    with quiet(os.path.join(ctx.work, 'results', 'sim_to_real_log.txt')):
+        probe = sim_to_real.probe(checkpoints(ctx, spec, seed)[ctx.total_steps],
+                                  os.path.join(os.path.dirname(ctx.report), 'results_real'), cfg_file=spec.cfg_file,
+                                  set_list=recipe_sets() + list(spec.sets))
+    scenes = sim_to_real.compare_scenes(ctx.data_dir, frames=SCENE_FRAMES)
+    write_json(path, {'run': rid, 'label': spec.label, 'probe': probe, 'scenes': scenes})
+    print(f'  sim-to-real probe with {rid} in {time.time() - t0:.0f} s', flush=True)
 
 
 # ------------------------------------------------------------------------------------------------ cost (Table 8)
@@ -651,160 +692,6 @@ def update_cost(ctx):
         print(f'  cost (Table 8) measured for {len(runs)} model(s) in {time.time() - t0:.0f} s', flush=True)
 
 
-# ------------------------------------------------------------------------------------------------ statistics
-def per_seed(ctx, spec, getter, name='final.json'):
-    """[value per seed] of ``getter(cached json)`` over the seeds whose result exists (None values dropped)."""
-    vals = []
-    for seed in ctx.seeds(spec):
-        d = read_json(os.path.join(ctx.result_dir(spec, seed), name))
-        v = getter(d) if d is not None else None
-        if v is not None:
-            vals.append(float(v))
-    return vals
-
-
-def fmt1(v, scale=1.0, prec=1):
-    return '–' if v is None else f'{v * scale:.{prec}f}'
-
-
-def stat(vals, scale=1.0, prec=1):
-    """'mean (min–max)' over seeds; the value alone for one seed; '–' for none."""
-    if not vals:
-        return '–'
-    v = np.asarray(vals, np.float64) * scale
-    if len(v) == 1:
-        return f'{v[0]:.{prec}f}'
-    return f'{v.mean():.{prec}f} ({v.min():.{prec}f}–{v.max():.{prec}f})'
-
-
-def metric(key, section='metrics'):
-    return lambda d: (d.get(section) or {}).get(key)
-
-
-# ------------------------------------------------------------------------------------------------ report
-def md_table(header, rows):
-    lines = ['| ' + ' | '.join(header) + ' |', '|' + '---|' * len(header)]
-    lines += ['| ' + ' | '.join(str(c) for c in r) + ' |' for r in rows]
-    return lines
-
-
-def table_ap(ctx):
-    """Table 2: 3D / BEV AP_R11 and AP_R40 by class and difficulty."""
-    header = ['model', 'metric'] + [f'{c[:3]} {d[:3]}' for c in CLASSES for d in DIFFS]
-    rows = []
-    ceil = ceiling(ctx)['metrics'] if os.path.isfile(ctx.data_dir + '/kitti_infos_val.pkl') else {}
-    for kind, rp, loose in (('3d', 'R11', ''), ('3d', 'R40', ''), ('bev', 'R11', ''), ('bev', 'R40', ''),
-                            ('3d', 'R40', '_loose'), ('bev', 'R40', '_loose')):
-        keys = [f'{c}_{kind}/{d}_{rp}{loose}' for c in CLASSES for d in DIFFS]
-        name = f'{kind.upper()} AP_{rp}' + (' loose' if loose else '')
-        for spec in MAIN:
-            rows.append([spec.label, name] + [stat(per_seed(ctx, spec, metric(k))) for k in keys])
-        rows.append(['*GT as detections*', name] + [fmt1(ceil.get(k)) for k in keys])
-    return md_table(header, rows)
-
-
-def table_recall(ctx):
-    """Table 4: class-agnostic recall of the GT boxes by the final detections at 3D IoU 0.5 and 0.7."""
-    rows = [[s.label] + [stat(per_seed(ctx, s, metric(f'recall/rcnn_{t}')), 100) for t in ('0.5', '0.7')] +
-            [stat(per_seed(ctx, s, lambda d: d.get('boxes_per_frame')), prec=1)] for s in MAIN]
-    return md_table(['model', 'recall @ IoU 0.5', 'recall @ IoU 0.7', 'boxes / frame'], rows)
-
-
-HEAD_KEYS = [('Car 3D mod', 'Car_3d/moderate_R40'), ('Car BEV mod', 'Car_bev/moderate_R40'),
-             ('Ped 3D mod', 'Pedestrian_3d/moderate_R40'), ('Cyc 3D mod', 'Cyclist_3d/moderate_R40')]
-
-
-def headline_cells(ctx, spec, name='final.json'):
-    return [stat(per_seed(ctx, spec, metric(k), name)) for _, k in HEAD_KEYS]
-
-
-def table_ablation(ctx, rows):
-    header = ['variant', 'run'] + [f'{h} AP_R40' for h, _ in HEAD_KEYS] + ['recall @ 0.7', 'seeds']
-    out = []
-    for label, spec in rows:
-        n = len(per_seed(ctx, spec, lambda d: d.get('it')))
-        out.append([label, f'`{spec.name}`'] + headline_cells(ctx, spec) +
-                   [stat(per_seed(ctx, spec, metric('recall/rcnn_0.7')), 100), n])
-    return md_table(header, out)
-
-
-def table_nms(ctx):
-    header = ['model', 'NMS thresh'] + [f'{h} AP_R40' for h, _ in HEAD_KEYS] + ['boxes / frame']
-    rows = []
-    for spec in MAIN:
-        default = float(cfg_get(spec_cfg(spec), NMS_KEY))
-        for thr in NMS_VALUES:
-            name = 'final.json' if math.isclose(thr, default) else f'nms_{thr:g}.json'
-            tag = f'{thr:g}' + (' (config)' if name == 'final.json' else '')
-            rows.append([spec.label, tag] + headline_cells(ctx, spec, name) +
-                        [stat(per_seed(ctx, spec, lambda d: d.get('boxes_per_frame'), name))])
-    return md_table(header, rows)
-
-
-def table_breakdown(ctx, kind):
-    """AP_R40 (moderate, strict IoU) and recall per points-in-box or distance bin, the three models side by side."""
-    from pdmssd.datasets.kitti.eval.breakdown import distance_bins, points_bins
-    bins = points_bins(POINT_CUTS) if kind == 'pts' else distance_bins(DISTANCE_CUTS)
-    header = ['class', 'bin', 'GT'] + [f'{s.label} 3D AP' for s in MAIN] + [f'{s.label} recall' for s in MAIN]
-    rows = []
-    for c in CLASSES:
-        for label, _, _ in bins:
-            ngt = per_seed(ctx, MAIN[0], metric(f'{c}_num_gt/moderate_{kind}_{label}', 'breakdown'))
-            rows.append([c, label, int(ngt[0]) if ngt else '–'] +
-                        [stat(per_seed(ctx, s, metric(f'{c}_3d/moderate_R40_{kind}_{label}', 'breakdown')))
-                         for s in MAIN] +
-                        [stat(per_seed(ctx, s, metric(f'{c}_recall_3d/moderate_{kind}_{label}', 'breakdown')), 100)
-                         for s in MAIN])
-    return md_table(header, rows)
-
-
-def sparse_difference(ctx):
-    """PDM-SSD(J) minus IA-SSD on the sparsest bin, seed by seed (same seed = same data order)."""
-    lines = []
-    label = f'0-{POINT_CUTS[0]}'
-    for c in CLASSES:
-        key = f'{c}_3d/moderate_R40_pts_{label}'
-        diffs = []
-        for seed in ctx.scale.seeds:
-            a, b = (read_json(os.path.join(ctx.result_dir(s, seed), 'final.json')) for s in (MAIN[2], MAIN[0]))
-            va, vb = (None if d is None else d['breakdown'].get(key) for d in (a, b))
-            if va is not None and vb is not None:
-                diffs.append(va - vb)
-        lines.append(f'- {c}, ≤ {POINT_CUTS[0]} points: PDM-SSD(J) − IA-SSD 3D AP_R40 = {stat(diffs)} over '
-                     f'{len(diffs)} seed pair(s)' + (f' (per seed: {", ".join(f"{d:+.1f}" for d in diffs)})'
-                                                     if diffs else ''))
-    return lines
-
-
-def table_reach(ctx):
-    """Neck diagnostic per points-in-box bin."""
-    from pdmssd.datasets.kitti.eval.breakdown import points_bins
-    header = ['points in box', 'GT'] + [f'{s.label} covered' for s in MAIN[1:]] + \
-        [f'{MAIN[2].label} pseudo ≤ {REACH_RADIUS:g} m'] + [f'{s.label} vote ≤ {REACH_RADIUS:g} m' for s in MAIN]
-    rows = []
-    for i, (label, _, _) in enumerate(points_bins(POINT_CUTS)):
-        def cell(spec, k):
-            return stat(per_seed(ctx, spec, lambda d: (d.get('reach') or [{}] * 4)[i].get(k)), 100)
-        ngt = per_seed(ctx, MAIN[0], lambda d: (d.get('reach') or [{}] * 4)[i].get('num_gt'))
-        rows.append([label, int(ngt[0]) if ngt else '–'] + [cell(s, 'covered') for s in MAIN[1:]] +
-                    [cell(MAIN[2], 'pseudo')] + [cell(s, 'vote') for s in MAIN])
-    return md_table(header, rows)
-
-
-def table_cost(ctx):
-    data = read_json(os.path.join(ctx.work, 'results', 'cost.json'))
-    header = ['model', 'params (training)', 'params (inference)', 'dense GFLOPs', 'CPU latency, batch 1 [ms]']
-    rows = []
-    for spec in MAIN:
-        def vals(k):
-            return [v[k] for r, v in (data or {}).get('cost', {}).items() if r.startswith(spec.name + '_seed')]
-        p, q = vals('params_train'), vals('params_inference')
-        rows.append([spec.label, f'{int(p[0]):,}' if p else '–', f'{int(q[0]):,}' if q else '–',
-                     stat(vals('gflops'), prec=2), stat(vals('latency_ms'), prec=0)])
-    note = f'{data["threads"]} torch thread(s)' if data else 'not measured yet'
-    return md_table(header, rows), note
-
-
 def progress(ctx, specs):
     """(finished runs, all runs, lines describing what is done / left, estimated minutes left)."""
     done, lines, left_min = 0, [], 0.0
@@ -843,144 +730,6 @@ def git_commit():
         return 'unknown'
 
 
-def header_lines(ctx, specs):
-    import model_bench as mb
-    s = ctx.scale
-    inv = read_json(os.path.join(ctx.work, 'invocations.json'), [])
-    wall = sum(r['minutes'] for r in inv)
-    done, total, _, left = progress(ctx, specs)
-    cmd = 'python benchmarks/accuracy.py' + (' ' + ' '.join(ctx.args.argv) if ctx.args.argv else '')
-    commits = sorted({r['commit'] for r in inv}) or [git_commit()]
-    gen = read_json(os.path.join(ctx.data_dir, 'benchmark_stamp.json'), {})
-    return [
-        '# Synthetic benchmark results', '',
-        '_Written by `benchmarks/accuracy.py`; do not edit by hand. What it measures and how: docs/benchmark.md._',
-        '',
-        f'- command: `{cmd}`',
-        f'- git commit: {", ".join(commits)}',
-        f'- machine: {mb.machine_line()}; OMP_NUM_THREADS={os.environ.get("OMP_NUM_THREADS", "unset")}; '
-        f'{ctx.args.jobs} run(s) at a time',
-        f'- wall time: {wall:.1f} min over {len(inv)} invocation(s) (report written '
-        f'{datetime.datetime.now().strftime("%Y-%m-%d %H:%M")})',
-        f'- progress: {done}/{total} runs trained and evaluated' +
-        ('' if done == total else f'; about {left:.0f} min of training left (run the command again to continue)'),
-        f'- data: synthetic KITTI-format scans (`generate_dataset`, seed {s.data_seed}, {s.lidar_columns} LiDAR '
-        f'columns): {s.train_frames} train / {s.val_frames} val frames' +
-        (f' ({gen["stats"]["mean_points"]:.0f} points, {gen["stats"]["labels"] / max(1, gen["stats"]["frames"]):.1f}'
-         f' label rows per frame)' if 'stats' in gen else ''),
-        f'- recipe (every model): the configs\' adam_onecycle, batch {ctx.batch}, {ctx.epochs} epoch(s) = '
-        f'{ctx.total_steps} optimizer steps per run, GT sampling `{recipe_sets()[1]}`, augmentation of the '
-        f'configs; seeds {", ".join(map(str, s.seeds))} for the three main models, the first {s.ablation_seeds} '
-        f'of them for each ablation variant',
-        '- models: `ia_ssd_cpu.yaml` (IA-SSD), `pdm_ssd_cpu.yaml` with `MODEL.NECK.MODE auxiliary` (PDM-SSD(A)), '
-        '`pdm_ssd_cpu.yaml` (PDM-SSD(J)); ablations change one key of PDM-SSD(J)',
-        '- cells: mean (min–max) over seeds; AP in %, KITTI official metric on the val split', '']
-
-
-def write_report(ctx, specs):
-    """docs/results.md (or the quick run's copy) from the cached results, and the learning-curve PNG."""
-    L = header_lines(ctx, specs)
-    L += ['## Table 2: 3D and BEV average precision', '',
-          'Strict IoU (Car 0.7, Pedestrian / Cyclist 0.5); *loose*: Car 0.5, Pedestrian / Cyclist 0.25. '
-          '*GT as detections* is the metric\'s ceiling on these val frames (the GT boxes scored as detections).', '']
-    L += table_ap(ctx) + ['']
-    L += ['## Table 4: recall', '', 'Fraction of the GT boxes (3 classes, every difficulty) matched by a final '
-          'detection at 3D IoU 0.5 / 0.7, in %.', ''] + table_recall(ctx) + ['']
-    for table, rows in ablation_rows(ctx.scale).items():
-        L += [f'## {ABLATION_TITLES[table]}', ''] + table_ablation(ctx, rows) + ['']
-    L += ['## 3D NMS threshold', '', 'The same trained models evaluated at both thresholds (no retraining).', '']
-    L += table_nms(ctx) + ['']
-    cost, note = table_cost(ctx)
-    L += ['## Table 8: model cost', '', f'Trained models; FLOPs as `benchmarks/model_bench.py` counts them (dense '
-          f'aten ops, one val frame); latency: fused inference path, median per frame over the first '
-          f'{ctx.scale.latency_frames} val frame(s), runs interleaved, {note}.', ''] + cost + ['']
-    L += ['## Sparse objects: AP and recall by LiDAR points in the box', '',
-          'Moderate GT, strict IoU, AP_R40 and recall (in %) per bin (docs/evaluation.md, breakdown semantics); '
-          'every detection carries its own point count, so false positives fall in their own bin.', '']
-    L += table_breakdown(ctx, 'pts') + [''] + sparse_difference(ctx) + ['']
-    L += ['## AP and recall by distance', '', 'Camera BEV range of the box, metres.', '']
-    L += table_breakdown(ctx, 'dist') + ['']
-    L += ['## Neck diagnostic: are the sparse objects reached?', '',
-          f'GT boxes of the three classes (difficulty easy to hard) per points-in-box bin: *covered* = the box '
-          f'centre\'s BEV cell is in the dilated map (`pdm_bev_mask`); *pseudo* = a unique top-K pseudo centre '
-          f'(`pdm_pseudo_centers`) lies within {REACH_RADIUS:g} m (BEV); *vote* = a vote (`vote_xyz`) does. In %.',
-          ''] + table_reach(ctx) + ['']
-    plotted = plot_curves(ctx)
-    L += ['## Learning curves', '']
-    if plotted:
-        L += [f'![learning curves]({os.path.basename(ctx.curves_png)})', '',
-              f'{HEADLINE} and the 3-class mean (3D AP_R40 moderate) on the first {ctx.scale.curve_val_frames} val '
-              f'frames against optimizer steps and training minutes (wall time of the training calls), one line '
-              f'per main run.', '']
-        L += curve_rows(ctx) + ['']
-    else:
-        L += ['No checkpoints evaluated yet.', '']
-    os.makedirs(os.path.dirname(ctx.report), exist_ok=True)
-    with open(ctx.report, 'w') as f:
-        f.write('\n'.join(L) + '\n')
-    return ctx.report
-
-
-# ------------------------------------------------------------------------------------------------ curves
-def curve(ctx, spec, seed):
-    """[(step, minutes, metrics)] on the curve frames, from the curve evaluations and the final one."""
-    rdir = ctx.result_dir(spec, seed)
-    mins = minutes_at(train_record(ctx, spec, seed))
-    pts = []
-    for name in sorted(os.listdir(rdir)) if os.path.isdir(rdir) else []:
-        d = read_json(os.path.join(rdir, name)) if re.fullmatch(r'curve_\d+\.json|final\.json', name) else None
-        if d is not None:
-            m = d.get('curve_metrics') or d['metrics']
-            pts.append((d['it'], mins.get(d['it']), m))
-    return sorted(pts, key=lambda p: p[0])
-
-
-def mean_ap(m):
-    vals = [m.get(f'{c}_3d/moderate_R40') for c in CLASSES]
-    return None if any(v is None for v in vals) else float(np.mean(vals))
-
-
-def plot_curves(ctx):
-    """Learning-curve PNG (AP vs steps and vs minutes); False when there is nothing to plot."""
-    from pdmssd.vis.common import new_figure, save_png
-    series = [(s, seed, curve(ctx, s, seed)) for s in MAIN for seed in ctx.scale.seeds]
-    series = [x for x in series if x[2]]
-    if not series:
-        return False
-    fig = new_figure(1200, 800)
-    axes = fig.subplots(2, 2)
-    colours = {'ia_ssd': '#1f77b4', 'pdm_a': '#ff7f0e', 'pdm_j': '#2ca02c'}
-    for spec, seed, pts in series:
-        style = dict(color=colours.get(spec.name), marker='o', linestyle='-' if seed == ctx.scale.seeds[0] else '--',
-                     label=f'{spec.label} seed {seed}')
-        for row, get in enumerate((lambda m: m.get(HEADLINE), mean_ap)):
-            xs = [(p[0], p[1], get(p[2])) for p in pts]
-            axes[row][0].plot([x[0] for x in xs], [x[2] for x in xs], **style)
-            timed = [x for x in xs if x[1] is not None]
-            axes[row][1].plot([x[1] for x in timed], [x[2] for x in timed], **style)
-    for row, name in enumerate(('Car 3D AP_R40 moderate', 'mean 3D AP_R40 moderate (3 classes)')):
-        for col, xl in enumerate(('optimizer steps', 'training minutes')):
-            ax = axes[row][col]
-            ax.set_xlabel(xl)
-            ax.set_ylabel(name)
-            ax.set_ylim(bottom=0)
-            ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8)
-    fig.tight_layout()
-    save_png(fig, ctx.curves_png)
-    return True
-
-
-def curve_rows(ctx):
-    """The plotted points as a table (so that the numbers are in the text, too)."""
-    rows = []
-    for spec in MAIN:
-        for seed in ctx.scale.seeds:
-            for it, minutes, m in curve(ctx, spec, seed):
-                rows.append([spec.label, seed, it, fmt1(minutes), fmt1(m.get(HEADLINE)), fmt1(mean_ap(m))])
-    return md_table(['model', 'seed', 'step', 'minutes', 'Car 3D AP_R40 mod', 'mean 3D AP_R40 mod'], rows)
-
-
 # ------------------------------------------------------------------------------------------------ main
 def work_order(ctx, specs):
     """Seed-major: every main model of seed 0, then of seed 1, ..., then the ablations the same way; so that a
@@ -1011,21 +760,38 @@ def do_runs(ctx, order):
     of the CPU threads). Returns True when every run finished."""
     jobs = max(1, ctx.args.jobs)
     if jobs == 1:
-        return all(do_run(ctx, spec, seed) for spec, seed in order)   # stops at the first budget stop
+        for spec, seed in order:
+            if not do_run(ctx, spec, seed):
+                return False                                            # stops at the first budget stop
+            record_invocation(ctx)
+        return True
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
     threads = max(1, (os.cpu_count() or 1) // jobs)
     bare = Ctx(ctx.args, ctx.scale, ctx.out, ctx.data_dir, ctx.work, ctx.report, ctx.curves_png, ctx.deadline,
                ctx.batch)
+    results = []
     with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context('spawn')) as pool:
-        return all(list(pool.map(_pool_item, [(bare, spec, seed, threads) for spec, seed in order])))
+        for ok in pool.map(_pool_item, [(bare, spec, seed, threads) for spec, seed in order]):
+            results.append(ok)
+            record_invocation(ctx)
+    return all(results)
 
 
-def record_invocation(ctx, t0):
+def record_invocation(ctx):
+    """Write this invocation's entry of ``invocations.json`` (start, minutes so far, commit, command, threads).
+    Called at the start and after every run, so that a killed invocation still counts in the wall time."""
+    t0 = ctx.cache.setdefault('t0', time.time())
     path = os.path.join(ctx.work, 'invocations.json')
     inv = read_json(path, [])
-    inv.append({'started': datetime.datetime.fromtimestamp(t0).isoformat(timespec='seconds'),
-                'minutes': (time.time() - t0) / 60, 'commit': git_commit()})
+    entry = {'started': datetime.datetime.fromtimestamp(t0).isoformat(timespec='seconds'),
+             'minutes': (time.time() - t0) / 60, 'commit': git_commit(), 'argv': ctx.args.argv,
+             'omp_threads': os.environ.get('OMP_NUM_THREADS'), 'jobs': ctx.args.jobs}
+    if 'invocation' not in ctx.cache:
+        ctx.cache['invocation'] = len(inv)
+        inv.append(entry)
+    else:
+        inv[ctx.cache['invocation']] = entry
     write_json(path, inv)
 
 
@@ -1055,9 +821,11 @@ def parse_args(argv=None):
 
 
 def main(argv=None):
+    from accuracy_report import metric, per_seed, stat, write_report
     args = parse_args(argv)
     t0 = time.time()
     ctx = make_ctx(args)
+    ctx.cache['t0'] = t0
     specs = all_specs(ctx.scale)
     check_same_recipe(specs)
     order = work_order(ctx, specs)
@@ -1070,13 +838,15 @@ def main(argv=None):
     finished = True
     try:
         if not args.report_only:
+            record_invocation(ctx)
             make_data(ctx)
             finished = do_runs(ctx, order)
             if finished:
                 update_cost(ctx)
+                update_sim_to_real(ctx)
     finally:
         if not args.report_only:
-            record_invocation(ctx, t0)
+            record_invocation(ctx)
         path = write_report(ctx, specs)
     done, total, _, left = progress(ctx, specs)
     print(f'\n{done}/{total} runs done' + ('' if done == total else f', ~{left:.0f} min of training left') +
@@ -1088,4 +858,5 @@ def main(argv=None):
 
 
 if __name__ == '__main__':
-    main()
+    import accuracy   # one module instance: accuracy_report imports this file by its name
+    accuracy.main()

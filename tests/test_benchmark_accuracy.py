@@ -13,11 +13,12 @@ from conftest import REPO_ROOT
 
 sys.path.insert(0, os.path.join(REPO_ROOT, 'benchmarks'))
 import accuracy as acc  # noqa: E402
+import accuracy_report as report  # noqa: E402
 
 SCRIPT = os.path.join(REPO_ROOT, 'benchmarks', 'accuracy.py')
 SECTIONS = ('## Table 2', '## Table 4', '## SH degree (Table 5', '## Fusion (Table 6', '## Loss switches',
             '## 3D NMS threshold', '## Table 8', '## Sparse objects', '## AP and recall by distance',
-            '## Neck diagnostic', '## Learning curves')
+            '## Neck diagnostic', '## Sim-to-real', '## Learning curves')
 
 
 def test_full_plan_has_every_variant():
@@ -57,9 +58,20 @@ def test_step_plan_and_curve_steps():
 
 
 def test_statistics_format():
-    assert acc.stat([]) == '–'
-    assert acc.stat([0.5], 100) == '50.0'
-    assert acc.stat([10.0, 14.0]) == '12.0 (10.0–14.0)'
+    assert report.stat([]) == '–'
+    assert report.stat([0.5], 100) == '50.0'
+    assert report.stat([10.0, 14.0]) == '12.0 (10.0–14.0)'
+
+
+def test_work_order_main_models_first_and_ablation_seeds():
+    ctx = acc.make_ctx(acc.parse_args(['--out', '/tmp/unused']))
+    order = [ctx.run_id(s, k) for s, k in acc.work_order(ctx, acc.all_specs(ctx.scale))]
+    assert order[:6] == ['ia_ssd_seed0', 'pdm_a_seed0', 'pdm_j_seed0', 'ia_ssd_seed1', 'pdm_a_seed1', 'pdm_j_seed1']
+    assert len(order) == 14 and order[6:10] == ['pdm_j_sh_degree_2_seed0', 'pdm_j_sh_degree_4_seed0',
+                                                'pdm_j_fusion_straight_seed0', 'pdm_j_loss_fixed_seed0']
+    one = acc.make_ctx(acc.parse_args(['--out', '/tmp/unused', '--ablation-seeds', '1']))
+    assert len(acc.work_order(one, acc.all_specs(one.scale))) == 10
+    assert one.work == ctx.work          # more ablation seeds add runs to the same folder
 
 
 def _run(out, *extra, timeout=600):

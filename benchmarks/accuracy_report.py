@@ -1,0 +1,347 @@
+"""docs/results.md of the synthetic accuracy benchmark: tables, learning curves and the sim-to-real probe, rendered
+from the JSON results that ``benchmarks/accuracy.py`` caches (nothing here trains or evaluates a model)."""
+import datetime
+import math
+import re
+import os
+
+import numpy as np
+
+from accuracy import (ABLATION_TITLES, CLASSES, DIFFS, DISTANCE_CUTS, HEADLINE, MAIN, NMS_KEY, NMS_VALUES,
+                      POINT_CUTS, REACH_RADIUS, ablation_rows, ceiling, cfg_get, git_commit, minutes_at, progress,
+                      read_json, recipe_sets, spec_cfg, train_record)
+
+
+# ------------------------------------------------------------------------------------------------ statistics
+def per_seed(ctx, spec, getter, name='final.json'):
+    """[value per seed] of ``getter(cached json)`` over the seeds whose result exists (None values dropped)."""
+    vals = []
+    for seed in ctx.seeds(spec):
+        d = read_json(os.path.join(ctx.result_dir(spec, seed), name))
+        v = getter(d) if d is not None else None
+        if v is not None:
+            vals.append(float(v))
+    return vals
+
+
+def fmt1(v, scale=1.0, prec=1):
+    return '–' if v is None else f'{v * scale:.{prec}f}'
+
+
+def stat(vals, scale=1.0, prec=1):
+    """'mean (min–max)' over seeds; the value alone for one seed; '–' for none."""
+    if not vals:
+        return '–'
+    v = np.asarray(vals, np.float64) * scale
+    if len(v) == 1:
+        return f'{v[0]:.{prec}f}'
+    return f'{v.mean():.{prec}f} ({v.min():.{prec}f}–{v.max():.{prec}f})'
+
+
+def metric(key, section='metrics'):
+    return lambda d: (d.get(section) or {}).get(key)
+
+
+# ------------------------------------------------------------------------------------------------ report
+def md_table(header, rows):
+    lines = ['| ' + ' | '.join(header) + ' |', '|' + '---|' * len(header)]
+    lines += ['| ' + ' | '.join(str(c) for c in r) + ' |' for r in rows]
+    return lines
+
+
+def table_ap(ctx):
+    """Table 2: 3D / BEV AP_R11 and AP_R40 by class and difficulty."""
+    header = ['model', 'metric'] + [f'{c[:3]} {d[:3]}' for c in CLASSES for d in DIFFS]
+    rows = []
+    ceil = ceiling(ctx)['metrics'] if os.path.isfile(ctx.data_dir + '/kitti_infos_val.pkl') else {}
+    for kind, rp, loose in (('3d', 'R11', ''), ('3d', 'R40', ''), ('bev', 'R11', ''), ('bev', 'R40', ''),
+                            ('3d', 'R40', '_loose'), ('bev', 'R40', '_loose')):
+        keys = [f'{c}_{kind}/{d}_{rp}{loose}' for c in CLASSES for d in DIFFS]
+        name = f'{kind.upper()} AP_{rp}' + (' loose' if loose else '')
+        for spec in MAIN:
+            rows.append([spec.label, name] + [stat(per_seed(ctx, spec, metric(k))) for k in keys])
+        rows.append(['*GT as detections*', name] + [fmt1(ceil.get(k)) for k in keys])
+    return md_table(header, rows)
+
+
+def table_recall(ctx):
+    """Table 4: class-agnostic recall of the GT boxes by the final detections at 3D IoU 0.5 and 0.7."""
+    rows = [[s.label] + [stat(per_seed(ctx, s, metric(f'recall/rcnn_{t}')), 100) for t in ('0.5', '0.7')] +
+            [stat(per_seed(ctx, s, lambda d: d.get('boxes_per_frame')), prec=1)] for s in MAIN]
+    return md_table(['model', 'recall @ IoU 0.5', 'recall @ IoU 0.7', 'boxes / frame'], rows)
+
+
+HEAD_KEYS = [('Car 3D mod', 'Car_3d/moderate_R40'), ('Car BEV mod', 'Car_bev/moderate_R40'),
+             ('Ped 3D mod', 'Pedestrian_3d/moderate_R40'), ('Cyc 3D mod', 'Cyclist_3d/moderate_R40')]
+
+
+def headline_cells(ctx, spec, name='final.json'):
+    return [stat(per_seed(ctx, spec, metric(k), name)) for _, k in HEAD_KEYS]
+
+
+def table_ablation(ctx, rows):
+    header = ['variant', 'run'] + [f'{h} AP_R40' for h, _ in HEAD_KEYS] + ['recall @ 0.7', 'seeds']
+    out = []
+    for label, spec in rows:
+        n = len(per_seed(ctx, spec, lambda d: d.get('it')))
+        out.append([label, f'`{spec.name}`'] + headline_cells(ctx, spec) +
+                   [stat(per_seed(ctx, spec, metric('recall/rcnn_0.7')), 100), n])
+    return md_table(header, out)
+
+
+def table_nms(ctx):
+    header = ['model', 'NMS thresh'] + [f'{h} AP_R40' for h, _ in HEAD_KEYS] + ['boxes / frame']
+    rows = []
+    for spec in MAIN:
+        default = float(cfg_get(spec_cfg(spec), NMS_KEY))
+        for thr in NMS_VALUES:
+            name = 'final.json' if math.isclose(thr, default) else f'nms_{thr:g}.json'
+            tag = f'{thr:g}' + (' (config)' if name == 'final.json' else '')
+            rows.append([spec.label, tag] + headline_cells(ctx, spec, name) +
+                        [stat(per_seed(ctx, spec, lambda d: d.get('boxes_per_frame'), name))])
+    return md_table(header, rows)
+
+
+def table_breakdown(ctx, kind):
+    """AP_R40 (moderate, strict IoU) and recall per points-in-box or distance bin, the three models side by side."""
+    from pdmssd.datasets.kitti.eval.breakdown import distance_bins, points_bins
+    bins = points_bins(POINT_CUTS) if kind == 'pts' else distance_bins(DISTANCE_CUTS)
+    header = ['class', 'bin', 'GT'] + [f'{s.label} 3D AP' for s in MAIN] + [f'{s.label} recall' for s in MAIN]
+    rows = []
+    for c in CLASSES:
+        for label, _, _ in bins:
+            ngt = per_seed(ctx, MAIN[0], metric(f'{c}_num_gt/moderate_{kind}_{label}', 'breakdown'))
+            rows.append([c, label, int(ngt[0]) if ngt else '–'] +
+                        [stat(per_seed(ctx, s, metric(f'{c}_3d/moderate_R40_{kind}_{label}', 'breakdown')))
+                         for s in MAIN] +
+                        [stat(per_seed(ctx, s, metric(f'{c}_recall_3d/moderate_{kind}_{label}', 'breakdown')), 100)
+                         for s in MAIN])
+    return md_table(header, rows)
+
+
+def sparse_difference(ctx):
+    """PDM-SSD(J) minus IA-SSD on the sparsest bin, seed by seed (same seed = same data order)."""
+    lines = []
+    label = f'0-{POINT_CUTS[0]}'
+    for c in CLASSES:
+        key = f'{c}_3d/moderate_R40_pts_{label}'
+        diffs = []
+        for seed in ctx.scale.seeds:
+            a, b = (read_json(os.path.join(ctx.result_dir(s, seed), 'final.json')) for s in (MAIN[2], MAIN[0]))
+            va, vb = (None if d is None else d['breakdown'].get(key) for d in (a, b))
+            if va is not None and vb is not None:
+                diffs.append(va - vb)
+        lines.append(f'- {c}, ≤ {POINT_CUTS[0]} points: PDM-SSD(J) − IA-SSD 3D AP_R40 = {stat(diffs)} over '
+                     f'{len(diffs)} seed pair(s)' + (f' (per seed: {", ".join(f"{d:+.1f}" for d in diffs)})'
+                                                     if diffs else ''))
+    return lines
+
+
+def table_reach(ctx):
+    """Neck diagnostic per points-in-box bin."""
+    from pdmssd.datasets.kitti.eval.breakdown import points_bins
+    header = ['points in box', 'GT'] + [f'{s.label} covered' for s in MAIN[1:]] + \
+        [f'{MAIN[2].label} pseudo ≤ {REACH_RADIUS:g} m'] + [f'{s.label} vote ≤ {REACH_RADIUS:g} m' for s in MAIN]
+    rows = []
+    for i, (label, _, _) in enumerate(points_bins(POINT_CUTS)):
+        def cell(spec, k):
+            return stat(per_seed(ctx, spec, lambda d: (d.get('reach') or [{}] * 4)[i].get(k)), 100)
+        ngt = per_seed(ctx, MAIN[0], lambda d: (d.get('reach') or [{}] * 4)[i].get('num_gt'))
+        rows.append([label, int(ngt[0]) if ngt else '–'] + [cell(s, 'covered') for s in MAIN[1:]] +
+                    [cell(MAIN[2], 'pseudo')] + [cell(s, 'vote') for s in MAIN])
+    return md_table(header, rows)
+
+
+def table_cost(ctx):
+    data = read_json(os.path.join(ctx.work, 'results', 'cost.json'))
+    header = ['model', 'params (training)', 'params (inference)', 'dense GFLOPs', 'CPU latency, batch 1 [ms]']
+    rows = []
+    for spec in MAIN:
+        def vals(k):
+            return [v[k] for r, v in (data or {}).get('cost', {}).items() if r.startswith(spec.name + '_seed')]
+        p, q = vals('params_train'), vals('params_inference')
+        rows.append([spec.label, f'{int(p[0]):,}' if p else '–', f'{int(q[0]):,}' if q else '–',
+                     stat(vals('gflops'), prec=2), stat(vals('latency_ms'), prec=0)])
+    note = f'{data["threads"]} torch thread(s)' if data else 'not measured yet'
+    return md_table(header, rows), note
+
+
+def header_lines(ctx, specs):
+    import model_bench as mb
+    s = ctx.scale
+    inv = read_json(os.path.join(ctx.work, 'invocations.json'), [])
+    wall = sum(r['minutes'] for r in inv)
+    done, total, _, left = progress(ctx, specs)
+    commits = sorted({r['commit'] for r in inv}) or [git_commit()]
+    gen = read_json(os.path.join(ctx.data_dir, 'benchmark_stamp.json'), {})
+    runs = [f'  - {r["started"]}: {r["minutes"]:.1f} min, ' +
+            (f'`python benchmarks/accuracy.py {" ".join(r["argv"])}`, OMP_NUM_THREADS={r["omp_threads"] or "unset"}'
+             if 'argv' in r else 'arguments and threads not recorded (an older version of the script)') +
+            f', commit {r["commit"]}' for r in inv]
+    return [
+        '# Synthetic benchmark results', '',
+        '_Written by `benchmarks/accuracy.py`; do not edit by hand. What it measures and how: docs/benchmark.md._',
+        '',
+        f'- git commit: {", ".join(commits)}',
+        f'- machine: {mb.machine_line()}',
+        f'- wall time: {wall:.1f} min over {len(inv)} invocation(s); report written '
+        f'{datetime.datetime.now().strftime("%Y-%m-%d %H:%M")}', *runs,
+        f'- progress: {done}/{total} runs trained and evaluated' +
+        ('' if done == total else f'; about {left:.0f} min of training left (run the command again to continue)'),
+        f'- data: synthetic KITTI-format scans (`generate_dataset`, seed {s.data_seed}, {s.lidar_columns} LiDAR '
+        f'columns): {s.train_frames} train / {s.val_frames} val frames' +
+        (f' ({gen["stats"]["mean_points"]:.0f} points, {gen["stats"]["labels"] / max(1, gen["stats"]["frames"]):.1f}'
+         f' label rows per frame)' if 'stats' in gen else ''),
+        f'- recipe (every model): the configs\' adam_onecycle, batch {ctx.batch}, {ctx.epochs} epoch(s) = '
+        f'{ctx.total_steps} optimizer steps per run, GT sampling `{recipe_sets()[1]}`, augmentation of the '
+        f'configs; seeds {", ".join(map(str, s.seeds))} for the three main models, the first {s.ablation_seeds} '
+        f'of them for each ablation variant',
+        '- models: `ia_ssd_cpu.yaml` (IA-SSD), `pdm_ssd_cpu.yaml` with `MODEL.NECK.MODE auxiliary` (PDM-SSD(A)), '
+        '`pdm_ssd_cpu.yaml` (PDM-SSD(J)); ablations change one key of PDM-SSD(J)',
+        '- cells: mean (min–max) over seeds; AP in %, KITTI official metric on the val split', '']
+
+
+def write_report(ctx, specs):
+    """docs/results.md (or the quick run's copy) from the cached results, and the learning-curve PNG."""
+    L = header_lines(ctx, specs)
+    L += ['## Table 2: 3D and BEV average precision', '',
+          'Strict IoU (Car 0.7, Pedestrian / Cyclist 0.5); *loose*: Car 0.5, Pedestrian / Cyclist 0.25. '
+          '*GT as detections* is the metric\'s ceiling on these val frames (the GT boxes scored as detections).', '']
+    L += table_ap(ctx) + ['']
+    L += ['## Table 4: recall', '', 'Fraction of the GT boxes (3 classes, every difficulty) matched by a final '
+          'detection at 3D IoU 0.5 / 0.7, in %.', ''] + table_recall(ctx) + ['']
+    for table, rows in ablation_rows(ctx.scale).items():
+        L += [f'## {ABLATION_TITLES[table]}', ''] + table_ablation(ctx, rows) + ['']
+    L += ['## 3D NMS threshold', '', 'The same trained models evaluated at both thresholds (no retraining).', '']
+    L += table_nms(ctx) + ['']
+    cost, note = table_cost(ctx)
+    L += ['## Table 8: model cost', '', f'Trained models; FLOPs as `benchmarks/model_bench.py` counts them (dense '
+          f'aten ops, one val frame); latency: fused inference path, median per frame over the first '
+          f'{ctx.scale.latency_frames} val frame(s), runs interleaved, {note}.', ''] + cost + ['']
+    L += ['## Sparse objects: AP and recall by LiDAR points in the box', '',
+          'Moderate GT, strict IoU, AP_R40 and recall (in %) per bin (docs/evaluation.md, breakdown semantics); '
+          'every detection carries its own point count, so false positives fall in their own bin.', '']
+    L += table_breakdown(ctx, 'pts') + [''] + sparse_difference(ctx) + ['']
+    L += ['## AP and recall by distance', '', 'Camera BEV range of the box, metres.', '']
+    L += table_breakdown(ctx, 'dist') + ['']
+    L += ['## Neck diagnostic: are the sparse objects reached?', '',
+          f'GT boxes of the three classes (difficulty easy to hard) per points-in-box bin: *covered* = the box '
+          f'centre\'s BEV cell is in the dilated map (`pdm_bev_mask`); *pseudo* = a unique top-K pseudo centre '
+          f'(`pdm_pseudo_centers`) lies within {REACH_RADIUS:g} m (BEV); *vote* = a vote (`vote_xyz`) does. In %.',
+          ''] + table_reach(ctx) + ['']
+    L += ['## Sim-to-real: the real KITTI frame 000008', ''] + sim_to_real_lines(ctx) + ['']
+    plotted = plot_curves(ctx)
+    L += ['## Learning curves', '']
+    if plotted:
+        L += [f'![learning curves]({os.path.basename(ctx.curves_png)})', '',
+              f'{HEADLINE} and the 3-class mean (3D AP_R40 moderate) on the first {ctx.scale.curve_val_frames} val '
+              f'frames against optimizer steps and training minutes (wall time of the training calls), one line '
+              f'per main run.', '']
+        L += curve_rows(ctx) + ['']
+    else:
+        L += ['No checkpoints evaluated yet.', '']
+    os.makedirs(os.path.dirname(ctx.report), exist_ok=True)
+    with open(ctx.report, 'w') as f:
+        f.write('\n'.join(L) + '\n')
+    return ctx.report
+
+
+# ------------------------------------------------------------------------------------------------ curves
+def curve(ctx, spec, seed):
+    """[(step, minutes, metrics)] on the curve frames, from the curve evaluations and the final one."""
+    rdir = ctx.result_dir(spec, seed)
+    mins = minutes_at(train_record(ctx, spec, seed))
+    pts = []
+    for name in sorted(os.listdir(rdir)) if os.path.isdir(rdir) else []:
+        d = read_json(os.path.join(rdir, name)) if re.fullmatch(r'curve_\d+\.json|final\.json', name) else None
+        if d is not None:
+            m = d.get('curve_metrics') or d['metrics']
+            pts.append((d['it'], mins.get(d['it']), m))
+    return sorted(pts, key=lambda p: p[0])
+
+
+def mean_ap(m):
+    vals = [m.get(f'{c}_3d/moderate_R40') for c in CLASSES]
+    return None if any(v is None for v in vals) else float(np.mean(vals))
+
+
+def plot_curves(ctx):
+    """Learning-curve PNG (AP vs steps and vs minutes); False when there is nothing to plot."""
+    from pdmssd.vis.common import new_figure, save_png
+    series = [(s, seed, curve(ctx, s, seed)) for s in MAIN for seed in ctx.scale.seeds]
+    series = [x for x in series if x[2]]
+    if not series:
+        return False
+    fig = new_figure(1200, 800)
+    axes = fig.subplots(2, 2)
+    colours = {'ia_ssd': '#1f77b4', 'pdm_a': '#ff7f0e', 'pdm_j': '#2ca02c'}
+    for spec, seed, pts in series:
+        style = dict(color=colours.get(spec.name), marker='o', linestyle='-' if seed == ctx.scale.seeds[0] else '--',
+                     label=f'{spec.label} seed {seed}')
+        for row, get in enumerate((lambda m: m.get(HEADLINE), mean_ap)):
+            xs = [(p[0], p[1], get(p[2])) for p in pts]
+            axes[row][0].plot([x[0] for x in xs], [x[2] for x in xs], **style)
+            timed = [x for x in xs if x[1] is not None]
+            axes[row][1].plot([x[1] for x in timed], [x[2] for x in timed], **style)
+    for row, name in enumerate(('Car 3D AP_R40 moderate', 'mean 3D AP_R40 moderate (3 classes)')):
+        for col, xl in enumerate(('optimizer steps', 'training minutes')):
+            ax = axes[row][col]
+            ax.set_xlabel(xl)
+            ax.set_ylabel(name)
+            ax.set_ylim(bottom=0)
+            ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    save_png(fig, ctx.curves_png)
+    return True
+
+
+def curve_rows(ctx):
+    """The plotted points as a table (so that the numbers are in the text, too)."""
+    rows = []
+    for spec in MAIN:
+        for seed in ctx.scale.seeds:
+            for it, minutes, m in curve(ctx, spec, seed):
+                rows.append([spec.label, seed, it, fmt1(minutes), fmt1(m.get(HEADLINE)), fmt1(mean_ap(m))])
+    return md_table(['model', 'seed', 'step', 'minutes', 'Car 3D AP_R40 mod', 'mean 3D AP_R40 mod'], rows)
+
+
+
+# ------------------------------------------------------------------------------------------------ sim-to-real
+LEVELS = {0: 'easy', 1: 'moderate', 2: 'hard'}
+
+
+def sim_to_real_lines(ctx):
+    """The probe's per-object table, pictures and the scene statistics (benchmarks/sim_to_real.py)."""
+    d = read_json(os.path.join(ctx.work, 'results', 'sim_to_real.json'))
+    if d is None:
+        return ['Not run yet: it runs once every main run is trained and evaluated.']
+    p, sc = d['probe'], d['scenes']
+    L = [f'The main run with the highest {HEADLINE} on the synthetic val split ({d["label"]}, `{d["run"]}`) on the '
+         f'real frame ({p["fov_points"]} points in the camera field of view): {p["detections"]} detections, '
+         f'{p["detections_score_0.3"]} with score ≥ 0.3. Per labelled object: the detection with the highest 3D IoU '
+         f'and its score and class.', '']
+    rows = [[o['name'], LEVELS.get(o['difficulty'], 'unknown'), f'{o["distance"]:.1f}', o['points'],
+             f'{o["best_iou3d"]:.2f}', f'{o["best_iou_bev"]:.2f}', fmt1(o['score'], prec=2), o['pred_class'] or '–']
+            for o in p['objects']]
+    L += md_table(['object', 'difficulty', 'distance [m]', 'points', 'best 3D IoU', 'best BEV IoU', 'its score',
+                   'its class'], rows)
+    strong = [u for u in p['unexplained'] if u['score'] >= 0.3]
+    L += ['', f'Detections with BEV IoU < 0.1 to every labelled object: {len(p["unexplained"])}, {len(strong)} of '
+              f'them with score ≥ 0.3' + (': ' + ', '.join(f'{u["class"]} {u["score"]:.2f} at {u["distance"]:.0f} m'
+                                                           for u in strong[:12]) if strong else '') + '.', '']
+    here = os.path.dirname(ctx.report)
+    for kind in ('bev', 'image'):
+        if kind in p['pictures'] and os.path.isfile(p['pictures'][kind]):
+            L += [f'![{kind}]({os.path.relpath(p["pictures"][kind], here)})', '']
+    L += [f'How the synthetic scenes differ from this frame: each statistic on the real frame and over the first '
+          f'{sc["frames"]} synthetic {sc["split"]} frames (median, 10th–90th percentile), camera field of view.', '']
+    num = lambda v: '–' if v is None else (f'{v:.0f}' if abs(v) >= 100 else f'{v:.3g}')  # noqa: E731
+    L += md_table(['statistic', 'real 000008', 'synthetic median (p10–p90)', 'real / synthetic'],
+                  [[r['meaning'], num(r['real']), f'{num(r["synthetic_median"])} ({num(r["synthetic_p10"])}–'
+                    f'{num(r["synthetic_p90"])})', '–' if r['ratio'] is None else f'{r["ratio"]:.2f}']
+                   for r in sc['rows']])
+    far = [r['meaning'] for r in sc['rows'] if r['real'] is not None and r['synthetic_p10'] is not None
+           and not r['synthetic_p10'] <= r['real'] <= r['synthetic_p90']]
+    L += ['', 'Outside the synthetic 10th–90th percentile range: ' + ('; '.join(far) if far else 'none') + '.']
+    return L

@@ -1,0 +1,77 @@
+"""benchmarks/sim_to_real.py: the scene statistics against hand-computed values, and the probe's per-object
+matching against a detector that returns the labelled boxes themselves."""
+import os
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import REPO_ROOT, TEST_DATA
+
+sys.path.insert(0, os.path.join(REPO_ROOT, 'benchmarks'))
+import sim_to_real as s2r  # noqa: E402
+
+REAL_ROOT = os.path.join(TEST_DATA, 'kitti')
+
+
+def test_ground_mask_flat_ground_and_a_wall():
+    rng = np.random.default_rng(0)
+    ground = np.c_[rng.uniform(0, 20, (500, 2)), np.full(500, -1.7)]
+    wall = np.c_[np.full(100, 10.5), rng.uniform(0.1, 3.9, 100), rng.uniform(-1.0, 1.0, 100)]   # 0.7-2.7 m up
+    m = s2r.ground_mask(np.r_[ground, wall])
+    assert m[:500].all() and not m[500:].any()
+    assert s2r.ground_mask(np.zeros((0, 3))).shape == (0,)
+
+
+def test_scene_stats_of_the_real_frame_match_a_direct_computation():
+    pts, info, calib, image = s2r.load_frame(REAL_ROOT, '000008')
+    raw = np.fromfile(os.path.join(REAL_ROOT, 'training', 'velodyne', '000008.bin'), np.float32).reshape(-1, 4)
+    # camera field of view from the calibration matrices directly: rect = R0 Tr [x y z 1], pixel = P2 rect / z_rect
+    # (the KITTI tooling divides by the rectified depth, not by the third row of P2 rect)
+    P2, R0, Tr = (np.asarray(info['calib'][k], np.float64) for k in ('P2', 'R0_rect', 'Tr_velo_to_cam'))
+    rect = (R0 @ Tr @ np.c_[raw[:, :3], np.ones(len(raw))].T).T
+    uvw = (P2 @ rect.T).T
+    h, w = info['image']['image_shape'][:2]
+    u, v = uvw[:, 0] / rect[:, 2], uvw[:, 1] / rect[:, 2]
+    fov = (rect[:, 2] >= 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    assert len(pts) == int(fov.sum()) and image is not None
+    st = s2r.scene_stats(pts, info['annos'])
+    assert st['fov_points'] == len(pts)
+    assert (st['cars'], st['pedestrians'], st['cyclists'], st['other_objects']) == (6, 0, 0, 0)
+    assert np.isclose(st['intensity_mean'], raw[fov, 3].mean(), atol=1e-6)
+    assert np.isclose(st['intensity_zero'], (raw[fov, 3] <= 0).mean())
+    assert np.isclose(st['ground_fraction'] + st['object_fraction'] + st['clutter_fraction'], 1.0, atol=0.05)
+    assert -2.0 < st['ground_height_median'] < -1.4          # the Velodyne sits about 1.73 m above the road
+    assert set(st) == {k for k, _ in s2r.STATS}
+
+
+def test_probe_matches_every_object_to_its_own_box(monkeypatch, tmp_path):
+    from pdmssd import api
+
+    def predict(self, points, frame_id=None, **_):
+        _, info, _, _ = s2r.load_frame(REAL_ROOT, '000008')
+        boxes = info['annos']['gt_boxes_lidar']
+        extra = np.array([[30.0, 12.0, -1.0, 4.0, 1.7, 1.5, 0.3]], np.float32)   # explains no object
+        return {'boxes': np.r_[boxes, extra].astype(np.float32), 'scores': np.linspace(0.9, 0.35, len(boxes) + 1),
+                'labels': np.ones(len(boxes) + 1, np.int64), 'names': np.array(['Car'] * (len(boxes) + 1)),
+                'frame_id': frame_id, 'num_points': len(points)}
+
+    monkeypatch.setattr(api.Detector, 'predict', predict)
+    cfg = os.path.join(REPO_ROOT, 'cfgs', 'kitti_models', 'ia_ssd_cpu.yaml')
+    with pytest.warns(UserWarning, match='random initial weights'):
+        out = s2r.probe(None, str(tmp_path), cfg_file=cfg)
+    assert len(out['objects']) == 6 and out['detections'] == 7
+    for i, o in enumerate(out['objects']):
+        assert np.isclose(o['best_iou3d'], 1.0, atol=1e-4) and np.isclose(o['best_iou_bev'], 1.0, atol=1e-4)
+        assert np.isclose(o['score'], np.linspace(0.9, 0.35, 7)[i]) and o['pred_class'] == 'Car'
+    assert len(out['unexplained']) == 1 and np.isclose(out['unexplained'][0]['distance'], np.hypot(30, 12))
+    assert os.path.getsize(out['pictures']['bev']) > 10_000 and os.path.isfile(out['pictures']['image'])
+
+
+def test_compare_scenes_rows(tmp_path):
+    from pdmssd.datasets.synthetic.generate import generate_dataset
+    generate_dataset(str(tmp_path), 2, 2, seed=3, workers=1, num_columns=512)
+    res = s2r.compare_scenes(str(tmp_path), frames=2, real_root=REAL_ROOT)
+    assert res['frames'] == 2 and [r['key'] for r in res['rows']] == [k for k, _ in s2r.STATS]
+    cars = {r['key']: r for r in res['rows']}['cars']
+    assert cars['real'] == 6 and cars['synthetic_p10'] <= cars['synthetic_median'] <= cars['synthetic_p90']
