@@ -509,7 +509,7 @@ def evaluate(ctx, spec, ckpt_path, frames=None, extra_sets=(), breakdown=False):
     from pdmssd.datasets.kitti.eval.breakdown import BreakdownConfig
     from pdmssd.models import load_data_to_device
     from pdmssd.models.model_utils.fuse import fuse_for_inference
-    from pdmssd.train.data_order import build_loader
+    from pdmssd.datasets.dataloader import build_loader
     from pdmssd.train.eval_loop import eval_one_epoch
     cfg = spec_cfg(spec, extra_sets)
     dataset = val_dataset(ctx, cfg, frames)
@@ -653,7 +653,7 @@ def measure_cost(ctx, runs):
     import model_bench as mb
     from pdmssd.models import load_data_to_device
     from pdmssd.models.model_utils.fuse import fuse_for_inference
-    from pdmssd.train.data_order import build_loader
+    from pdmssd.datasets.dataloader import build_loader
     fns, info = {}, {}
     for spec, seed in runs:
         cfg = spec_cfg(spec)

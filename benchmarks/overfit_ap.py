@@ -136,7 +136,7 @@ def run_one(cfg_file, data_dir, out_dir, args):
     from pdmssd.config import load_config
     from pdmssd.models import load_data_to_device
     from pdmssd.train.eval_loop import eval_one_epoch
-    from pdmssd.train.data_order import build_loader
+    from pdmssd.datasets.dataloader import build_loader
     train_tool = load_tool('train')
     sets = overfit_sets(cfg_file) + list(args.set or [])
     cfg = load_config(cfg_file, sets)

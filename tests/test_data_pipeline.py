@@ -270,24 +270,30 @@ def test_unlabelled_test_split(tmp_path, kitti_root):
 
 def test_distributed_samplers(tmp_path, kitti_root):
     import torch.distributed as dist
-    from pdmssd.datasets.dataloader import OrderedDistributedSampler
-    ds = KittiDataset(kitti_cfg(), CLASSES, training=False, root_path=kitti_root)
-    ds.infos = ds.infos * 5
-    shards = [list(OrderedDistributedSampler(ds, num_replicas=2, rank=r)) for r in range(2)]
-    assert shards == [[0, 2, 4], [1, 3]] and [len(OrderedDistributedSampler(ds, 2, r)) for r in range(2)] == [3, 2]
+    from pdmssd.datasets.dataloader import ResumableSampler, SeededDataset
+    # evaluation shards: no padding, no frame twice; training shards: padded to equal length
+    shards = [[i for i, _ in ResumableSampler(5, shuffle=False, rank=r, world_size=2, pad=False)] for r in range(2)]
+    assert shards == [[0, 2, 4], [1, 3]]
+    assert [len(ResumableSampler(5, False, rank=r, world_size=2, pad=False)) for r in range(2)] == [3, 2]
+    padded = [[i for i, _ in ResumableSampler(5, shuffle=False, rank=r, world_size=2)] for r in range(2)]
+    assert padded == [[0, 2, 4], [1, 3, 0]]
     owner = not dist.is_initialized()          # another test may have left a group behind: reuse it
     if owner:
         dist.init_process_group('gloo', init_method=f'file://{tmp_path}/pg', rank=0, world_size=1)
     try:
         cfg = kitti_cfg()
         cfg['DATA_AUGMENTOR']['AUG_CONFIG_LIST'] = cfg['DATA_AUGMENTOR']['AUG_CONFIG_LIST'][1:]
-        _, loader, sampler = build_dataloader(cfg, CLASSES, 1, dist=True, root_path=kitti_root, workers=0,
-                                              training=True, seed=0)
-        assert isinstance(sampler, torch.utils.data.DistributedSampler)
-        _, _, test_sampler = build_dataloader(cfg, CLASSES, 1, dist=True, root_path=kitti_root, workers=0,
-                                              training=False)
-        assert isinstance(test_sampler, OrderedDistributedSampler)
+        ds, loader, sampler = build_dataloader(cfg, CLASSES, 1, dist=True, root_path=kitti_root, workers=0,
+                                               training=True, seed=0)
+        assert isinstance(sampler, ResumableSampler) and sampler.shuffle and sampler.pad
+        test_set, test_loader, test_sampler = build_dataloader(cfg, CLASSES, 1, dist=True, root_path=kitti_root,
+                                                               workers=0, training=False)
+        assert isinstance(test_sampler, ResumableSampler) and not test_sampler.shuffle and not test_sampler.pad
         assert next(iter(loader))['points'].shape == (16384, 5)
+        # what OpenPCDet-style code reads from loader.dataset reaches the dataset itself
+        assert isinstance(test_loader.dataset, SeededDataset) and test_loader.dataset.class_names == CLASSES
+        assert test_loader.dataset.evaluation == test_set.evaluation and len(test_loader.dataset) == len(test_set)
+        np.testing.assert_array_equal(test_loader.dataset[0]['points'], test_set[0]['points'])
     finally:
         if owner:
             dist.destroy_process_group()

@@ -1,17 +1,30 @@
-"""One truth per concept: one data-loader worker initialiser, tools/test.py without tools/train.py on sys.path,
+"""One truth per concept: one DataLoader constructor and one data-loader worker initialiser, tools/test.py without tools/train.py on sys.path,
 heatmap targets next to the heatmap branch, and no comments citing documents the repository does not hold."""
 import os
 import re
 
 import pdmssd.datasets
-import pdmssd.train.data_order
+import pdmssd.datasets.dataloader
 import pdmssd.utils.common_utils
 from conftest import REPO_ROOT
 
 
 def test_one_worker_init_fn():
-    assert pdmssd.train.data_order.worker_init_fn is pdmssd.datasets.worker_init_fn
+    assert pdmssd.datasets.dataloader.worker_init_fn is pdmssd.datasets.worker_init_fn
     assert not hasattr(pdmssd.utils.common_utils, 'worker_init_fn')
+
+
+def test_one_dataloader_constructor():
+    """Every loader of the package, tools and benchmarks is built by ``build_loader``."""
+    hits = []
+    for top in ('pdmssd', 'tools', 'benchmarks'):
+        for d, _, files in os.walk(os.path.join(REPO_ROOT, top)):
+            for f in files:
+                if f.endswith('.py'):
+                    path = os.path.join(d, f)
+                    n = len(re.findall(r'\bDataLoader\(', open(path).read()))
+                    hits += [os.path.relpath(path, REPO_ROOT)] * n
+    assert hits == [os.path.join('pdmssd', 'datasets', 'dataloader.py')]
 
 
 def test_test_tool_does_not_import_the_train_tool():

@@ -12,7 +12,7 @@ from test_train_standins import toy_cfg_dict
 
 
 def test_sampler_shards_are_disjoint_and_padded():
-    from pdmssd.train.data_order import ResumableSampler
+    from pdmssd.datasets.dataloader import ResumableSampler
     shards = [ResumableSampler(10, shuffle=True, seed=4, rank=r, world_size=3).shard(1) for r in range(3)]
     assert [len(s) for s in shards] == [4, 4, 4]                       # ceil(10 / 3), padded by repetition
     flat = [i for s in shards for i in s]

@@ -9,7 +9,7 @@ from torch import nn
 from test_train_standins import TOY_CLASSES, ToyDetector, ToyTrainDataset, toy_cfg, toy_to_device
 
 from pdmssd.config import ConfigError, resolve_keys
-from pdmssd.train.data_order import build_loader
+from pdmssd.datasets.dataloader import build_loader
 from pdmssd.train.nan_guard import NanGuard
 from pdmssd.train.optimization import (OPTIMIZATION_KEYS, AdamDecoupledWD, OneCycle, StepDecayWarmup,
                                        build_optimizer, build_scheduler, scaled_lr, split_bn_params)

@@ -15,7 +15,7 @@ import torch
 from test_train_standins import TOY_CLASSES, ToyDetector, ToyTrainDataset, toy_cfg, toy_to_device
 
 from pdmssd.train.checkpoint import load_checkpoint_file, restore_training_state
-from pdmssd.train.data_order import build_loader
+from pdmssd.datasets.dataloader import build_loader
 from pdmssd.train.nan_guard import NanGuard
 from pdmssd.train.optimization import build_optimizer, build_scheduler
 from pdmssd.train.train_loop import Trainer, TrainState

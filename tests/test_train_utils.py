@@ -7,7 +7,7 @@ import torch
 
 from test_train_standins import TOY_CLASSES, ToyTrainDataset, toy_cfg
 
-from pdmssd.train.data_order import ResumableSampler, SeededDataset, build_loader, reseed_dataset
+from pdmssd.datasets.dataloader import ResumableSampler, SeededDataset, build_loader, reseed_dataset
 from pdmssd.utils import common_utils as U
 
 

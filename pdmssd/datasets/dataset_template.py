@@ -117,7 +117,7 @@ class DatasetTemplate(torch_data.Dataset):
         self.reseed(self.worker_id)
 
     def set_sample_seed(self, seed):
-        """Per-frame seeding hook (pdmssd.train.data_order): the next training item uses
+        """Per-frame seeding hook (pdmssd.datasets.dataloader): the next training item uses
         ``default_rng(seed)``, and GT sampling draws independently per frame, so a frame's augmentation is
         a function of ``seed`` alone. Test mode ignores it (frames are seeded from their id)."""
         self.rng = np.random.default_rng(int(seed))

@@ -1,5 +1,5 @@
 """What tools/train.py and tools/test.py share: the run folder, the device / process group, and the dataset and
-model of a config (the data loader is :func:`pdmssd.train.data_order.build_loader`). Imports are lazy so that the
+model of a config (the data loader is :func:`pdmssd.datasets.dataloader.build_loader`). Imports are lazy so that the
 tools' ``--help`` stays fast."""
 import os
 

@@ -64,7 +64,7 @@ def pick_rng_state(saved, rank):
 
 
 class Trainer:
-    """Runs epochs over a :func:`pdmssd.train.data_order.build_loader` loader.
+    """Runs epochs over a :func:`pdmssd.datasets.dataloader.build_loader` loader.
 
     Args:
         model: detector (possibly DDP-wrapped); train forward returns (ret_dict, tb_dict, disp_dict).
