@@ -82,7 +82,7 @@ def main(argv=None):
     from pdmssd.train import checkpoint as ckpt_utils
     from pdmssd.train.checkpoint_compat import describe_checkpoint
     from pdmssd.train import dist as dist_utils
-    from pdmssd.train.data_order import build_loader
+    from pdmssd.datasets.dataloader import build_loader
     from pdmssd.train.eval_loop import eval_one_epoch, measure_inference_time
     from pdmssd.models.model_utils.fuse import fuse_for_inference
     from pdmssd.utils import common_utils

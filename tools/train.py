@@ -138,7 +138,7 @@ def main(argv=None):
     import torch
     from pdmssd.train import checkpoint as ckpt_utils
     from pdmssd.train import dist as dist_utils
-    from pdmssd.train.data_order import build_loader
+    from pdmssd.datasets.dataloader import build_loader
     from pdmssd.train.eval_loop import eval_one_epoch
     from pdmssd.train.nan_guard import NanGuard, NonFiniteLossError
     from pdmssd.train.optimization import build_optimizer, build_scheduler, total_batch_size
