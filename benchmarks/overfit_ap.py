@@ -2,6 +2,7 @@
 
     python benchmarks/overfit_ap.py [--cfg_file cfgs/kitti_models/ia_ssd_cpu.yaml ...] [--frames 16] [--steps 1200]
     python benchmarks/overfit_ap.py --quick            # 3 frames, ~1.5 minutes per model, used by the test suite
+    python benchmarks/overfit_ap.py --report docs/memorisation.md   # also write the table (appends rows)
 
 A detector whose targets, box coder, losses, decoding and NMS are right must detect its own training frames almost
 perfectly. Augmentation is off; the model's own recipe (optimizer, one-cycle schedule, losses) is used, with the
@@ -137,6 +138,7 @@ def run_one(cfg_file, data_dir, out_dir, args):
     from pdmssd.models import load_data_to_device
     from pdmssd.train.eval_loop import eval_one_epoch
     from pdmssd.datasets.dataloader import build_loader
+    from pdmssd.train.optimization import scaled_lr
     train_tool = load_tool('train')
     sets = overfit_sets(cfg_file) + list(args.set or [])
     cfg = load_config(cfg_file, sets)
@@ -158,7 +160,8 @@ def run_one(cfg_file, data_dir, out_dir, args):
     _, res, annos = eval_one_epoch(model, loader, test_set, cfg.CLASS_NAMES, load_data_to_device,
                                    torch.device('cpu'))
     ceiling = gt_as_detections(test_set, cfg.CLASS_NAMES)
-    row = {'config': name, 'input': 'resample' if args.resample else 'frozen', 'steps': int(ret['state'].it), 'minutes': round(minutes, 2),
+    row = {'config': name, 'input': 'resample' if args.resample else 'frozen', 'lr': scaled_lr(cfg.OPTIMIZATION),
+           'seed': args.seed, 'steps': int(ret['state'].it), 'minutes': round(minutes, 2),
            'boxes_per_frame': round(sum(len(a['name']) for a in annos) / max(1, len(annos)), 2),
            'recall_0.7': res.get('recall/rcnn_0.7'), 'recall_0.5': res.get('recall/rcnn_0.5')}
     for cls, kind in HEADLINE:
@@ -172,10 +175,11 @@ def fmt(v):
     return '-' if v is None else (f'{v:.1f}' if isinstance(v, float) else str(v))
 
 
-def print_table(rows):
-    print('\n| model | input | steps | min | ' + ' | '.join(f'{c} {k} AP_R40 mod (ceiling, ratio)' for c, k in HEADLINE) +
-          ' | recall@0.7 | recall@0.5 | boxes/frame |')
-    print('|' + '---|' * (len(HEADLINE) + 7))
+def table_lines(rows):
+    """The result rows as a markdown table."""
+    lines = ['| model | input | peak LR | seed | steps | min | ' +
+             ' | '.join(f'{c} {k} AP_R40 mod (ceiling, ratio)' for c, k in HEADLINE) +
+             ' | recall@0.7 | recall@0.5 | boxes/frame |', '|' + '---|' * (len(HEADLINE) + 9)]
     for r in rows:
         cells = []
         for cls, kind in HEADLINE:
@@ -183,9 +187,45 @@ def print_table(rows):
             ap, ceil = r.get(k), r.get(k + ' ceiling')
             ratio = ap / ceil if ap is not None and ceil else None
             cells.append(f'{fmt(ap)} ({fmt(ceil)}, {fmt(ratio and ratio * 100)} %)')
-        print(f"| {r['config']} | {r['input']} | {r['steps']} | {r['minutes']} | " + ' | '.join(cells) +
-              f" | {fmt(r['recall_0.7'] and r['recall_0.7'] * 100)} | {fmt(r['recall_0.5'] and r['recall_0.5'] * 100)}"
-              f" | {r['boxes_per_frame']} |")
+        lr = r.get('lr')
+        lines.append(f"| {r['config']} | {r['input']} | {'-' if lr is None else f'{lr:.4g}'} | {r.get('seed', '-')} | "
+                     f"{r['steps']} | {r['minutes']} | " + ' | '.join(cells) +
+                     f" | {fmt(r['recall_0.7'] and r['recall_0.7'] * 100)} | "
+                     f"{fmt(r['recall_0.5'] and r['recall_0.5'] * 100)} | {r['boxes_per_frame']} |")
+    return lines
+
+
+def print_table(rows):
+    print('\n' + '\n'.join(table_lines(rows)))
+
+
+def write_report(path, rows, argv):
+    """Append this invocation's rows to ``path`` (kept as JSON next to it) and rewrite the markdown table, with
+    command, commit and machine of every invocation; nothing in that file is written by hand."""
+    import datetime
+    import subprocess
+    import torch
+    store = os.path.splitext(path)[0] + '.json'
+    runs = json.load(open(store)) if os.path.isfile(store) else []
+    commit = subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], cwd=REPO, capture_output=True,
+                            text=True).stdout.strip() or 'unknown'
+    runs.append({'command': 'python benchmarks/overfit_ap.py ' + ' '.join(argv), 'commit': commit,
+                 'when': datetime.datetime.now().isoformat(timespec='minutes'),
+                 'machine': f'{os.cpu_count()} CPUs, torch {torch.__version__}, '
+                            f'OMP_NUM_THREADS={os.environ.get("OMP_NUM_THREADS", "unset")}', 'rows': rows})
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(store, 'w') as f:
+        json.dump(runs, f, indent=1)
+    lines = ['# Memorisation check results', '',
+             '_Written by `benchmarks/overfit_ap.py --report`; do not edit by hand. What it measures: '
+             'docs/benchmark.md, "The memorisation check"._', '']
+    for i, r in enumerate(runs, 1):
+        lines.append(f'{i}. `{r["command"]}` — commit {r["commit"]}, {r["when"]}, {r["machine"]}')
+    lines += ['', '| run |' + table_lines([])[0][1:], '|---' + table_lines([])[1]]
+    for i, r in enumerate(runs, 1):
+        lines += [f'| {i} ' + ln for ln in table_lines(r['rows'])[2:]]
+    with open(path, 'w') as f:
+        f.write('\n'.join(lines) + '\n')
 
 
 def main(argv=None):
@@ -201,6 +241,8 @@ def main(argv=None):
     p.add_argument('--quick', action='store_true', help='3 frames, 240 steps, frozen input (~1.5 min per model)')
     p.add_argument('--resample', action='store_true', help="train on the config's random point subsets (see above)")
     p.add_argument('--json', default=None, help='also write the rows here')
+    p.add_argument('--report', default=None, help='append the rows to this markdown table (e.g. docs/memorisation.md; '
+                   'its runs are kept in the .json next to it)')
     p.add_argument('--set', nargs='+', default=None, help='extra config overrides for every model')
     args = p.parse_args(argv)
     if args.quick:
@@ -223,6 +265,8 @@ def main(argv=None):
     print(f'\ntorch {torch.__version__}, {os.cpu_count()} CPUs, OMP_NUM_THREADS={os.environ.get("OMP_NUM_THREADS")}')
     if args.json:
         json.dump(rows, open(args.json, 'w'), indent=1)
+    if args.report:
+        write_report(args.report, rows, list(sys.argv[1:] if argv is None else argv))
     return rows
 
 

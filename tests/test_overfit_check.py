@@ -66,9 +66,13 @@ def test_quick_overfit_learns_its_frames(tmp_path):
 
     A broken box coder, target assignment, decode or NMS leaves recall at IoU 0.5 near 0 after these steps; the full
     16-frame check (1200 steps) reaches 92 % of the metric's ceiling for Car 3D (docs/benchmark.md)."""
+    report = tmp_path / 'docs' / 'memorisation.md'
     rows = _overfit().main(['--quick', '--cfg_file', os.path.join(ROOT, 'cfgs', 'kitti_models', 'ia_ssd_cpu.yaml'),
-                            '--out_dir', str(tmp_path), '--log_interval', '1000'])
+                            '--out_dir', str(tmp_path), '--log_interval', '1000', '--report', str(report)])
     row = rows[0]
-    assert row['steps'] == 240 and row['input'] == 'frozen'
+    assert row['steps'] == 240 and row['input'] == 'frozen' and row['seed'] == 0
+    assert abs(row['lr'] - 0.01 * (2 / 16) ** 0.5) < 1e-9          # the CPU config's sqrt-scaled peak LR
+    md = report.read_text()
+    assert 'do not edit by hand' in md and '--quick' in md and '| 1 | ia_ssd_cpu | frozen | 0.003536 | 0 | 240 |' in md
     assert row['recall_0.5'] >= 0.3, row
     assert row['boxes_per_frame'] > 0, row
