@@ -631,6 +631,8 @@ def update_sim_to_real(ctx):
         probe = sim_to_real.probe(checkpoints(ctx, spec, seed)[ctx.total_steps],
                                   os.path.join(os.path.dirname(ctx.report), 'results_real'), cfg_file=spec.cfg_file,
                                   set_list=recipe_sets() + list(spec.sets))
+    here = os.path.dirname(ctx.report)
+    probe['pictures'] = {k: os.path.relpath(v, here) for k, v in probe['pictures'].items()}   # next to the report
     scenes = sim_to_real.compare_scenes(ctx.data_dir, frames=SCENE_FRAMES)
     write_json(path, {'run': rid, 'label': spec.label, 'probe': probe, 'scenes': scenes})
     print(f'  sim-to-real probe with {rid} in {time.time() - t0:.0f} s', flush=True)

@@ -331,9 +331,9 @@ def sim_to_real_lines(ctx):
               f'them with score ≥ 0.3' + (': ' + ', '.join(f'{u["class"]} {u["score"]:.2f} at {u["distance"]:.0f} m'
                                                            for u in strong[:12]) if strong else '') + '.', '']
     here = os.path.dirname(ctx.report)
-    for kind in ('bev', 'image'):
-        if kind in p['pictures'] and os.path.isfile(p['pictures'][kind]):
-            L += [f'![{kind}]({os.path.relpath(p["pictures"][kind], here)})', '']
+    for kind in ('bev', 'image'):         # paths relative to the report
+        if kind in p['pictures'] and os.path.isfile(os.path.join(here, p['pictures'][kind])):
+            L += [f'![{kind}]({p["pictures"][kind]})', '']
     L += [f'How the synthetic scenes differ from this frame: each statistic on the real frame and over the first '
           f'{sc["frames"]} synthetic {sc["split"]} frames (median, 10th–90th percentile), camera field of view.', '']
     num = lambda v: '–' if v is None else (f'{v:.0f}' if abs(v) >= 100 else f'{v:.3g}')  # noqa: E731
