@@ -72,6 +72,7 @@ def table_recall(ctx):
 
 
 HEAD_KEYS = [('Car 3D mod', 'Car_3d/moderate_R40'), ('Car BEV mod', 'Car_bev/moderate_R40'),
+             ('Car 3D mod @0.5', 'Car_3d/moderate_R40_loose'),
              ('Ped 3D mod', 'Pedestrian_3d/moderate_R40'), ('Cyc 3D mod', 'Cyclist_3d/moderate_R40')]
 
 
@@ -80,12 +81,12 @@ def headline_cells(ctx, spec, name='final.json'):
 
 
 def table_ablation(ctx, rows):
-    header = ['variant', 'run'] + [f'{h} AP_R40' for h, _ in HEAD_KEYS] + ['recall @ 0.7', 'seeds']
+    header = ['variant', 'run'] + [f'{h} AP_R40' for h, _ in HEAD_KEYS] + ['recall @ 0.5', 'recall @ 0.7', 'seeds']
     out = []
     for label, spec in rows:
         n = len(per_seed(ctx, spec, lambda d: d.get('it')))
         out.append([label, f'`{spec.name}`'] + headline_cells(ctx, spec) +
-                   [stat(per_seed(ctx, spec, metric('recall/rcnn_0.7')), 100), n])
+                   [stat(per_seed(ctx, spec, metric(f'recall/rcnn_{t}')), 100) for t in ('0.5', '0.7')] + [n])
     return md_table(header, out)
 
 
@@ -234,9 +235,10 @@ def write_report(ctx, specs):
     L += ['## Learning curves', '']
     if plotted:
         L += [f'![learning curves]({os.path.basename(ctx.curves_png)})', '',
-              f'{HEADLINE} and the 3-class mean (3D AP_R40 moderate) on the first {ctx.scale.curve_val_frames} val '
-              f'frames against optimizer steps and training minutes (wall time of the training calls), one line '
-              f'per main run.', '']
+              f'Car 3D AP_R40 moderate at IoU 0.7 and 0.5, and the 3-class mean (3D AP_R40 moderate, strict IoU), on '
+              f'the first {ctx.scale.curve_val_frames} val frames against optimizer steps and training minutes (wall '
+              f'time of the training calls), one line per main run. The one-cycle schedule of each run ends at its '
+              f'last step, so a curve point is a checkpoint of that schedule, not the end of a shorter one.', '']
         L += curve_rows(ctx) + ['']
     else:
         L += ['No checkpoints evaluated yet.', '']
@@ -265,6 +267,13 @@ def mean_ap(m):
     return None if any(v is None for v in vals) else float(np.mean(vals))
 
 
+CURVES = [   # (axis label, metric of a curve point)
+    ('Car 3D AP_R40 mod (IoU 0.7)', lambda m: m.get(HEADLINE)),
+    ('Car 3D AP_R40 mod (IoU 0.5)', lambda m: m.get(HEADLINE + '_loose')),
+    ('mean 3D AP_R40 mod (3 classes)', lambda m: mean_ap(m)),
+]
+
+
 def plot_curves(ctx):
     """Learning-curve PNG (AP vs steps and vs minutes); False when there is nothing to plot."""
     from pdmssd.vis.common import new_figure, save_png
@@ -272,18 +281,18 @@ def plot_curves(ctx):
     series = [x for x in series if x[2]]
     if not series:
         return False
-    fig = new_figure(1200, 800)
-    axes = fig.subplots(2, 2)
+    fig = new_figure(1200, 1150)
+    axes = fig.subplots(len(CURVES), 2)
     colours = {'ia_ssd': '#1f77b4', 'pdm_a': '#ff7f0e', 'pdm_j': '#2ca02c'}
     for spec, seed, pts in series:
         style = dict(color=colours.get(spec.name), marker='o', linestyle='-' if seed == ctx.scale.seeds[0] else '--',
                      label=f'{spec.label} seed {seed}')
-        for row, get in enumerate((lambda m: m.get(HEADLINE), mean_ap)):
+        for row, (_, get) in enumerate(CURVES):
             xs = [(p[0], p[1], get(p[2])) for p in pts]
             axes[row][0].plot([x[0] for x in xs], [x[2] for x in xs], **style)
             timed = [x for x in xs if x[1] is not None]
             axes[row][1].plot([x[1] for x in timed], [x[2] for x in timed], **style)
-    for row, name in enumerate(('Car 3D AP_R40 moderate', 'mean 3D AP_R40 moderate (3 classes)')):
+    for row, (name, _) in enumerate(CURVES):
         for col, xl in enumerate(('optimizer steps', 'training minutes')):
             ax = axes[row][col]
             ax.set_xlabel(xl)
@@ -302,8 +311,8 @@ def curve_rows(ctx):
     for spec in MAIN:
         for seed in ctx.scale.seeds:
             for it, minutes, m in curve(ctx, spec, seed):
-                rows.append([spec.label, seed, it, fmt1(minutes), fmt1(m.get(HEADLINE)), fmt1(mean_ap(m))])
-    return md_table(['model', 'seed', 'step', 'minutes', 'Car 3D AP_R40 mod', 'mean 3D AP_R40 mod'], rows)
+                rows.append([spec.label, seed, it, fmt1(minutes)] + [fmt1(get(m)) for _, get in CURVES])
+    return md_table(['model', 'seed', 'step', 'minutes'] + [name for name, _ in CURVES], rows)
 
 
 

@@ -441,7 +441,7 @@ def report(args, inf, batch, sizes, train, stages, profiles=None):
         L.append('')
     if batch:
         bs = args.batch
-        L += [f'## Batch and threads (inference path)', '',
+        L += ['## Batch and threads (inference path)', '',
               f'| config | threads | batch 1 ms | batch 1 frames/s | batch {bs} frames/s |', '|---|---|---|---|---|']
         for r in batch:
             L.append(f'| {r["config"]} | {r["threads"]} | {r["b1_ms"]:.0f} | {r["b1_fps"]:.2f} | {r["bn_fps"]:.2f} |')
