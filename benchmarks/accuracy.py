@@ -71,7 +71,7 @@ class Scale:
 
 
 FULL = Scale('full', train_frames=1200, val_frames=300, curve_val_frames=100, steps=1200, seeds=(0, 1),
-             ablation_seeds=2, curve_points=6, lidar_columns=2048, ablation_values=None, latency_frames=5,
+             ablation_seeds=1, curve_points=6, lidar_columns=2048, ablation_values=None, latency_frames=5,
              latency_repeats=5)
 QUICK = Scale('quick', train_frames=6, val_frames=3, curve_val_frames=3, steps=4, seeds=(0,), ablation_seeds=1,
               curve_points=2, lidar_columns=1024, ablation_values=1, latency_frames=1, latency_repeats=2)
@@ -140,8 +140,11 @@ def ablation_rows(scale):
     return tables
 
 
-def all_specs(scale):
-    """Main specs first, then every ablation spec that is not a main run."""
+def all_specs(scale, models=None):
+    """Main specs first, then every ablation spec that is not a main run; ``models``: only these main specs (by
+    name) and no ablations."""
+    if models:
+        return [s for s in MAIN if s.name in models]
     specs = list(MAIN)
     for rows in ablation_rows(scale).values():
         specs += [s for _, s in rows if s not in specs]
@@ -209,11 +212,12 @@ def make_ctx(args):
     data_tag = f'synthetic_{scale.train_frames}t_{scale.val_frames}v_seed{scale.data_seed}_{scale.lidar_columns}col'
     work = os.path.join(out, f'{scale.name}_{scale.train_frames}f_{scale.steps}steps')
     to_docs = args.write_docs or not args.quick
-    report_dir = os.path.join(REPO, 'docs') if to_docs else work
+    report = args.report or os.path.join(os.path.join(REPO, 'docs') if to_docs else work, 'results.md')
     budget = args.budget_minutes if args.budget_minutes is not None else float('inf')
     batch = int(spec_cfg(MAIN[0]).OPTIMIZATION.BATCH_SIZE_PER_GPU)   # the CPU configs' (one for all: the recipe)
-    return Ctx(args, scale, out, os.path.join(out, 'data', data_tag), work, os.path.join(report_dir, 'results.md'),
-               os.path.join(report_dir, 'results_curves.png'), time.time() + budget * 60.0, batch)
+    stem = os.path.splitext(os.path.abspath(report))[0]
+    return Ctx(args, scale, out, os.path.join(out, 'data', data_tag), work, stem + '.md', stem + '_curves.png',
+               time.time() + budget * 60.0, batch)
 
 
 # ------------------------------------------------------------------------------------------------ json cache
@@ -629,7 +633,7 @@ def update_sim_to_real(ctx):
     t0 = time.time()
     with quiet(os.path.join(ctx.work, 'results', 'sim_to_real_log.txt')):
         probe = sim_to_real.probe(checkpoints(ctx, spec, seed)[ctx.total_steps],
-                                  os.path.join(os.path.dirname(ctx.report), 'results_real'), cfg_file=spec.cfg_file,
+                                  os.path.splitext(ctx.report)[0] + '_real', cfg_file=spec.cfg_file,
                                   set_list=recipe_sets() + list(spec.sets))
     here = os.path.dirname(ctx.report)
     probe['pictures'] = {k: os.path.relpath(v, here) for k, v in probe['pictures'].items()}   # next to the report
@@ -817,6 +821,10 @@ def parse_args(argv=None):
     p.add_argument('--jobs', type=int, default=1, help='runs trained at the same time (worker processes sharing '
                    'the CPU threads); minutes in the curves are then those of a shared machine')
     p.add_argument('--report-only', action='store_true', help='only rewrite the report from the cached results')
+    p.add_argument('--models', nargs='+', choices=[s.name for s in MAIN], default=None,
+                   help='train and evaluate only these main models, no ablations (e.g. a longer run with --steps)')
+    p.add_argument('--report', default=None, help='the report file (default docs/results.md; the learning curves and '
+                   'the sim-to-real pictures go next to it as <name>_curves.png and <name>_real/)')
     args = p.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
     return args
@@ -828,7 +836,7 @@ def main(argv=None):
     t0 = time.time()
     ctx = make_ctx(args)
     ctx.cache['t0'] = t0
-    specs = all_specs(ctx.scale)
+    specs = all_specs(ctx.scale, args.models)
     check_same_recipe(specs)
     order = work_order(ctx, specs)
     done, total, lines, left = progress(ctx, specs)

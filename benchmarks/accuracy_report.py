@@ -211,7 +211,7 @@ def write_report(ctx, specs):
     L += table_ap(ctx) + ['']
     L += ['## Table 4: recall', '', 'Fraction of the GT boxes (3 classes, every difficulty) matched by a final '
           'detection at 3D IoU 0.5 / 0.7, in %.', ''] + table_recall(ctx) + ['']
-    for table, rows in ablation_rows(ctx.scale).items():
+    for table, rows in (ablation_rows(ctx.scale).items() if any(s.group != 'main' for s in specs) else ()):
         L += [f'## {ABLATION_TITLES[table]}', ''] + table_ablation(ctx, rows) + ['']
     L += ['## 3D NMS threshold', '', 'The same trained models evaluated at both thresholds (no retraining).', '']
     L += table_nms(ctx) + ['']
