@@ -66,12 +66,22 @@ def test_statistics_format():
 def test_work_order_main_models_first_and_ablation_seeds():
     ctx = acc.make_ctx(acc.parse_args(['--out', '/tmp/unused']))
     order = [ctx.run_id(s, k) for s, k in acc.work_order(ctx, acc.all_specs(ctx.scale))]
-    assert order[:6] == ['ia_ssd_seed0', 'pdm_a_seed0', 'pdm_j_seed0', 'ia_ssd_seed1', 'pdm_a_seed1', 'pdm_j_seed1']
-    assert len(order) == 14 and order[6:10] == ['pdm_j_sh_degree_2_seed0', 'pdm_j_sh_degree_4_seed0',
-                                                'pdm_j_fusion_straight_seed0', 'pdm_j_loss_fixed_seed0']
-    one = acc.make_ctx(acc.parse_args(['--out', '/tmp/unused', '--ablation-seeds', '1']))
-    assert len(acc.work_order(one, acc.all_specs(one.scale))) == 10
-    assert one.work == ctx.work          # more ablation seeds add runs to the same folder
+    assert order == ['ia_ssd_seed0', 'pdm_a_seed0', 'pdm_j_seed0', 'ia_ssd_seed1', 'pdm_a_seed1', 'pdm_j_seed1',
+                     'pdm_j_sh_degree_2_seed0', 'pdm_j_sh_degree_4_seed0', 'pdm_j_fusion_straight_seed0',
+                     'pdm_j_loss_fixed_seed0']
+    two = acc.make_ctx(acc.parse_args(['--out', '/tmp/unused', '--ablation-seeds', '2']))
+    assert len(acc.work_order(two, acc.all_specs(two.scale))) == 14
+    assert two.work == ctx.work          # more ablation seeds add runs to the same folder
+
+
+def test_models_and_report_for_a_longer_run(tmp_path):
+    args = acc.parse_args(['--out', str(tmp_path), '--steps', '3000', '--seeds', '0', '--models', 'pdm_a', 'ia_ssd',
+                           '--report', str(tmp_path / 'long.md')])
+    ctx = acc.make_ctx(args)
+    specs = acc.all_specs(ctx.scale, args.models)
+    assert [ctx.run_id(s, k) for s, k in acc.work_order(ctx, specs)] == ['ia_ssd_seed0', 'pdm_a_seed0']
+    assert ctx.total_steps == 3000 and ctx.work.endswith('full_1200f_3000steps')
+    assert ctx.report == str(tmp_path / 'long.md') and ctx.curves_png == str(tmp_path / 'long_curves.png')
 
 
 def _run(out, *extra, timeout=600):
