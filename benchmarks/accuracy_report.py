@@ -221,7 +221,8 @@ def write_report(ctx, specs):
           f'{ctx.scale.latency_frames} val frame(s), runs interleaved, {note}.', ''] + cost + ['']
     L += ['## Sparse objects: AP and recall by LiDAR points in the box', '',
           'Moderate GT, strict IoU, AP_R40 and recall (in %) per bin (docs/evaluation.md, breakdown semantics); '
-          'every detection carries its own point count, so false positives fall in their own bin.', '']
+          'every detection carries its own point count, so false positives fall in their own bin. A bin with '
+          'n < 41 GT cannot score above (n − 1)/40 × 100 (the AP_R40 ceiling, docs/evaluation.md).', '']
     L += table_breakdown(ctx, 'pts') + [''] + sparse_difference(ctx) + ['']
     L += ['## AP and recall by distance', '', 'Camera BEV range of the box, metres.', '']
     L += table_breakdown(ctx, 'dist') + ['']
