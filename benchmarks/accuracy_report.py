@@ -8,8 +8,9 @@ import os
 import numpy as np
 
 from accuracy import (ABLATION_TITLES, CLASSES, DIFFS, DISTANCE_CUTS, HEADLINE, MAIN, NMS_KEY, NMS_VALUES,
-                      POINT_CUTS, REACH_RADIUS, ablation_rows, ceiling, cfg_get, git_commit, minutes_at, progress,
+                      POINT_CUTS, REACH_RADIUS, ablation_rows, cfg_get, git_commit, minutes_at, progress,
                       read_json, recipe_sets, spec_cfg, train_record)
+from accuracy_eval import ceiling
 
 
 # ------------------------------------------------------------------------------------------------ statistics
