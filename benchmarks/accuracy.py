@@ -17,7 +17,6 @@ import json
 import math
 import os
 import re
-import subprocess
 import sys
 import time
 import warnings
@@ -30,7 +29,7 @@ REPO = os.path.dirname(BENCH)
 sys.path.insert(0, REPO)
 sys.path.insert(0, BENCH)
 
-from overfit_ap import load_tool  # noqa: E402
+from overfit_ap import git_commit, load_tool  # noqa: E402
 
 CFG_DIR = os.path.join(REPO, 'cfgs', 'kitti_models')
 CLASSES = ('Car', 'Pedestrian', 'Cyclist')
@@ -422,17 +421,6 @@ def progress(ctx, specs):
             rate = float(np.mean(rates[spec.name])) if spec.name in rates else fallback
             left_min += (ctx.total_steps - min(it, ctx.total_steps)) * rate
     return done, n_runs, lines, left_min
-
-
-def git_commit():
-    try:
-        sha = subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], cwd=REPO, capture_output=True, text=True,
-                             timeout=10).stdout.strip()
-        dirty = subprocess.run(['git', 'status', '--porcelain', '--untracked-files=no'], cwd=REPO,
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-        return (sha or 'unknown') + (' (with uncommitted changes)' if dirty else '')
-    except (OSError, subprocess.SubprocessError):
-        return 'unknown'
 
 
 # ------------------------------------------------------------------------------------------------ main

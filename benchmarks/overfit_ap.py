@@ -27,6 +27,7 @@ import copy
 import importlib.util
 import json
 import os
+import subprocess
 import sys
 import time
 
@@ -199,16 +200,26 @@ def print_table(rows):
     print('\n' + '\n'.join(table_lines(rows)))
 
 
+def git_commit():
+    """Short HEAD commit of the repository, marked when tracked files have uncommitted changes."""
+    try:
+        sha = subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], cwd=REPO, capture_output=True, text=True,
+                             timeout=10).stdout.strip()
+        dirty = subprocess.run(['git', 'status', '--porcelain', '--untracked-files=no'], cwd=REPO,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return (sha or 'unknown') + (' (with uncommitted changes)' if dirty else '')
+    except (OSError, subprocess.SubprocessError):
+        return 'unknown'
+
+
 def write_report(path, rows, argv):
     """Append this invocation's rows to ``path`` (kept as JSON next to it) and rewrite the markdown table, with
     command, commit and machine of every invocation; nothing in that file is written by hand."""
     import datetime
-    import subprocess
     import torch
     store = os.path.splitext(path)[0] + '.json'
     runs = json.load(open(store)) if os.path.isfile(store) else []
-    commit = subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], cwd=REPO, capture_output=True,
-                            text=True).stdout.strip() or 'unknown'
+    commit = git_commit()
     runs.append({'command': 'python benchmarks/overfit_ap.py ' + ' '.join(argv), 'commit': commit,
                  'when': datetime.datetime.now().isoformat(timespec='minutes'),
                  'machine': f'{os.cpu_count()} CPUs, torch {torch.__version__}, '
