@@ -267,19 +267,39 @@ def train_points(cfg):
     return 16384
 
 
-def train_stepper(name, n_points, batch_size, layout):
-    """One training step (forward + backward + AdamW) of config ``name`` on ``layout``."""
+TRAIN_VARIANTS = ('reference', 'default', 'rows')
+
+
+def train_stepper(name, n_points, batch_size, variant):
+    """One training step (forward + backward + the config's optimizer) of config ``name``.
+
+    ``variant``: 'reference' = channels-first MLPs and the optimizer updating one parameter at a time (the code
+    before the speed work); 'default' = what training runs by default (channels first, multi-tensor optimizer:
+    bitwise the reference); 'rows' = the rows layout (``PDMSSD_MLP_LAYOUT=rows``) with the multi-tensor optimizer.
+    """
+    from pdmssd.train.optimization import build_optimizer
     model, cfg, n_feat = build(name)
     model.train()
     batch = make_batch(n_points, batch_size, n_feat, with_boxes=True)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    opt = build_optimizer(model, cfg.OPTIMIZATION)
+    if variant == 'reference':
+        for group in opt.param_groups:
+            group['foreach'] = False
+    layout = 'rows' if variant == 'rows' else 'channels_first'
 
     def step():
         with pointwise.use_layout(layout):
             ret, _, _ = model(copy.copy(batch))
             opt.zero_grad(set_to_none=True)
             ret['loss'].backward()
-            opt.step()
+            if variant == 'reference':
+                with torch.no_grad():   # the decoupled decay as a per-parameter loop, as before
+                    for group in opt.param_groups:
+                        for p in group['params'] if group.get('decoupled_wd') else ():
+                            p.mul_(1.0 - group['lr'] * group['decoupled_wd'])
+                torch.optim.Adam.step(opt) if isinstance(opt, torch.optim.Adam) else opt.step()
+            else:
+                opt.step()
     return step
 
 
@@ -342,17 +362,25 @@ def bench_sizes(configs, threads, sizes, repeats):
     return {name: {n: med[(name, n)] * 1e3 for n in sizes} for name in configs}
 
 
-def bench_train(configs, threads, batch_size, steps, quick_points=None):
-    torch.set_num_threads(threads)
-    fns, pts = {}, {}
-    for name in configs:
-        n = quick_points or train_points(load_config(cfg_path(name)))
-        pts[name] = n
-        for layout in ('channels_first', 'rows'):
-            fns[(name, layout)] = train_stepper(name, n, batch_size, layout)
-    med = interleaved(fns, steps)
-    return [dict(config=name, points=pts[name], ref_fps=batch_size / med[(name, 'channels_first')],
-                 new_fps=batch_size / med[(name, 'rows')]) for name in configs]
+def bench_train(configs, threads_list, batch_size, steps, quick_points=None):
+    """Training frames/s of every variant (:func:`train_stepper`), interleaved; the CPU-sized configs at every
+    thread count, the shipped ones at the largest only."""
+    rows = []
+    for threads in threads_list:
+        names = [c for c in configs if c in CPU_SIZED or threads == max(threads_list) or quick_points]
+        if not names:
+            continue
+        torch.set_num_threads(threads)
+        fns, pts = {}, {}
+        for name in names:
+            n = quick_points or train_points(load_config(cfg_path(name)))
+            pts[name] = n
+            for variant in TRAIN_VARIANTS:
+                fns[(name, variant)] = train_stepper(name, n, batch_size, variant)
+        med = interleaved(fns, steps)
+        rows += [dict(config=name, threads=threads, points=pts[name],
+                      **{f'{v}_fps': batch_size / med[(name, v)] for v in TRAIN_VARIANTS}) for name in names]
+    return rows
 
 
 def profile_ops(fn, top=12):
@@ -371,9 +399,9 @@ def bench_profiles(train_config, infer_config, threads, points, batch_size):
     """Where the time goes: one training step (default layout) and one fused inference forward."""
     torch.set_num_threads(threads)
     out = {}
-    for layout in ('channels_first', 'rows'):
-        out[f'train {train_config} ({layout})'] = profile_ops(train_stepper(
-            train_config, train_points(load_config(cfg_path(train_config))), batch_size, layout))
+    for variant in ('default', 'rows'):
+        out[f'train {train_config} ({variant})'] = profile_ops(train_stepper(
+            train_config, train_points(load_config(cfg_path(train_config))), batch_size, variant))
     model, cfg, n_feat = build(infer_config)
     out[f'inference {infer_config} (fused)'] = profile_ops(
         predictor(fuse_for_inference(model), make_batch(points, 1, n_feat), 'rows'))
@@ -454,14 +482,24 @@ def report(args, inf, batch, sizes, train, stages, profiles=None):
             L.append(f'| {name} | ' + ' | '.join(f'{d[n]:.0f}' for n in ns) + ' |')
         L.append('')
     if train:
-        L += [f'## Training step (forward + backward + AdamW), batch {args.train_batch}, {top} threads', '',
-              'Points per frame: the config\'s training NUM_POINTS. *reference* = channels-first shared MLPs, '
-              'what training runs by default (`PDMSSD_MLP_LAYOUT=auto`); *rows* = the rows layout, opt-in for '
-              'training with `PDMSSD_MLP_LAYOUT=rows` (same parameters, same maths, other float rounding).', '',
-              '| config | points | reference frames/s | rows frames/s | speed-up |', '|---|---|---|---|---|']
+        L += [f'## Training step (forward + backward + optimizer), batch {args.train_batch}', '',
+              'Points per frame: the config\'s training NUM_POINTS; optimizer: the config\'s (`adam_onecycle`). '
+              '*reference* = the code before the speed work: channels-first shared MLPs, the optimizer updating one '
+              'parameter at a time; *default* = what training runs by default: channels first, multi-tensor '
+              'optimizer (bitwise the same parameters as the reference); *rows* = the rows layout, opt-in for training '
+              'with `PDMSSD_MLP_LAYOUT=rows` (same parameters, same maths, other float rounding), multi-tensor '
+              'optimizer. The data pipeline is not in these numbers (`benchmarks/data_bench.py`).', '',
+              '| config | threads | points | reference frames/s | default frames/s | rows frames/s | default / ref | '
+              'rows / ref |', '|---|---|---|---|---|---|---|---|']
         for r in train:
-            L.append(f'| {r["config"]} | {r["points"]} | {r["ref_fps"]:.2f} | {r["new_fps"]:.2f} | '
-                     f'{r["new_fps"] / r["ref_fps"]:.2f}x |')
+            L.append(f'| {r["config"]} | {r["threads"]} | {r["points"]} | {r["reference_fps"]:.2f} | '
+                     f'{r["default_fps"]:.2f} | {r["rows_fps"]:.2f} | {r["default_fps"] / r["reference_fps"]:.2f}x | '
+                     f'{r["rows_fps"] / r["reference_fps"]:.2f}x |')
+        cpu = [r for r in train if r['config'] in CPU_SIZED]
+        if cpu:
+            met = ', '.join(f'{r["config"]} {r["threads"]} thr {r["rows_fps"] / r["reference_fps"]:.2f}x'
+                            for r in cpu)
+            L += ['', f'Target (CPU-sized configs train >= 1.5x faster than the reference): rows {met}']
         L.append('')
     for title, (ops_, total) in (profiles or {}).items():
         L += [f'## Profile: {title}, {top} threads ({total:.0f} ms of op time)', '',
@@ -510,10 +548,12 @@ def main(argv=None):
         stages[name] = stage_times(fuse_for_inference(model), make_batch(args.points, 1, n_feat), args.repeats)
     batch = bench_batch(configs, args.threads, args.points, args.repeats, args.batch)
     sizes = bench_sizes(configs, top, args.sizes, args.repeats)
-    train = bench_train(train_configs, top, args.train_batch, args.train_steps, quick_points) if train_configs else []
+    train = bench_train(train_configs, args.threads, args.train_batch, args.train_steps, quick_points) \
+        if train_configs else []
     for r in train:
-        print(f'  train {r["config"]:<14} {r["points"]} pts  reference {r["ref_fps"]:.2f} frames/s  rows '
-              f'{r["new_fps"]:.2f} frames/s  ({r["new_fps"] / r["ref_fps"]:.2f}x)')
+        print(f'  train {r["config"]:<14} {r["threads"]} thr {r["points"]} pts  reference {r["reference_fps"]:.2f} '
+              f'default {r["default_fps"]:.2f} ({r["default_fps"] / r["reference_fps"]:.2f}x)  rows '
+              f'{r["rows_fps"]:.2f} frames/s ({r["rows_fps"] / r["reference_fps"]:.2f}x)')
     cpu_sized = [c for c in train_configs if c in CPU_SIZED] or train_configs or configs
     profiles = {} if args.quick else bench_profiles(cpu_sized[0], configs[0], top, args.points, args.train_batch)
     args.load = (load_start, os.getloadavg()[0] if hasattr(os, 'getloadavg') else 0.0)

@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial import Delaunay
 
 from pdmssd.datasets.kitti import kitti_readers
-from pdmssd.datasets.kitti.calibration import Calibration
+from pdmssd.datasets.kitti.calibration import Calibration, _fov_candidates
 from pdmssd.datasets.kitti.kitti_infos import (create_kitti_infos, get_frame_info, get_kitti_obj_level,
                                                load_infos)
 from pdmssd.datasets.kitti.kitti_label import read_label
@@ -99,6 +99,40 @@ def test_fov_filter_count(frame):
     assert int(fov.sum()) == 17221
     uv, depth = calib.lidar_to_img(pts[~fov])
     assert np.all((uv[:, 0] >= 1241) | (uv[:, 1] >= 374) | (uv[:, 0] < 0) | (depth < 0))
+
+
+def _fov_all_points(calib, pts, shape):
+    """The FOV rule evaluated by the exact projection of every point (what fov_flag must equal)."""
+    uv, depth = calib.lidar_to_img(pts)
+    with np.errstate(invalid='ignore'):
+        return (uv[:, 0] >= 0) & (uv[:, 0] < shape[1]) & (uv[:, 1] >= 0) & (uv[:, 1] < shape[0]) & (depth >= 0)
+
+
+def test_fov_flag_equals_the_exact_rule_at_the_borders(frame):
+    """fov_flag projects exactly only the points its float32 pre-test cannot rule out: the mask must equal the
+    exact rule everywhere, including points within float rounding of the image border and of depth 0."""
+    calib, _, pts = frame
+    h, w = 375, 1242
+    rng = np.random.default_rng(0)
+    n = 4000
+    u = rng.choice([0.0, w, rng.uniform(0, w)], n) + rng.choice([0, 1e-9, -1e-9, 1e-4, -1e-4, 0.5, -0.5, -2], n)
+    v = rng.choice([0.0, h, rng.uniform(0, h)], n) + rng.choice([0, 1e-9, -1e-9, 1e-4, -1e-4, 0.5, -0.5, -2], n)
+    depth = rng.choice([1e-6, 1e-3, 0.1, 1.0, 5.0, 40.0, 79.9], n)
+    border = calib.rect_to_lidar(calib.img_to_rect(u, v, depth))
+    behind = border.copy()
+    behind[:, 0] = -np.abs(behind[:, 0]) + rng.uniform(-0.3, 0.3, n)           # around the camera plane
+    cloud = np.concatenate([pts[:, :3], border, behind, [[0, 0, 0]]]).astype(np.float32)
+    odd = np.array([[np.nan, 1, 1], [np.inf, 0, 0], [-np.inf, 0, 0], [1e9, 0, 0]], dtype=np.float32)
+    with np.errstate(invalid='ignore'):
+        for case in (cloud, cloud.astype(np.float64), np.concatenate([cloud, odd]), cloud[:0]):
+            expect = _fov_all_points(calib, case, (h, w))
+            got = calib.fov_flag(case, (h, w))
+            assert got.dtype == bool and got.shape == expect.shape
+            assert np.array_equal(got, expect)
+    in_fov = _fov_all_points(calib, cloud, (h, w))[len(pts):len(pts) + n]
+    assert 0.1 < in_fov.mean() < 0.9                                           # the border cases straddle it
+    pruned = ~_fov_candidates(cloud, h, w, calib)
+    assert pruned[len(pts) + n:len(pts) + 2 * n].mean() > 0.5                 # the pre-test does rule points out
 
 
 # ------------------------------------------------------------------ boxes

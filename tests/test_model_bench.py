@@ -13,11 +13,11 @@ def test_quick_run_writes_the_report(tmp_path):
     res = mb.main(['--quick', '--points', '1024', '--batch', '2', 'ia_ssd_cpu', '--out', str(out)])
     text = out.read_text()
     for heading in ('# Performance', '## Inference, batch 1', '## Batch and threads', '## Input size',
-                    '## Training step', 'Target (inference / floor'):
+                    '## Training step', 'Target (inference / floor', 'Target (CPU-sized configs'):
         assert heading in text, heading
     assert '- machine: ' in text and '- command: `python benchmarks/model_bench.py --quick' in text
     (row,) = res['inference']
     assert row['db'] is not None and row['db'] < 1e-3 and row['ds'] < 1e-4   # same predictions
     assert row['dense'] > row['executed'] > 0 and row['new_ms'] > 0 and row['rate'] > 0
     (train,) = res['train']
-    assert train['ref_fps'] > 0 and train['new_fps'] > 0
+    assert train['reference_fps'] > 0 and train['default_fps'] > 0 and train['rows_fps'] > 0

@@ -99,6 +99,45 @@ def test_decoupled_decay_then_adam_step_by_hand():
         torch.testing.assert_close(p1.detach(), expect, rtol=1e-6, atol=1e-9)
 
 
+class _LoopAdamDecoupledWD(torch.optim.Adam):
+    """Reference: the decoupled decay and Adam's update one parameter at a time (torch's single-tensor path)."""
+
+    @torch.no_grad()
+    def step(self, closure=None):
+        for group in self.param_groups:
+            for p in group['params']:
+                p.mul_(1.0 - group['lr'] * group['decoupled_wd'])
+        return super().step(closure)
+
+
+@pytest.mark.parametrize('name', ['adam_onecycle', 'adam', 'sgd'])
+def test_foreach_optimizers_are_bitwise_the_per_parameter_loop(name):
+    """build_optimizer's multi-tensor updates give exactly the parameters of the per-parameter loop (30 steps
+    of the schedule, BN and bias parameters, one parameter without a gradient)."""
+    def run(reference):
+        torch.manual_seed(0)
+        net = nn.Sequential(nn.Linear(5, 16), nn.BatchNorm1d(16), nn.ReLU(), nn.Linear(16, 3))
+        full = nn.ModuleList([net, nn.Linear(2, 2)])
+        cfg = opt_cfg(OPTIMIZER=name, LR_WARMUP=True)
+        opt = build_optimizer(full, cfg)
+        assert all(g['foreach'] for g in opt.param_groups)
+        if reference:
+            kw = {k: v for k, v in opt.defaults.items() if k != 'foreach'}
+            cls = _LoopAdamDecoupledWD if name == 'adam_onecycle' else type(opt)
+            opt = cls([{k: v for k, v in g.items() if k != 'foreach'} for g in opt.param_groups],
+                      **kw, foreach=False)
+        sch = build_scheduler(opt, cfg, 30)
+        data = torch.Generator().manual_seed(1)
+        for t in range(30):
+            sch.step(t)
+            opt.zero_grad(set_to_none=True)
+            net(torch.randn(8, 5, generator=data)).pow(2).sum().backward()
+            opt.step()
+        return [p.detach().clone() for p in full.parameters()]
+    for a, b in zip(run(False), run(True)):
+        assert torch.equal(a, b)
+
+
 def test_step_decay_and_warmup_values():
     cfg = opt_cfg(OPTIMIZER='adam', LR=0.002, DECAY_STEP_LIST=[2, 3], LR_DECAY=0.1, LR_CLIP=5e-5,
                   LR_WARMUP=True, WARMUP_EPOCH=1, DIV_FACTOR=10)

@@ -83,9 +83,7 @@ class AdamDecoupledWD(torch.optim.Adam):
         for group in self.param_groups:
             wd = group.get('decoupled_wd', 0.0)
             if wd:
-                factor = 1.0 - group['lr'] * wd
-                for p in group['params']:
-                    p.mul_(factor)
+                torch._foreach_mul_(group['params'], 1.0 - group['lr'] * wd)
         return super().step(closure)
 
 
@@ -103,7 +101,12 @@ def split_bn_params(model):
 
 
 def build_optimizer(model, optim_cfg, world_size=1):
-    """Optimizer for ``OPTIMIZATION.OPTIMIZER``; lr already scaled by :func:`scaled_lr`."""
+    """Optimizer for ``OPTIMIZATION.OPTIMIZER``; lr already scaled by :func:`scaled_lr`.
+
+    All three use torch's multi-tensor ("foreach") update, also on CPU, where torch would otherwise loop over
+    the parameters in Python: on CPU the foreach ops run the same per-tensor kernels, so the parameters are
+    bitwise those of the loop (tests/test_train_optimization.py), and a CPU-sized model's step is ~1.5x faster.
+    """
     lr = scaled_lr(optim_cfg, world_size)
     name = optim_cfg.OPTIMIZER
     if name == 'adam_onecycle':
@@ -112,13 +115,13 @@ def build_optimizer(model, optim_cfg, world_size=1):
         groups = [{'params': g, 'decoupled_wd': wd} for g in (normal, bn) if g]
         moms = list(optim_cfg.MOMS)
         # lr / beta1 here are overwritten by the OneCycle schedule at step 0.
-        return AdamDecoupledWD(groups, lr=lr, betas=(moms[0], 0.99), eps=1e-8, weight_decay=0.0)
+        return AdamDecoupledWD(groups, lr=lr, betas=(moms[0], 0.99), eps=1e-8, weight_decay=0.0, foreach=True)
     params = [p for p in model.parameters() if p.requires_grad]
     if name == 'adam':
-        return torch.optim.Adam(params, lr=lr, weight_decay=float(optim_cfg.WEIGHT_DECAY))
+        return torch.optim.Adam(params, lr=lr, weight_decay=float(optim_cfg.WEIGHT_DECAY), foreach=True)
     if name == 'sgd':
         return torch.optim.SGD(params, lr=lr, weight_decay=float(optim_cfg.WEIGHT_DECAY),
-                               momentum=float(optim_cfg.MOMENTUM))
+                               momentum=float(optim_cfg.MOMENTUM), foreach=True)
     raise ValueError(f'OPTIMIZATION.OPTIMIZER: unknown optimizer {name!r}')
 
 

@@ -152,11 +152,18 @@ def points_in_boxes_mask(points, boxes, margin=0.01):
         return out
     xyz = np.asarray(p[:, :3], dtype=np.float64)
     bb = np.asarray(b[:, :7], dtype=np.float64)
-    # per box: a cheap axis-aligned pre-filter (half diagonal + margin), then the exact test on the few candidates
+    # per box: a cheap axis-aligned pre-filter (half diagonal + margin), then the exact test on the few candidates;
+    # the points sorted by x once, each box scans only its x window (slightly wider than the pre-filter's)
     reach = np.hypot(bb[:, 3] / 2 + margin, bb[:, 4] / 2 + margin) + 1e-6
+    order = np.argsort(xyz[:, 0], kind='stable')
+    xs = xyz[order, 0]
+    lo = np.searchsorted(xs, bb[:, 0] - reach - 1e-6, side='left')
+    hi = np.searchsorted(xs, bb[:, 0] + reach + 1e-6, side='right')
     for i, box in enumerate(bb):
-        cand = np.flatnonzero((np.abs(xyz[:, 0] - box[0]) <= reach[i]) & (np.abs(xyz[:, 1] - box[1]) <= reach[i])
-                              & (np.abs(xyz[:, 2] - box[2]) <= box[5] / 2))
+        win = order[lo[i]:hi[i]]
+        sub = xyz[win]
+        cand = win[(np.abs(sub[:, 0] - box[0]) <= reach[i]) & (np.abs(sub[:, 1] - box[1]) <= reach[i])
+                   & (np.abs(sub[:, 2] - box[2]) <= box[5] / 2)]
         if len(cand) == 0:
             continue
         d = xyz[cand] - box[:3]
@@ -230,23 +237,23 @@ def boxes_bev_overlap(boxes_a, boxes_b, eps=1e-9):
     b = check_boxes(boxes_b, 'boxes_bev_overlap(b)')
     if len(a) == 0 or len(b) == 0:
         return np.zeros((len(a), len(b)), dtype=bool)
-    # bottom-face corners in BEV (float64 in, so no cast back to float32)
-    ca = boxes3d_to_corners3d(np.asarray(a[:, :7], np.float64))[:, :4, :2]          # (N,4,2)
-    cb = boxes3d_to_corners3d(np.asarray(b[:, :7], np.float64))[:, :4, :2]          # (M,4,2)
-    ha, hb = np.asarray(a[:, 6], np.float64), np.asarray(b[:, 6], np.float64)
-    axes_a = np.stack([np.stack([np.cos(ha), np.sin(ha)], 1), np.stack([-np.sin(ha), np.cos(ha)], 1)], 1)
-    axes_b = np.stack([np.stack([np.cos(hb), np.sin(hb)], 1), np.stack([-np.sin(hb), np.cos(hb)], 1)], 1)
-    n, m = len(a), len(b)
-    separated = np.zeros((n, m), dtype=bool)
-    for axes, per_a in ((axes_a, True), (axes_b, False)):
-        for k in range(2):
-            ax = axes[:, k]                                                        # (N,2) or (M,2)
-            if per_a:
-                pa = np.einsum('ncd,nd->nc', ca, ax)[:, None, :]                   # (N,1,4)
-                pb = np.einsum('mcd,nd->nmc', cb, ax)                              # (N,M,4)
-            else:
-                pa = np.einsum('ncd,md->nmc', ca, ax)                              # (N,M,4)
-                pb = np.einsum('mcd,md->mc', cb, ax)[None, :, :]                   # (1,M,4)
-            sep = (pa.max(-1) <= pb.min(-1) + eps) | (pb.max(-1) <= pa.min(-1) + eps)
-            separated |= sep
-    return ~separated
+    a64, b64 = np.asarray(a[:, :7], np.float64), np.asarray(b[:, :7], np.float64)
+    # Rectangles whose circumscribed circles are apart cannot overlap: only the few near pairs (a sampler
+    # draw against a scene) take the exact test.
+    ra, rb = np.hypot(a64[:, 3], a64[:, 4]) / 2, np.hypot(b64[:, 3], b64[:, 4]) / 2
+    dist = np.hypot(a64[:, None, 0] - b64[None, :, 0], a64[:, None, 1] - b64[None, :, 1])
+    ia, ib = np.nonzero(~(dist > ra[:, None] + rb[None, :] + 1e-6))                # NaN stays a candidate
+    overlap = np.zeros((len(a), len(b)), dtype=bool)
+    if len(ia) == 0:
+        return overlap
+    # bottom-face corners in BEV (float64 in, so no cast back to float32), pair by pair
+    ca = boxes3d_to_corners3d(a64)[:, :4, :2][ia]                                   # (P,4,2)
+    cb = boxes3d_to_corners3d(b64)[:, :4, :2][ib]                                   # (P,4,2)
+    separated = np.zeros(len(ia), dtype=bool)
+    for h in (a64[ia, 6], b64[ib, 6]):
+        for ax in (np.stack([np.cos(h), np.sin(h)], 1), np.stack([-np.sin(h), np.cos(h)], 1)):   # (P,2)
+            pa = np.einsum('pcd,pd->pc', ca, ax)
+            pb = np.einsum('pcd,pd->pc', cb, ax)
+            separated |= (pa.max(-1) <= pb.min(-1) + eps) | (pb.max(-1) <= pa.min(-1) + eps)
+    overlap[ia, ib] = ~separated
+    return overlap

@@ -92,10 +92,11 @@ def filter_nonfinite_points(points, source, policy='drop'):
     """
     if policy not in NONFINITE_POLICIES:
         raise ValueError(f'non-finite point policy must be one of {NONFINITE_POLICIES}, got {policy!r}')
-    finite = np.isfinite(points).all(axis=1)
-    bad = int((~finite).sum())
-    if bad == 0:
+    finite = np.isfinite(points)
+    if finite.all():   # the common case: one flat pass (a per-row reduction over few columns is ~20x slower)
         return points
+    finite = finite.all(axis=1)
+    bad = int((~finite).sum())
     if policy == 'error':
         raise PointFileError(f'{source}: {bad} of {len(points)} points contain NaN/inf '
                              f'(first bad row {int(np.flatnonzero(~finite)[0])})')
@@ -115,6 +116,9 @@ def check_points_plausible(points, source, num_features, dtype='float32'):
     # element counts (no per-row reductions: those cost more than reading the file); NaN compares False
     n = len(points)
     xyz = points[:, :3]
+    lo, hi = xyz.min(), xyz.max()   # NaN propagates, so a clean cloud passes with two reductions and no copies
+    if -MAX_ABS_COORD <= lo and hi <= MAX_ABS_COORD and (num_features < 4 or points[:, 3].min() >= 0):
+        return points
     huge = np.count_nonzero(np.abs(xyz) > MAX_ABS_COORD) / (3 * n)
     nonfinite = 1 - np.count_nonzero(np.isfinite(xyz)) / (3 * n)
     hint = (f'check the layout: this reader took {num_features} {dtype} values per point (pass num_features / '

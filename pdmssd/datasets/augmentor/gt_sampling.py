@@ -62,6 +62,8 @@ class DataBaseSampler:
         'REMOVE_EXTRA_WIDTH': Key([0.0, 0.0, 0.0], 'enlargement (dx, dy, dz) of pasted boxes for removing scene points'),
         'LIMIT_WHOLE_SCENE': Key(True, 'sample n minus the number of same-class GT already in the scene'),
         'USE_ROAD_PLANE': Key(False, 'put pasted boxes on the road plane (needs planes/*.txt and calib)'),
+        'POINT_CACHE_MB': Key(256, 'database points kept in memory after their first read, per process '
+                                   '(0: read the file at every draw)'),
     }
 
     def __init__(self, cfg, root_path=None, class_names=None, logger=None, **kwargs):
@@ -75,6 +77,10 @@ class DataBaseSampler:
         self.use_road_plane = bool(cfg['USE_ROAD_PLANE'])
         self.limit_whole_scene = bool(cfg['LIMIT_WHOLE_SCENE'])
         self.extra_width = np.asarray(cfg['REMOVE_EXTRA_WIDTH'], dtype=np.float32)
+        # Every frame pastes tens of objects; reading and checking their small files cost about as much as the
+        # scene itself. Cached arrays are read-only (the paste copies them), so the cache cannot change a draw.
+        self._cache, self._cache_bytes = {}, 0
+        self._cache_limit = int(float(cfg['POINT_CACHE_MB']) * 2 ** 20)
         # False: OpenPCDet's per-class permutation walked across frames (state of this worker's copy).
         # True (set by DatasetTemplate.set_sample_seed): each frame draws an independent subset, so a
         # frame's augmentation depends only on its seed (worker count / resume invariant).
@@ -125,7 +131,11 @@ class DataBaseSampler:
         return [entries[i] for i in sel]
 
     def _load_points(self, entry):
+        """(n, NUM_POINT_FEATURES) read-only points of one database object (from the cache when present)."""
         path = os.path.join(self.root_path, entry['path'])
+        pts = self._cache.get(path)
+        if pts is not None:
+            return pts
         try:
             pts = read_points_bin(path, self.num_point_features)
         except (FileNotFoundError, ValueError) as err:   # name the sampler and its key
@@ -133,6 +143,10 @@ class DataBaseSampler:
         if len(pts) != int(entry['num_points_in_gt']):
             raise ValueError(f'gt_sampling: {path} holds {len(pts)} points but its dbinfo says '
                              f"{entry['num_points_in_gt']}; the database is stale, rebuild it")
+        pts.flags.writeable = False
+        if self._cache_bytes + pts.nbytes <= self._cache_limit:
+            self._cache[path] = pts
+            self._cache_bytes += pts.nbytes
         return pts
 
     def _put_on_road_plane(self, boxes, plane, calib):

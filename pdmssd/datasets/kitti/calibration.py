@@ -205,8 +205,55 @@ class Calibration:
 
 
 def get_fov_flag(pts_lidar, img_shape, calib):
-    """See :meth:`Calibration.fov_flag`. Points with NaN coordinates are outside."""
-    uv, depth = calib.lidar_to_img(pts_lidar)
+    """See :meth:`Calibration.fov_flag`. Points with NaN coordinates are outside.
+
+    Only the points a cheap float32 test cannot rule out (:func:`_fov_candidates`, about 1.1x the points in the
+    image) go through the exact projection; the mask is the one the exact projection of every point gives."""
+    p = _as_points(pts_lidar, 'fov_flag')
     h, w = int(img_shape[0]), int(img_shape[1])
+    idx = np.flatnonzero(_fov_candidates(p, h, w, calib))
+    uv, depth = calib.lidar_to_img(p[idx])
+    flag = np.zeros(len(p), dtype=bool)
     with np.errstate(invalid='ignore'):
-        return ((uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h) & (depth >= 0))
+        flag[idx] = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h) & (depth >= 0)
+    return flag
+
+
+# Margin of the candidate test: a point is ruled out only if it lies this many pixels outside the image (or at a
+# negative depth) by more than FOV_TOL times an upper bound of the magnitudes summed in its projection. float32
+# rounding of that sum is below 3e-7 of the bound, so 1e-4 leaves a factor of about 300.
+FOV_MARGIN_PX = 1.0
+FOV_TOL = 1e-4
+
+
+def _fov_candidates(p, h, w, calib):
+    """(N,) bool superset of the image_2 field of view of LiDAR points p (N, 3), from one float32 product.
+
+    With rect coordinates r = L [p; 1] and q = P2 [r; 1], the exact test is depth = P2[2, :3] r >= 0 and, for
+    r_z > 0, -m <= q_u / r_z < W + m (same for v): each is the sign of a linear function of p, e.g.
+    q_u - (W + m) r_z. Those are evaluated in float32; a point is dropped only where a sign is certain."""
+    if len(p) == 0:
+        return np.zeros(0, dtype=bool)
+    L = calib._lidar_to_rect[:3]                                   # (3, 4): r = L [p; 1]
+    P = np.vstack([calib.P2, np.zeros((1, 4))])                    # rows u w, v w, w, and r_z
+    P[3, 2] = 1.0
+    m = FOV_MARGIN_PX
+    # rows of F (over [r; 1]): depth, r_z, q_u + m r_z, q_u - (W + m) r_z, q_v + m r_z, q_v - (H + m) r_z
+    G = np.stack([P[2] - np.array([0, 0, 0, P[2, 3]]), P[3], P[0] + m * P[3], P[0] - (w + m) * P[3],
+                  P[1] + m * P[3], P[1] - (h + m) * P[3]])          # (6, 4)
+    F = G[:, :3] @ L                                                # (6, 4) over [p; 1]
+    F[:, 3] += G[:, 3]
+    p32 = np.asarray(p, dtype=np.float32)
+    with np.errstate(invalid='ignore'):
+        pmax = float(np.abs(p32).max())                             # NaN/inf: bound NaN/inf, nothing dropped
+    bound = np.abs(G[:, :3]) @ (np.abs(L[:, :3]).sum(axis=1) * pmax + np.abs(L[:, 3])) + np.abs(G[:, 3]) \
+        + np.abs(F[:, :3]).sum(axis=1) * pmax + np.abs(F[:, 3])
+    tol = FOV_TOL * bound
+    f = F[:, :3].astype(np.float32) @ p32.T                         # (6, N): contiguous rows for the tests
+    c = (F[:, 3] - tol).astype(np.float32)                          # f + c > 0: surely positive
+    d = (F[:, 3] + tol).astype(np.float32)                          # f + d < 0: surely negative
+    with np.errstate(invalid='ignore'):
+        sure_out = f[0] < -d[0]                                     # depth < 0
+        front = f[1] > -c[1]                                        # r_z > 0: the image tests are sign tests
+        sure_out |= front & ((f[2] < -d[2]) | (f[3] > -c[3]) | (f[4] < -d[4]) | (f[5] > -c[5]))
+    return ~sure_out

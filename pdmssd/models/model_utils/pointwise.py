@@ -194,10 +194,13 @@ def conv2d_stack(seq, x):
 def neighbour_max(rows, k):
     """Max-pool over groups of ``k`` consecutive rows: (L*k, C) -> (L, C).
 
-    ``amax`` reduces contiguous memory; its gradient is shared equally among tied maxima (in exact arithmetic
-    the same weight gradient as routing it to one of them, because tied rows of a ball are copies of the same
-    neighbour)."""
-    return rows.view(-1, k, rows.shape[-1]).amax(dim=1)
+    Without autograd ``amax`` (no indices); with it ``max`` with indices, whose backward is one scatter, where
+    ``amax``'s backward compares, counts and divides over all L*k rows (about 1.4x slower forward + backward).
+    The gradient goes to one of tied maxima, as in the channels-first ``max(dim=-1)``."""
+    grouped = rows.view(-1, k, rows.shape[-1])
+    if torch.is_grad_enabled() and rows.requires_grad:
+        return grouped.max(dim=1)[0]
+    return grouped.amax(dim=1)
 
 
 def channels_first_to_rows(t):
