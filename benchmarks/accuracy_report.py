@@ -168,6 +168,38 @@ def table_cost(ctx):
     return md_table(header, rows), note
 
 
+def table_budget(ctx):
+    """Final val results of the main models in every work folder of this data scale, one per step budget (runs
+    of ``--steps N``: same data, recipe and seeds, only the one-cycle length differs)."""
+    pat = re.compile(rf'{re.escape(ctx.scale.name)}_{ctx.scale.train_frames}f_(\d+)steps$')
+    found = []
+    for folder in sorted(os.listdir(ctx.out)) if os.path.isdir(ctx.out) else []:
+        m = pat.match(folder)
+        for spec in MAIN if m else ():
+            for seed in range(100):
+                d = read_json(os.path.join(ctx.out, folder, 'results', f'{spec.name}_seed{seed}', 'final.json'))
+                if d is None:
+                    continue
+                rec = read_json(os.path.join(ctx.out, folder, 'results', f'{spec.name}_seed{seed}', 'train.json'),
+                                {'segments': []})
+                found.append((spec, seed, int(m.group(1)), d['metrics'], sum(s['minutes'] for s in rec['segments'])))
+    if len({f[2] for f in found}) < 2:
+        return []
+    order = {s.name: i for i, s in enumerate(MAIN)}
+    found.sort(key=lambda f: (order[f[0].name], f[1], f[2]))
+    rows = [[spec.label, seed, steps, fmt1(mins), fmt1(m.get(HEADLINE)), fmt1(m.get(HEADLINE + '_loose')),
+             fmt1(m.get('Pedestrian_3d/moderate_R40')), fmt1(m.get('Cyclist_3d/moderate_R40')),
+             fmt1(m.get('recall/rcnn_0.7'), 100), fmt1(m.get('recall/rcnn_0.5'), 100)]
+            for spec, seed, steps, m, mins in found]
+    return ['## Training budget', '', 'The same models, data and recipe trained for different numbers of optimizer '
+            'steps (`--steps`; each run\'s one-cycle schedule ends at its last step), from every work folder of '
+            'this data scale in the `--out` folder. Final val results, '
+            'AP_R40 moderate, one row per run; minutes: wall time of its training calls (shared machine when runs '
+            'were trained side by side).', ''] + md_table(
+        ['model', 'seed', 'steps', 'minutes', 'Car 3D @0.7', 'Car 3D @0.5', 'Ped 3D @0.5', 'Cyc 3D @0.5',
+         'recall @0.7', 'recall @0.5'], rows) + ['']
+
+
 def header_lines(ctx, specs):
     import model_bench as mb
     s = ctx.scale
@@ -233,6 +265,7 @@ def write_report(ctx, specs):
           f'(`pdm_pseudo_centers`) lies within {REACH_RADIUS:g} m (BEV); *vote* = a vote (`vote_xyz`) does. In %.',
           ''] + table_reach(ctx) + ['']
     L += ['## Sim-to-real: the real KITTI frame 000008', ''] + sim_to_real_lines(ctx) + ['']
+    L += table_budget(ctx)
     plotted = plot_curves(ctx)
     L += ['## Learning curves', '']
     if plotted:

@@ -80,7 +80,8 @@ def main(argv=None):
     p.add_argument('--baseline', default='HEAD', help='git revision to compare with (default HEAD)')
     p.add_argument('--cfg', default='cfgs/kitti_models/ia_ssd_cpu.yaml', help='model config (its DATA_CONFIG)')
     p.add_argument('--data', default=None, help='KITTI-format root with infos and GT database '
-                   '(default: generate --frames synthetic frames under output/data_bench)')
+                   '(default: output/data_bench, generated)')
+    p.add_argument('--make-data', action='store_true', help='generate --frames synthetic frames into --data first')
     p.add_argument('--frames', type=int, default=40)
     p.add_argument('--repeats', type=int, default=5, help='interleaved rounds (median)')
     p.add_argument('--child', action='store_true', help=argparse.SUPPRESS)
@@ -88,8 +89,8 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.child:
         return child(args)
-    if args.data is None:
-        args.data = os.path.join(REPO, 'output', 'data_bench')
+    if args.data is None or args.make_data:
+        args.data = args.data or os.path.join(REPO, 'output', 'data_bench')
         make_data(args.data, args.frames)
     args.data = os.path.abspath(args.data)
     tmp = tempfile.mkdtemp(prefix='data_bench_')

@@ -84,6 +84,28 @@ def test_models_and_report_for_a_longer_run(tmp_path):
     assert ctx.report == str(tmp_path / 'long.md') and ctx.curves_png == str(tmp_path / 'long_curves.png')
 
 
+def test_budget_table_collects_every_step_budget(tmp_path):
+    """The training-budget table lists the final results of the same models from every work folder of the data
+    scale (one per --steps), in model, seed, step order; with a single budget it is left out."""
+    ctx = acc.make_ctx(acc.parse_args(['--out', str(tmp_path)]))
+    def put(steps, run, car, minutes):
+        d = tmp_path / f'full_1200f_{steps}steps' / 'results' / run
+        d.mkdir(parents=True)
+        (d / 'final.json').write_text(json.dumps({'metrics': {acc.HEADLINE: car, 'recall/rcnn_0.7': 0.1}}))
+        (d / 'train.json').write_text(json.dumps({'segments': [{'it': steps, 'minutes': minutes}]}))
+    put(1200, 'pdm_a_seed0', 10.5, 13.0)
+    assert report.table_budget(ctx) == []
+    put(4800, 'pdm_a_seed0', 30.0, 50.0)
+    put(2400, 'ia_ssd_seed0', 7.6, 19.0)
+    put(1200, 'ia_ssd_seed0', 3.9, 9.4)
+    (tmp_path / 'quick_6f_4steps' / 'results' / 'ia_ssd_seed0').mkdir(parents=True)   # another scale: ignored
+    rows = [line for line in report.table_budget(ctx) if line.startswith('| IA') or line.startswith('| PDM')]
+    assert [r.split(' | ')[:5] for r in rows] == [
+        ['| IA-SSD', '0', '1200', '9.4', '3.9'], ['| IA-SSD', '0', '2400', '19.0', '7.6'],
+        ['| PDM-SSD(A)', '0', '1200', '13.0', '10.5'], ['| PDM-SSD(A)', '0', '4800', '50.0', '30.0']]
+    assert rows[0].split(' | ')[8] == '10.0'          # recall in %
+
+
 def _run(out, *extra, timeout=600):
     env = dict(os.environ, OMP_NUM_THREADS='1')
     t0 = time.time()

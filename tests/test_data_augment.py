@@ -268,3 +268,29 @@ def test_gt_sampling_stateless_mode_depends_on_seed_only(tmp_path):
     b = sampler(frame(), np.random.default_rng(1))['gt_boxes']
     np.testing.assert_array_equal(a, b)
     assert len(a) > 0
+
+
+def test_gt_sampling_point_cache_changes_no_frame_and_keeps_its_limit(tmp_path):
+    """The in-memory database cache changes no frame (the same frames with it off, on and nearly full over three
+    passes), holds read-only arrays (a paste copies them) and stays within POINT_CACHE_MB."""
+    _make_db(str(tmp_path), np.random.default_rng(3))
+    samplers = {}
+    for mb in (0, 256, 0.0005):   # off, on, room for a few objects (524 bytes; an object is up to 29 x 16 bytes)
+        cfg = resolve_module({'NAME': 'gt_sampling', 'DB_INFO_PATH': ['db.pkl'], 'SAMPLE_GROUPS': ['Car:10'],
+                              'POINT_CACHE_MB': mb}, 'AUGMENTORS', 'aug')
+        samplers[mb] = AUGMENTORS.build(cfg, root_path=str(tmp_path), class_names=['Car'])
+        samplers[mb].stateless = True
+    scene = np.c_[np.random.default_rng(0).uniform([0, -30, -2], [60, 30, 1], (2000, 3)), np.full(2000, 0.1)]
+    for epoch in range(3):
+        for seed in range(6):
+            out = [samplers[mb]({'points': scene.astype(np.float32), 'gt_boxes': np.zeros((0, 7), np.float32),
+                                 'gt_names': np.zeros(0, str), 'frame_id': 'f'}, np.random.default_rng(seed))
+                   for mb in samplers]
+            for d in out[1:]:
+                np.testing.assert_array_equal(d['points'], out[0]['points'])
+                np.testing.assert_array_equal(d['gt_boxes'], out[0]['gt_boxes'])
+    on, tiny, off = samplers[256], samplers[0.0005], samplers[0]
+    assert len(on._cache) > 10 and not off._cache
+    assert tiny._cache_bytes <= 0.0005 * 2 ** 20 and len(tiny._cache) < len(on._cache)
+    cached = next(iter(on._cache.values()))
+    assert not cached.flags.writeable

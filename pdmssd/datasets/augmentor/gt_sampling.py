@@ -63,7 +63,7 @@ class DataBaseSampler:
         'LIMIT_WHOLE_SCENE': Key(True, 'sample n minus the number of same-class GT already in the scene'),
         'USE_ROAD_PLANE': Key(False, 'put pasted boxes on the road plane (needs planes/*.txt and calib)'),
         'POINT_CACHE_MB': Key(256, 'database points kept in memory after their first read, per process '
-                                   '(0: read the file at every draw)'),
+                                   '(0: read the file at every draw)', types=(int, float)),
     }
 
     def __init__(self, cfg, root_path=None, class_names=None, logger=None, **kwargs):
