@@ -236,25 +236,28 @@ def best_main_run(ctx):
 def update_sim_to_real(ctx):
     """``benchmarks/sim_to_real.py`` with the best main run (chosen on synthetic val, never on the real frame):
     its detections on KITTI 000008 with pictures next to the report, and the scene statistics; cached until the
-    best run changes."""
+    best run or the report's name changes (or its pictures are gone)."""
     import sim_to_real
     best = best_main_run(ctx)
     if best is None:
         return
     spec, seed = best
     rid, path = ctx.run_id(spec, seed), os.path.join(ctx.work, 'results', 'sim_to_real.json')
+    pictures = os.path.splitext(ctx.report)[0] + '_real'
     have = read_json(path)
-    if have is not None and have.get('run') == rid:
+    if have is not None and have.get('run') == rid and have.get('pictures_dir') == os.path.basename(pictures) \
+            and all(os.path.isfile(os.path.join(os.path.dirname(ctx.report), v))
+                    for v in have['probe'].get('pictures', {}).values()):
         return
     t0 = time.time()
     with quiet(os.path.join(ctx.work, 'results', 'sim_to_real_log.txt')):
-        probe = sim_to_real.probe(checkpoints(ctx, spec, seed)[ctx.total_steps],
-                                  os.path.splitext(ctx.report)[0] + '_real', cfg_file=spec.cfg_file,
+        probe = sim_to_real.probe(checkpoints(ctx, spec, seed)[ctx.total_steps], pictures, cfg_file=spec.cfg_file,
                                   set_list=recipe_sets() + list(spec.sets))
     here = os.path.dirname(ctx.report)
     probe['pictures'] = {k: os.path.relpath(v, here) for k, v in probe['pictures'].items()}   # next to the report
     scenes = sim_to_real.compare_scenes(ctx.data_dir, frames=SCENE_FRAMES)
-    write_json(path, {'run': rid, 'label': spec.label, 'probe': probe, 'scenes': scenes})
+    write_json(path, {'run': rid, 'label': spec.label, 'probe': probe, 'scenes': scenes,
+                      'pictures_dir': os.path.basename(pictures)})
     print(f'  sim-to-real probe with {rid} in {time.time() - t0:.0f} s', flush=True)
 
 
