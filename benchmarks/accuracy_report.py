@@ -373,7 +373,8 @@ def sim_to_real_lines(ctx):
     strong = [u for u in p['unexplained'] if u['score'] >= 0.3]
     L += ['', f'Detections with BEV IoU < 0.1 to every labelled object: {len(p["unexplained"])}, {len(strong)} of '
               f'them with score ≥ 0.3' + (': ' + ', '.join(f'{u["class"]} {u["score"]:.2f} at {u["distance"]:.0f} m'
-                                                           for u in strong[:12]) if strong else '') + '.', '']
+                                                           for u in strong[:12]) if strong else '')
+          + (f' and {len(strong) - 12} more' if len(strong) > 12 else '') + '.', '']
     here = os.path.dirname(ctx.report)
     for kind in ('bev', 'image'):         # paths relative to the report
         if kind in p['pictures'] and os.path.isfile(os.path.join(here, p['pictures'][kind])):
