@@ -29,6 +29,9 @@ def child(args):
     sys.path.insert(0, args.root)
     import logging
     import numpy as np
+    import pdmssd
+    if not os.path.abspath(pdmssd.__file__).startswith(os.path.abspath(args.root) + os.sep):
+        raise RuntimeError(f'data_bench: imported {pdmssd.__file__}, not the package of {args.root}')
     from pdmssd.config import load_config
     from pdmssd.datasets.dataloader import SeededDataset, build_dataset
     from pdmssd.utils.common_utils import derive_seed
