@@ -175,13 +175,14 @@ def table_budget(ctx):
     found = []
     for folder in sorted(os.listdir(ctx.out)) if os.path.isdir(ctx.out) else []:
         m = pat.match(folder)
-        for spec in MAIN if m else ():
-            for seed in range(100):
-                d = read_json(os.path.join(ctx.out, folder, 'results', f'{spec.name}_seed{seed}', 'final.json'))
+        results = os.path.join(ctx.out, folder, 'results')
+        runs = sorted(os.listdir(results)) if m and os.path.isdir(results) else []
+        for spec in MAIN:
+            for seed in sorted(int(r.rsplit('_seed', 1)[1]) for r in runs if re.fullmatch(rf'{spec.name}_seed\d+', r)):
+                d = read_json(os.path.join(results, f'{spec.name}_seed{seed}', 'final.json'))
                 if d is None:
                     continue
-                rec = read_json(os.path.join(ctx.out, folder, 'results', f'{spec.name}_seed{seed}', 'train.json'),
-                                {'segments': []})
+                rec = read_json(os.path.join(results, f'{spec.name}_seed{seed}', 'train.json'), {'segments': []})
                 found.append((spec, seed, int(m.group(1)), d['metrics'], sum(s['minutes'] for s in rec['segments'])))
     if len({f[2] for f in found}) < 2:
         return []

@@ -65,19 +65,6 @@ def run_child(root, args):
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
-def make_data(path, frames):
-    """A small synthetic KITTI-format set (train split = ``frames`` frames) with its infos and GT database."""
-    stamp = os.path.join(path, 'data_bench_stamp.json')
-    if os.path.isfile(stamp) and json.load(open(stamp)).get('frames') == frames:
-        return
-    sys.path.insert(0, REPO)
-    from pdmssd.datasets.synthetic.generate import generate_dataset
-    from overfit_ap import load_tool
-    generate_dataset(path, frames, 2, seed=0, workers=max(1, os.cpu_count() or 1))
-    load_tool('create_kitti_infos').main(['--data-path', path, '--workers', '1', '--splits', 'train', 'val'])
-    json.dump({'frames': frames}, open(stamp, 'w'))
-
-
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     p.add_argument('--baseline', default='HEAD', help='git revision to compare with (default HEAD)')
@@ -93,8 +80,10 @@ def main(argv=None):
     if args.child:
         return child(args)
     if args.data is None or args.make_data:
+        sys.path.insert(0, REPO)
+        from overfit_ap import make_frames   # synthetic frames with infos and the GT database
         args.data = args.data or os.path.join(REPO, 'output', 'data_bench')
-        make_data(args.data, args.frames)
+        make_frames(args.data, args.frames, 0)
     args.data = os.path.abspath(args.data)
     tmp = tempfile.mkdtemp(prefix='data_bench_')
     base = os.path.join(tmp, 'baseline')
