@@ -121,10 +121,84 @@ def add_points_in_det(dataset, det_annos):
         d['num_points_in_det'] = box_utils.points_in_boxes_hull_count(pts, boxes).astype(np.int64)
 
 
-def evaluate(ctx, spec, ckpt_path, frames=None, extra_sets=(), breakdown=False):
+BOX_GROUPS = (('centre', (0, 1)), ('z', (2,)), ('size', (3, 4, 5)), ('heading', (6,)))
+
+
+def match_iou(class_name, iou_set):
+    """The metric's 3D IoU threshold of a class ('strict' or 'loose')."""
+    from pdmssd.datasets.kitti.eval import CLASS_NAMES, MIN_OVERLAPS
+    return float(MIN_OVERLAPS[0 if iou_set == 'strict' else 1, 2, CLASS_NAMES.index(class_name)])
+
+
+def box_errors(frames, class_names):
+    """What separates the detections from the strict IoU, per class.
+
+    ``frames``: per frame ``(gt_names (M,), gt_boxes (M, 7), gt_level (M,), det_names (N,), det_boxes (N, 7))``,
+    LiDAR boxes; GT with level < 0 (no KITTI difficulty) are left out. Each GT box is paired with the detection of
+    its class of highest 3D IoU, whatever the score; *matched* = IoU >= the loose threshold. Over the matched pairs:
+    ``strict`` the fraction at the strict threshold; ``err_<k>`` the median absolute error of the centre (BEV
+    distance), z, l, w, h in metres and the heading in degrees, modulo 180 (the IoU cannot tell a box from its
+    flip); ``oracle_<group>`` the fraction at the strict threshold once that group (centre xy, z, size, heading)
+    is copied from the GT and the rest kept as predicted. Returns {class: dict}, fractions in [0, 1].
+    """
+    import torch
+    from pdmssd.ops.iou3d_nms import boxes_iou3d
+    from pdmssd.utils.box_utils import limit_period
+
+    def iou_pairs(a, b):
+        return boxes_iou3d(torch.from_numpy(a), torch.from_numpy(b)).diagonal().numpy()
+
+    out = {}
+    for c in class_names:
+        num_gt, gts, dets, ious = 0, [], [], []
+        for gn, gb, lv, dn, db in frames:
+            g = np.asarray(gb, np.float32).reshape(-1, 7)[(np.asarray(gn) == c) & (np.asarray(lv) >= 0)]
+            d = np.asarray(db, np.float32).reshape(-1, 7)[np.asarray(dn) == c]
+            num_gt += len(g)
+            if len(g) == 0 or len(d) == 0:
+                continue
+            iou = boxes_iou3d(torch.from_numpy(g), torch.from_numpy(d)).numpy()
+            best, j = iou.max(1), iou.argmax(1)
+            m = best >= match_iou(c, 'loose')
+            gts.append(g[m]), dets.append(d[j[m]]), ious.append(best[m])
+        g, d = (np.concatenate(x) if x else np.zeros((0, 7), np.float32) for x in (gts, dets))
+        iou = np.concatenate(ious) if ious else np.zeros(0)
+        strict = match_iou(c, 'strict')
+        row = {'num_gt': num_gt, 'matched': len(g)}
+        if len(g):
+            e = np.abs(d - g).astype(np.float64)
+            head = np.abs(limit_period(d[:, 6].astype(np.float64) - g[:, 6], 0.5, np.pi))
+            row['strict'] = float((iou >= strict).mean())
+            row.update({f'err_{k}': float(np.median(v)) for k, v in (
+                ('centre', np.hypot(e[:, 0], e[:, 1])), ('z', e[:, 2]), ('l', e[:, 3]), ('w', e[:, 4]),
+                ('h', e[:, 5]), ('heading', np.degrees(head)))})
+            for name, cols in BOX_GROUPS:
+                fixed = d.copy()
+                fixed[:, cols] = g[:, cols]
+                row[f'oracle_{name}'] = float((iou_pairs(g, fixed) >= strict).mean())
+        out[c] = row
+    return out
+
+
+def box_error_frames(dataset, annos):
+    """``box_errors`` input from the val infos and the eval loop's detections."""
+    from pdmssd.datasets.kitti.kitti_infos import annos_to_lidar_boxes
+    frames = []
+    for info, det in zip(dataset.infos, annos):
+        a = info['annos']
+        keep = np.asarray(a['name']).astype(str) != 'DontCare'
+        calib = dataset.get_calib(str(info['point_cloud']['lidar_idx']))
+        frames.append((np.asarray(a['name']).astype(str)[keep], annos_to_lidar_boxes(a, calib),
+                       np.asarray(a['difficulty'])[keep], np.asarray(det['name']).astype(str),
+                       np.asarray(det.get('boxes_lidar', np.zeros((0, 7))), np.float32).reshape(-1, 7)))
+    return frames
+
+
+def evaluate(ctx, spec, ckpt_path, frames=None, extra_sets=(), breakdown=False, errors=False):
     """KITTI metric of one checkpoint on the val split (or its first ``frames`` frames), through the package's
     eval loop on the fused inference model. With ``breakdown``: AP/recall by points in box and by distance, and
-    the centre-reach diagnostic. Returns a JSON-ready dict."""
+    the centre-reach diagnostic; with ``errors``: the box errors of the matched detections (``box_errors``).
+    Returns a JSON-ready dict."""
     import torch
     from pdmssd.datasets.kitti.eval.breakdown import BreakdownConfig
     from pdmssd.models import load_data_to_device
@@ -155,6 +229,8 @@ def evaluate(ctx, spec, ckpt_path, frames=None, extra_sets=(), breakdown=False):
             n = ctx.scale.curve_val_frames
             if n < len(dataset):
                 out['curve_metrics'] = clean_metrics(subset_metrics(dataset, annos, n, cfg.CLASS_NAMES))
+        if errors:
+            out['box_errors'] = box_errors(box_error_frames(dataset, annos), list(cfg.CLASS_NAMES))
     out['seconds'] = time.time() - t0
     return out
 
@@ -180,8 +256,9 @@ def other_nms(cfg):
 
 
 def evaluate_run(ctx, spec, seed):
-    """Every evaluation of a finished run, cached: final (with breakdowns), learning-curve checkpoints (main
-    runs) and the other NMS threshold (main runs). Returns False when the budget ran out first."""
+    """Every evaluation of a finished run, cached: final (with breakdowns); for the main runs also the
+    learning-curve checkpoints, the other NMS threshold and the box errors of the final checkpoint. Returns False
+    when the budget ran out first."""
     rdir = ctx.result_dir(spec, seed)
     ckpts = checkpoints(ctx, spec, seed)
     final = ckpts.get(ctx.total_steps) or (ckpts[max(ckpts)] if ckpts else None)
@@ -189,6 +266,7 @@ def evaluate_run(ctx, spec, seed):
         return True
     todo = [('final.json', lambda: evaluate(ctx, spec, final, breakdown=True))]
     if spec.group == 'main':
+        todo.append(('box_errors.json', lambda: evaluate(ctx, spec, final, errors=True)))
         for thr in other_nms(spec_cfg(spec)):
             todo.append((f'nms_{thr:g}.json', lambda thr=thr: evaluate(ctx, spec, final,
                                                                        extra_sets=(NMS_KEY, str(thr)))))

@@ -10,7 +10,7 @@ import numpy as np
 from accuracy import (ABLATION_TITLES, CLASSES, DIFFS, DISTANCE_CUTS, HEADLINE, MAIN, NMS_KEY, NMS_VALUES,
                       POINT_CUTS, REACH_RADIUS, ablation_rows, cfg_get, git_commit, minutes_at, progress,
                       read_json, recipe_sets, spec_cfg, train_record)
-from accuracy_eval import ceiling
+from accuracy_eval import BOX_GROUPS, ceiling, match_iou
 
 
 # ------------------------------------------------------------------------------------------------ statistics
@@ -70,6 +70,29 @@ def table_recall(ctx):
     rows = [[s.label] + [stat(per_seed(ctx, s, metric(f'recall/rcnn_{t}')), 100) for t in ('0.5', '0.7')] +
             [stat(per_seed(ctx, s, lambda d: d.get('boxes_per_frame')), prec=1)] for s in MAIN]
     return md_table(['model', 'recall @ IoU 0.5', 'recall @ IoU 0.7', 'boxes / frame'], rows)
+
+
+def table_box_errors(ctx):
+    """Median box errors of the matched detections, and the strict-IoU fraction with one group taken from the GT."""
+    errs = [('centre', 'Δxy [m]'), ('z', 'Δz [m]'), ('l', 'Δl [m]'), ('w', 'Δw [m]'), ('h', 'Δh [m]'),
+            ('heading', 'Δθ [°]')]
+    header = (['model', 'class (loose / strict IoU)', 'GT', 'matched', 'at strict IoU'] + [h for _, h in errs] +
+              [f'strict with GT {g}' for g, _ in BOX_GROUPS])
+    rows = []
+    for c in CLASSES:
+        for spec in MAIN:
+            def cell(key, scale=1.0, prec=1, c=c, spec=spec):
+                def get(d):
+                    r = (d.get('box_errors') or {}).get(c) or {}
+                    if key == 'matched':
+                        return r['matched'] / r['num_gt'] if r.get('num_gt') else None
+                    return r.get(key)
+                return stat(per_seed(ctx, spec, get, 'box_errors.json'), scale, prec)
+            rows.append([spec.label, f'{c} ({match_iou(c, "loose"):g} / {match_iou(c, "strict"):g})',
+                         cell('num_gt', prec=0), cell('matched', 100), cell('strict', 100)] +
+                        [cell(f'err_{k}', prec=1 if k == 'heading' else 2) for k, _ in errs] +
+                        [cell(f'oracle_{g}', 100) for g, _ in BOX_GROUPS])
+    return md_table(header, rows)
 
 
 HEAD_KEYS = [('Car 3D mod', 'Car_3d/moderate_R40'), ('Car BEV mod', 'Car_bev/moderate_R40'),
@@ -245,6 +268,13 @@ def write_report(ctx, specs):
     L += table_ap(ctx) + ['']
     L += ['## Table 4: recall', '', 'Fraction of the GT boxes (3 classes, every difficulty) matched by a final '
           'detection at 3D IoU 0.5 / 0.7, in %.', ''] + table_recall(ctx) + ['']
+    L += ['## Box errors: what keeps the detections from the strict IoU', '',
+          'Val GT boxes (difficulty easy to hard), each paired with the detection of its class of highest 3D IoU '
+          'whatever its score; *matched*: IoU at least the loose threshold (the class column gives loose / strict). '
+          'For the matched pairs: the fraction at the strict threshold, the median absolute error (Δ) of the BEV '
+          'centre, z, length, width, height and heading (modulo 180°, which the IoU cannot see), and the fraction '
+          'that would reach the strict threshold if one group (centre xy, z, size l/w/h, heading) were copied from the '
+          'GT box and the rest kept as predicted. Fractions in %.', ''] + table_box_errors(ctx) + ['']
     for table, rows in (ablation_rows(ctx.scale).items() if any(s.group != 'main' for s in specs) else ()):
         L += [f'## {ABLATION_TITLES[table]}', ''] + table_ablation(ctx, rows) + ['']
     L += ['## 3D NMS threshold', '', 'The same trained models evaluated at both thresholds (no retraining).', '']

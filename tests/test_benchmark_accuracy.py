@@ -7,16 +7,19 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from conftest import REPO_ROOT
 
 sys.path.insert(0, os.path.join(REPO_ROOT, 'benchmarks'))
 import accuracy as acc  # noqa: E402
+import accuracy_eval as ev  # noqa: E402
 import accuracy_report as report  # noqa: E402
 
 SCRIPT = os.path.join(REPO_ROOT, 'benchmarks', 'accuracy.py')
-SECTIONS = ('## Table 2', '## Table 4', '## SH degree (Table 5', '## Fusion (Table 6', '## Loss switches',
+SECTIONS = ('## Table 2', '## Table 4', '## Box errors', '## SH degree (Table 5',
+            '## Fusion (Table 6', '## Loss switches',
             '## 3D NMS threshold', '## Table 8', '## Sparse objects', '## AP and recall by distance',
             '## Neck diagnostic', '## Sim-to-real', '## Learning curves')
 
@@ -104,6 +107,31 @@ def test_budget_table_collects_every_step_budget(tmp_path):
         ['| IA-SSD', '0', '1200', '9.4', '3.9'], ['| IA-SSD', '0', '2400', '19.0', '7.6'],
         ['| PDM-SSD(A)', '0', '1200', '13.0', '10.5'], ['| PDM-SSD(A)', '0', '4800', '50.0', '30.0']]
     assert rows[0].split(' | ')[8] == '10.0'          # recall in %
+
+
+def test_box_errors_pairs_each_gt_with_its_best_detection():
+    """Hand-made boxes whose IoU is known: a car 0.4 m too high (IoU 1.1 / 1.9), a car predicted flipped by 180°
+    (IoU 1), a car without a detection; a pedestrian without difficulty (left out) and one whose only detection
+    is a cyclist (unmatched)."""
+    car = np.array([10.0, 2.0, -1.0, 4.0, 1.8, 1.5, 0.3], np.float32)
+    high, flip, far = car.copy(), car + np.float32([0, 6, 0, 0, 0, 0, 0]), car + np.float32([20, 0, 0, 0, 0, 0, 0])
+    high[2] += 0.4
+    flip_det = flip.copy()
+    flip_det[6] += np.pi
+    ped = np.array([5.0, -3.0, -1.0, 0.8, 0.6, 1.7, 0.0], np.float32)
+    frames = [(np.array(['Car', 'Car', 'Pedestrian']), np.stack([car, flip, ped]), np.array([0, 1, -1]),
+               np.array(['Car', 'Car', 'Car']), np.stack([high, flip_det, far + np.float32([0, 30, 0, 0, 0, 0, 0])])),
+              (np.array(['Car', 'Pedestrian']), np.stack([far, ped]), np.array([2, 0]),
+               np.array(['Cyclist']), ped[None])]
+    out = ev.box_errors(frames, ['Car', 'Pedestrian'])
+    c = out['Car']
+    assert (c['num_gt'], c['matched']) == (3, 2)
+    assert c['strict'] == 0.5                                        # the flipped box only
+    assert c['err_z'] == pytest.approx(0.2, abs=1e-5)                # median of 0.4 and 0
+    assert c['err_heading'] == pytest.approx(0.0, abs=1e-3) and c['err_centre'] == pytest.approx(0.0, abs=1e-5)
+    assert c['oracle_z'] == 1.0 and c['oracle_centre'] == c['oracle_size'] == c['oracle_heading'] == 0.5
+    assert out['Pedestrian'] == {'num_gt': 1, 'matched': 0}
+    assert ev.match_iou('Car', 'strict') == 0.7 and ev.match_iou('Cyclist', 'loose') == 0.25
 
 
 def _run(out, *extra, timeout=600):
