@@ -87,9 +87,12 @@ def table_box_errors(ctx):
                     if key == 'matched':
                         return r['matched'] / r['num_gt'] if r.get('num_gt') else None
                     return r.get(key)
-                return stat(per_seed(ctx, spec, get, 'box_errors.json'), scale, prec)
+                vals = per_seed(ctx, spec, get, 'box_errors.json')
+                if key == 'num_gt':                              # the same val frames for every seed
+                    return f'{int(vals[0])}' if vals else '–'
+                return stat(vals, scale, prec)
             rows.append([spec.label, f'{c} ({match_iou(c, "loose"):g} / {match_iou(c, "strict"):g})',
-                         cell('num_gt', prec=0), cell('matched', 100), cell('strict', 100)] +
+                         cell('num_gt'), cell('matched', 100), cell('strict', 100)] +
                         [cell(f'err_{k}', prec=1 if k == 'heading' else 2) for k, _ in errs] +
                         [cell(f'oracle_{g}', 100) for g, _ in BOX_GROUPS])
     return md_table(header, rows)

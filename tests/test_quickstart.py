@@ -31,6 +31,19 @@ def test_epoch_plan_fits_the_budget():
     assert qs.plan_epochs(1.5, 60, 480, smoke=True) == 2
 
 
+@pytest.mark.skipif(not os.path.isdir('/proc/self/task'), reason='Linux scheduler statistics only')
+def test_cpu_wait_counts_this_process_threads():
+    """``sched_times`` adds up the threads' on-CPU and waiting time: 0.1 s of CPU spent spinning shows in it
+    (the spin runs until the process has had that CPU time, however busy the machine)."""
+    import time
+    a, c = qs.sched_times(), time.process_time()
+    while time.process_time() - c < 0.1:
+        pass
+    b = qs.sched_times()
+    assert a is not None and all(v >= 0 for v in a) and b[1] >= a[1]
+    assert b[0] - a[0] >= 0.05e9
+
+
 def test_history_summary():
     hist = [(i, 10.0 - i * 0.1, {}, True) for i in range(50)] + [(50, float('nan'), {}, False)]
     s = qs.summarize_history(hist)
@@ -67,6 +80,7 @@ def test_smoke_end_to_end(tmp_path):
     assert set(s['stage_seconds']) == {'data', 'plan', 'train', 'eval', 'pictures'}
     assert s['train']['stopped'] == 'done' and os.path.isfile(s['train']['checkpoint'])
     assert s['train']['loss']['steps'] == s['plan']['epochs'] * s['plan']['steps_per_epoch'] == 4
+    assert s['plan']['cpu_wait'] is None or 0.0 <= s['plan']['cpu_wait'] <= 1.0
     assert 'Car_3d/moderate_R40' in s['eval']['metrics']                 # the KITTI metric ran
     with open(out / 'metrics.json') as f:
         assert len(json.load(f)) > 20

@@ -166,7 +166,8 @@ def measure_train_step(cfg_file, data_dir, seed, device='cpu', max_timed=8, max_
     One warm-up step (it pays one-time costs: allocations, the GT database load), then up to ``max_timed``
     timed steps (fewer if they take more than ``max_seconds``); returns their lower quartile, so that a burst of
     load from other programs during the measurement does not halve the training (if the machine stays slow,
-    ``--max_minutes`` still bounds the run). Nothing is saved.
+    ``--max_minutes`` still bounds the run). Nothing is saved. Also returns the fraction of the timed steps' thread
+    time spent waiting for a CPU (Linux scheduler statistics; near 0 on an idle machine, None where unavailable).
     """
     import torch
     from pdmssd.config import load_config
@@ -181,12 +182,15 @@ def measure_train_step(cfg_file, data_dir, seed, device='cpu', max_timed=8, max_
     times = []
     it = iter(loader)
     t_start = time.perf_counter()
+    sched = None
     for step in range(1 + max_timed):
         try:
             batch = next(it)
         except StopIteration:
             it = iter(loader)
             batch = next(it)
+        if step == 1:
+            sched = sched_times()
         t = time.perf_counter()
         load_data_to_device(batch, device)
         loss = model(batch)[0]['loss']
@@ -205,7 +209,33 @@ def measure_train_step(cfg_file, data_dir, seed, device='cpu', max_timed=8, max_
     for _ in range(bs):
         dataset[0]
     data_s = time.perf_counter() - t
-    return times[len(times) // 4] + data_s, math.ceil(len(dataset) / bs), bs
+    end = sched_times()
+    waiting = None
+    if sched is not None and end is not None and sum(end) > sum(sched):
+        waiting = (end[1] - sched[1]) / (sum(end) - sum(sched))
+    return times[len(times) // 4] + data_s, math.ceil(len(dataset) / bs), bs, waiting
+
+
+def sched_times():
+    """[ns on a CPU, ns runnable but waiting for one] summed over this process's threads (Linux
+    ``/proc/self/task/*/schedstat``), or None where the kernel does not provide them."""
+    total = [0, 0]
+    try:
+        tasks = os.listdir('/proc/self/task')
+    except OSError:
+        return None
+    for tid in tasks:
+        try:
+            with open(f'/proc/self/task/{tid}/schedstat') as f:
+                on_cpu, waiting = f.read().split()[:2]
+        except (OSError, ValueError):
+            continue                      # a thread that ended meanwhile, or no schedstat
+        total[0] += int(on_cpu)
+        total[1] += int(waiting)
+    return total if total[0] else None
+
+
+BUSY_WAIT = 0.25    # above this fraction of thread time waiting for a CPU, other programs slowed the timed steps
 
 
 PLAN_MARGIN = 0.8   # plan the schedule for 80 % of the training time: other programs may slow the machine later
@@ -275,7 +305,7 @@ def main(argv=None):
     summary['data_dir'] = data_dir
 
     with clock.stage('plan', 'measuring one training step on this machine'):
-        step_s, steps_per_epoch, bs = measure_train_step(cfg_file, data_dir, args.seed, args.device,
+        step_s, steps_per_epoch, bs, cpu_wait = measure_train_step(cfg_file, data_dir, args.seed, args.device,
                                                          max_timed=2 if args.smoke else 8)
         # Reserve time for tool start-up (train, test), the evaluation (about one forward per val frame) and the
         # pictures (three demo runs).
@@ -284,11 +314,15 @@ def main(argv=None):
         epochs = plan_epochs(step_s, steps_per_epoch, train_s, args.smoke)
         print(f'one step (batch {bs}) takes {step_s:.2f} s, {steps_per_epoch} steps per epoch; '
               f'{train_s / 60:.1f} min for training -> {epochs} epoch(s), {epochs * steps_per_epoch} steps')
+        if cpu_wait is not None and cpu_wait > BUSY_WAIT:
+            print(f'WARNING: the timed steps spent {100 * cpu_wait:.0f} % of their time waiting for a CPU: other '
+                  f'programs are busy on this machine. The plan fits fewer steps into the budget, so the model will '
+                  f'detect less than on an idle machine (stop the other programs, or raise --minutes)')
         if epochs * steps_per_epoch * step_s > train_s * 1.05:
             print('WARNING: this machine is too slow for one full epoch in the budget; training stops at the time '
                   'limit with an unfinished learning-rate schedule (raise --minutes or lower --train_frames)')
     summary['plan'] = {'step_seconds': round(step_s, 3), 'steps_per_epoch': steps_per_epoch, 'epochs': epochs,
-                       'batch_size': bs}
+                       'batch_size': bs, 'cpu_wait': None if cpu_wait is None else round(cpu_wait, 3)}
 
     train_root = os.path.join(out_dir, 'train')
     run_name = os.path.splitext(os.path.basename(cfg_file))[0]
