@@ -145,12 +145,14 @@ def box_errors(frames, class_names):
     from pdmssd.ops.iou3d_nms import boxes_iou3d
     from pdmssd.utils.box_utils import limit_period
 
-    def iou_pairs(a, b):
+    def iou_pairs(a, b):                       # (K,) IoU of a[k] with b[k]; K is the matches of one frame
         return boxes_iou3d(torch.from_numpy(a), torch.from_numpy(b)).diagonal().numpy()
 
     out = {}
     for c in class_names:
+        strict = match_iou(c, 'strict')
         num_gt, gts, dets, ious = 0, [], [], []
+        oracle = {name: [] for name, _ in BOX_GROUPS}
         for gn, gb, lv, dn, db in frames:
             g = np.asarray(gb, np.float32).reshape(-1, 7)[(np.asarray(gn) == c) & (np.asarray(lv) >= 0)]
             d = np.asarray(db, np.float32).reshape(-1, 7)[np.asarray(dn) == c]
@@ -158,24 +160,27 @@ def box_errors(frames, class_names):
             if len(g) == 0 or len(d) == 0:
                 continue
             iou = boxes_iou3d(torch.from_numpy(g), torch.from_numpy(d)).numpy()
-            best, j = iou.max(1), iou.argmax(1)
-            m = best >= match_iou(c, 'loose')
-            gts.append(g[m]), dets.append(d[j[m]]), ious.append(best[m])
-        g, d = (np.concatenate(x) if x else np.zeros((0, 7), np.float32) for x in (gts, dets))
-        iou = np.concatenate(ious) if ious else np.zeros(0)
-        strict = match_iou(c, 'strict')
-        row = {'num_gt': num_gt, 'matched': len(g)}
-        if len(g):
+            m = iou.max(1) >= match_iou(c, 'loose')
+            if not m.any():
+                continue
+            g, d, iou = g[m], d[iou.argmax(1)[m]], iou.max(1)[m]
+            gts.append(g)
+            dets.append(d)
+            ious.append(iou)
+            for name, cols in BOX_GROUPS:
+                fixed = d.copy()
+                fixed[:, cols] = g[:, cols]
+                oracle[name].append(iou_pairs(g, fixed) >= strict)
+        row = {'num_gt': num_gt, 'matched': int(sum(len(x) for x in gts))}
+        if row['matched']:
+            g, d, iou = np.concatenate(gts), np.concatenate(dets), np.concatenate(ious)
             e = np.abs(d - g).astype(np.float64)
             head = np.abs(limit_period(d[:, 6].astype(np.float64) - g[:, 6], 0.5, np.pi))
             row['strict'] = float((iou >= strict).mean())
             row.update({f'err_{k}': float(np.median(v)) for k, v in (
                 ('centre', np.hypot(e[:, 0], e[:, 1])), ('z', e[:, 2]), ('l', e[:, 3]), ('w', e[:, 4]),
                 ('h', e[:, 5]), ('heading', np.degrees(head)))})
-            for name, cols in BOX_GROUPS:
-                fixed = d.copy()
-                fixed[:, cols] = g[:, cols]
-                row[f'oracle_{name}'] = float((iou_pairs(g, fixed) >= strict).mean())
+            row.update({f'oracle_{name}': float(np.concatenate(v).mean()) for name, v in oracle.items()})
         out[c] = row
     return out
 

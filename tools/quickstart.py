@@ -306,7 +306,7 @@ def main(argv=None):
 
     with clock.stage('plan', 'measuring one training step on this machine'):
         step_s, steps_per_epoch, bs, cpu_wait = measure_train_step(cfg_file, data_dir, args.seed, args.device,
-                                                         max_timed=2 if args.smoke else 8)
+                                                                   max_timed=2 if args.smoke else 8)
         # Reserve time for tool start-up (train, test), the evaluation (about one forward per val frame) and the
         # pictures (three demo runs).
         reserve = 40 + args.val_frames * step_s / bs * 0.6 + 3 * (8 + step_s)
