@@ -9,8 +9,9 @@ import warnings
 
 import numpy as np
 
-from accuracy import (DISTANCE_CUTS, HEADLINE, MAIN, NMS_KEY, NMS_VALUES, POINT_CUTS, REACH_RADIUS, cfg_get,
-                      checkpoints, clean_metrics, quiet, read_json, recipe_sets, spec_cfg, train_record, write_json)
+from accuracy_plan import (DISTANCE_CUTS, HEADLINE, MAIN, NMS_KEY, NMS_VALUES, POINT_CUTS, REACH_RADIUS, cfg_get,
+                           checkpoints, clean_metrics, quiet, read_json, recipe_sets, spec_cfg, train_record,
+                           write_json)
 from overfit_ap import gt_as_detections
 
 # ------------------------------------------------------------------------------------------------ evaluation

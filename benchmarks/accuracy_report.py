@@ -7,10 +7,12 @@ import os
 
 import numpy as np
 
-from accuracy import (ABLATION_TITLES, CLASSES, DIFFS, DISTANCE_CUTS, HEADLINE, MAIN, NMS_KEY, NMS_VALUES,
-                      POINT_CUTS, REACH_RADIUS, ablation_rows, cfg_get, git_commit, minutes_at, progress,
-                      read_json, recipe_sets, spec_cfg, train_record)
 from accuracy_eval import BOX_GROUPS, ceiling, match_iou
+from accuracy_plan import (ABLATION_TITLES, CLASSES, DIFFS, DISTANCE_CUTS, HEADLINE, MAIN, NMS_KEY, NMS_VALUES,
+                           POINT_CUTS, REACH_RADIUS, ablation_rows, cfg_get, minutes_at, progress, read_json,
+                           recipe_sets, spec_cfg, train_record)
+from model_bench_report import machine_line
+from overfit_ap import git_commit
 
 
 # ------------------------------------------------------------------------------------------------ statistics
@@ -228,7 +230,6 @@ def table_budget(ctx):
 
 
 def header_lines(ctx, specs):
-    import model_bench as mb
     s = ctx.scale
     inv = read_json(os.path.join(ctx.work, 'invocations.json'), [])
     wall = sum(r['minutes'] for r in inv)
@@ -244,7 +245,7 @@ def header_lines(ctx, specs):
         '_Written by `benchmarks/accuracy.py`; do not edit by hand. What it measures and how: docs/benchmark.md._',
         '',
         f'- git commit: {", ".join(commits)}',
-        f'- machine: {mb.machine_line()}',
+        f'- machine: {machine_line()}',
         f'- wall time: {wall:.1f} min over {len(inv)} invocation(s); report written '
         f'{datetime.datetime.now().strftime("%Y-%m-%d %H:%M")}', *runs,
         f'- progress: {done}/{total} runs trained and evaluated' +

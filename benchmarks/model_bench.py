@@ -24,12 +24,12 @@ FLOPs: ``torch.utils.flop_counter.FlopCounterMode`` over one forward pass counts
 of each scale transforms the N source points instead of the M*K grouped copies), shown as "executed GFLOPs".
 The point ops outside aten (FPS, ball query, grouping) are not in either count; FPS and ball query are estimated
 from the shapes seen at run time ("point-op GFLOPs", ~9 N npoint for D-FPS, ~8 N M per ball-query radius).
+
+The markdown is written by ``model_bench_report.py`` from the rows measured here.
 """
 import argparse
 import copy
-import datetime
 import os
-import platform
 import statistics
 import sys
 import time
@@ -41,10 +41,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 from pdmssd.config import load_config  # noqa: E402
-from pdmssd.utils.common_utils import cpu_model_name  # noqa: E402
 import pdmssd.models as M  # noqa: E402
 from pdmssd.models.model_utils import pointwise  # noqa: E402
 from pdmssd.models.model_utils.fuse import fuse_for_inference  # noqa: E402
+from model_bench_report import fmt_delta, machine_line, report  # noqa: E402
 
 SHIPPED = ['ia_ssd', 'pdm_ssd_aux', 'pdm_ssd']
 CPU_SIZED = ['ia_ssd_cpu', 'pdm_ssd_cpu']
@@ -408,107 +408,6 @@ def bench_profiles(train_config, infer_config, threads, points, batch_size):
     return out
 
 
-# ------------------------------------------------------------------------------------------------ report
-def machine_line():
-    cpu = cpu_model_name()
-    from pdmssd import ops
-    cap = torch.backends.cpu.get_cpu_capability() if hasattr(torch.backends, 'cpu') else '?'
-    return (f'{cpu}, {os.cpu_count()} logical cores, ISA {cap}; torch {torch.__version__}, ops backend '
-            f'{ops.BACKEND}; python {platform.python_version()}')
-
-
-def fmt_delta(v):
-    return 'count differs' if v is None else f'{v:.1e}'
-
-
-def report(args, inf, batch, sizes, train, stages, profiles=None):
-    L = ['# Performance', '',
-         '_Written by `benchmarks/model_bench.py`; do not edit by hand._', '',
-         f'- machine: {machine_line()}',
-         f'- date: {datetime.datetime.now().strftime("%Y-%m-%d %H:%M")}',
-         f'- command: `python benchmarks/model_bench.py {" ".join(args.argv)}`'.replace('  ', ' ').rstrip(),
-         f'- load average (1 min) at start / end: {args.load[0]:.1f} / {args.load[1]:.1f} on {os.cpu_count()} '
-         f'cores' + (' -- **the machine was busy: other processes shared the cores, so these timings (threads > 1 '
-                     'worst of all) are not the machine\'s; rerun on a quiet machine**' if args.load[0] >
-                     0.5 + (os.cpu_count() or 1) / 2 else ''),
-         f'- input: synthetic frames of {args.points} points (batch 1 unless stated), random weights, '
-         f'{args.repeats} timed runs per variant (median), variants interleaved', '',
-         '## Inference, batch 1', '',
-         '*reference* = unfused model, channels-first shared MLPs (the code before the inference path); '
-         '*inference* = `fuse_for_inference` (BatchNorm folded, rows layout, fused linear+ReLU), what '
-         '`tools/test.py`, the API and the demo run. Floor = dense GFLOPs / measured matmul rate.', '',
-         'The inference path folds every BatchNorm into the conv / linear layer before it, runs the shared MLPs as '
-         'matmuls on a (rows, channels) layout where each grouped neighbour is one row (the first layer of each '
-         'scale is applied to the N source points before grouping, so the grouping gathers what the next matmul '
-         'reads), fuses bias + ReLU into the matmul / 3x3 conv (oneDNN, CPU; plain addmm + in-place ReLU '
-         'elsewhere) and max-pools contiguous blocks of K rows. `--no_fuse` (tools/test.py, tools/demo.py) or '
-         '`Detector(..., fuse=False)` turns it off. torch.compile is not used: the model\'s point ops and '
-         'data-dependent shapes break its graphs, and what remains is already at the matmul rate.', '',
-         '| config | threads | matmul GFLOP/s | dense GFLOPs | executed GFLOPs | point-op GFLOPs (est.) | '
-         'reference ms | inference ms | '
-         'reference / floor | inference / floor | speed-up | max abs delta boxes | scores |',
-         '|---|---|---|---|---|---|---|---|---|---|---|---|---|']
-    for r in inf:
-        L.append(f'| {r["config"]} | {r["threads"]} | {r["rate"]:.0f} | {r["dense"]:.2f} | {r["executed"]:.2f} | '
-                 f'{r["ops"]:.2f} | '
-                 f'{r["ref_ms"]:.0f} | {r["new_ms"]:.0f} | {r["ref_x"]:.2f}x | {r["new_x"]:.2f}x | '
-                 f'{r["ref_ms"] / r["new_ms"]:.2f}x | {fmt_delta(r["db"])} | {fmt_delta(r["ds"])} |')
-    top = max(r['threads'] for r in inf)
-    checks = [r for r in inf if r['threads'] == top]
-    L += ['', f'Target (inference / floor <= 1.5x at {top} threads): ' + ', '.join(
-        f'{r["config"]} {r["new_x"]:.2f}x {"met" if r["new_x"] <= 1.5 else "NOT met"}' for r in checks), '']
-    if stages:
-        names = list(stages)
-        keys = []
-        for s in stages.values():
-            keys += [k for k in s if k not in keys]
-        L += [f'## Inference path per stage, batch 1, {top} threads [ms]', '',
-              '| stage | ' + ' | '.join(names) + ' |', '|---|' + '---|' * len(names)]
-        for k in keys:
-            L.append(f'| {k} | ' + ' | '.join(f'{stages[n][k]:.1f}' if k in stages[n] else '-' for n in names) + ' |')
-        L.append('')
-    if batch:
-        bs = args.batch
-        L += ['## Batch and threads (inference path)', '',
-              f'| config | threads | batch 1 ms | batch 1 frames/s | batch {bs} frames/s |', '|---|---|---|---|---|']
-        for r in batch:
-            L.append(f'| {r["config"]} | {r["threads"]} | {r["b1_ms"]:.0f} | {r["b1_fps"]:.2f} | {r["bn_fps"]:.2f} |')
-        L.append('')
-    if sizes:
-        ns = sorted(next(iter(sizes.values())))
-        L += [f'## Input size (inference path, batch 1, {top} threads) [ms]', '',
-              '| config | ' + ' | '.join(f'{n} pts' for n in ns) + ' |', '|---|' + '---|' * len(ns)]
-        for name, d in sizes.items():
-            L.append(f'| {name} | ' + ' | '.join(f'{d[n]:.0f}' for n in ns) + ' |')
-        L.append('')
-    if train:
-        L += [f'## Training step (forward + backward + optimizer), batch {args.train_batch}', '',
-              'Points per frame: the config\'s training NUM_POINTS; optimizer: the config\'s (`adam_onecycle`). '
-              '*reference* = the code before the speed work: channels-first shared MLPs, the optimizer updating one '
-              'parameter at a time; *default* = what training runs by default: channels first, multi-tensor '
-              'optimizer (bitwise the same parameters as the reference); *rows* = the rows layout, opt-in for training '
-              'with `PDMSSD_MLP_LAYOUT=rows` (same parameters, same maths, other float rounding), multi-tensor '
-              'optimizer. The data pipeline is not in these numbers (`benchmarks/data_bench.py`).', '',
-              '| config | threads | points | reference frames/s | default frames/s | rows frames/s | default / ref | '
-              'rows / ref |', '|---|---|---|---|---|---|---|---|']
-        for r in train:
-            L.append(f'| {r["config"]} | {r["threads"]} | {r["points"]} | {r["reference_fps"]:.2f} | '
-                     f'{r["default_fps"]:.2f} | {r["rows_fps"]:.2f} | {r["default_fps"] / r["reference_fps"]:.2f}x | '
-                     f'{r["rows_fps"] / r["reference_fps"]:.2f}x |')
-        cpu = [r for r in train if r['config'] in CPU_SIZED]
-        if cpu:
-            met = ', '.join(f'{r["config"]} {r["threads"]} thr {r["rows_fps"] / r["reference_fps"]:.2f}x'
-                            for r in cpu)
-            L += ['', f'Target (CPU-sized configs train >= 1.5x faster than the reference): rows {met}']
-        L.append('')
-    for title, (ops_, total) in (profiles or {}).items():
-        L += [f'## Profile: {title}, {top} threads ({total:.0f} ms of op time)', '',
-              '| op | self ms | share |', '|---|---|---|']
-        L += [f'| `{k}` | {ms:.1f} | {share * 100:.0f} % |' for k, ms, share in ops_]
-        L.append('')
-    return '\n'.join(L) + '\n'
-
-
 def main(argv=None):
     argv = list(sys.argv[1:] if argv is None else argv)
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
@@ -557,7 +456,7 @@ def main(argv=None):
     cpu_sized = [c for c in train_configs if c in CPU_SIZED] or train_configs or configs
     profiles = {} if args.quick else bench_profiles(cpu_sized[0], configs[0], top, args.points, args.train_batch)
     args.load = (load_start, os.getloadavg()[0] if hasattr(os, 'getloadavg') else 0.0)
-    text = report(args, inf, batch, sizes, train, stages, profiles)
+    text = report(args, inf, batch, sizes, train, stages, profiles, CPU_SIZED)
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         with open(args.out, 'w') as f:

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from pdmssd.config import ConfigError, load_config, resolve_config
-from pdmssd.utils.point_io import read_points
+from pdmssd.utils.point_io import check_input_cloud, read_points
 
 __all__ = ['Detector', 'empty_prediction', 'prediction_to_kitti_annos', 'lidar_only_calibration']
 
@@ -42,7 +42,9 @@ class _InferenceFrames:
     def __init__(self, data_cfg, class_names):
         from pdmssd.datasets.dataset_template import DatasetTemplate
         from pdmssd.registry import DATASETS
-        keys = DATASETS.get(data_cfg['DATASET']).CONFIG_KEYS
+        dataset_cls = DATASETS.get(data_cfg['DATASET'])
+        keys = dataset_cls.CONFIG_KEYS
+        self.intensity_range = getattr(dataset_cls, 'INTENSITY_RANGE', None)   # of the data the model was trained on
 
         class Frames(DatasetTemplate):
             CONFIG_KEYS = keys
@@ -94,6 +96,8 @@ class Detector:
         from pdmssd.models.model_utils.fuse import fuse_for_inference
         from pdmssd.train.checkpoint import load_checkpoint_file, load_model_state, model_state_of
         self.device = self._check_device(device)
+        if score_thresh is not None and not 0.0 <= float(score_thresh) <= 1.0:   # also refuses nan
+            raise ValueError(f'Detector: score_thresh {score_thresh!r} must be a number in [0, 1] (or None)')
         state = ckpt_cfg = None
         if ckpt is not None:
             blob = load_checkpoint_file(os.fspath(ckpt), allow_unsafe=allow_unsafe_checkpoint)
@@ -104,10 +108,10 @@ class Detector:
         if cfg_file is not None:
             self.cfg = load_config(os.fspath(cfg_file), set_list)
         elif ckpt_cfg is not None:
-            self.cfg = resolve_config(ckpt_cfg)
+            self.cfg = resolve_config(ckpt_cfg, source=os.fspath(ckpt))   # imports its CUSTOM_IMPORTS too
             if set_list:
                 from pdmssd.config import apply_set_list
-                self.cfg = resolve_config(apply_set_list(self.cfg, set_list))
+                self.cfg = resolve_config(apply_set_list(self.cfg, set_list), source=os.fspath(ckpt))
         else:
             raise ConfigError('Detector: give cfg_file, or a checkpoint that stores its config (cfg; an OpenPCDet '
                               'checkpoint does not: pass its model config file as cfg_file)')
@@ -144,7 +148,9 @@ class Detector:
 
         Fewer columns than the dataset's ``src_feature_list`` (e.g. an x, y, z-only .pcd): the missing
         features are filled with 0 and a warning says so. More columns: the extra ones are dropped, with a
-        warning. Rows with NaN/inf are dropped (warning).
+        warning. Rows with NaN/inf are dropped (warning). A file that cannot be read raises the reader's
+        ``PointFileError`` naming it. More than ``LARGE_CLOUD_POINTS`` points, or intensities outside the range of
+        the training data (KITTI: [0, 1]), give a warning (see ``check_input_cloud``).
         """
         if isinstance(source, (str, os.PathLike)):
             name = os.fspath(source)
@@ -170,7 +176,7 @@ class Detector:
         if not finite.all():
             warnings.warn(f'{name}: dropped {int((~finite).sum())} of {len(pts)} points with NaN/inf', stacklevel=2)
             pts = pts[finite]
-        return np.ascontiguousarray(pts)
+        return np.ascontiguousarray(check_input_cloud(pts, name, self.src_feature_list, self.frames.intensity_range))
 
     # ------------------------------------------------------------------------------------------- predict
     def predict(self, points, frame_id=None, gt_boxes=None, gt_names=None, return_batch_dict=False):

@@ -8,6 +8,9 @@
 * Every configurable class declares the keys it accepts once, with default and meaning, in ``CONFIG_KEYS``
   (a dict of :class:`Key`). :func:`resolve_keys` fills defaults and rejects unknown or misspelled keys,
   naming the key, a close match and the allowed keys.
+* The root key ``CUSTOM_IMPORTS`` lists modules (from the working directory or ``PYTHONPATH``) imported before
+  the tree is resolved, so classes they register (a new neck, head, ...) and their ``CONFIG_KEYS`` are known;
+  it is saved with the resolved config, so ``cfg.yaml`` and checkpoints rebuild the same model (docs/extending.md).
 * :func:`load_config` resolves the whole tree through the registries, applies ``--set`` pairs with type
   checking against the resolved values, and validates again; :func:`save_config` writes the result.
 """
@@ -15,6 +18,7 @@ import copy
 import difflib
 import logging
 import os
+import sys
 import tempfile
 
 import yaml
@@ -162,7 +166,7 @@ def resolve_keys(cfg, keys, where='config', allow=('NAME',)):
 
 def resolve_module(cfg, registry, where):
     """Resolve a sub-module config against the ``CONFIG_KEYS`` of the class its name key selects."""
-    from pdmssd.registry import REGISTRIES
+    from pdmssd.registry import REGISTRIES, log_overridden_defaults
     reg = REGISTRIES[registry] if isinstance(registry, str) else registry
     if not isinstance(cfg, dict) or reg.name_key not in cfg:
         raise ConfigError(f'{where}: expected a mapping with a {reg.name_key!r} key selecting one of '
@@ -174,11 +178,16 @@ def resolve_module(cfg, registry, where):
     keys = getattr(cls, 'CONFIG_KEYS', None)
     if keys is None:
         raise ConfigError(f'{where}: {cls.__name__} declares no CONFIG_KEYS')
-    return resolve_keys(cfg, keys, where, allow=(reg.name_key,))
+    out = resolve_keys(cfg, keys, where, allow=(reg.name_key,))
+    log_overridden_defaults(cls, cfg, out, where)
+    return out
 
 
 # ----------------------------------------------------------------------------------------- root sections
 _SECTIONS = {
+    'CUSTOM_IMPORTS': Key([], 'modules imported before the config is resolved (from the working directory or '
+                          'PYTHONPATH), e.g. [my_neck]: the classes they register can be named in the config '
+                          '(docs/extending.md)', types=(list,)),
     'CLASS_NAMES': Key(REQUIRED, 'names of the detected classes; class id = position in this list + 1',
                        types=(list,)),
     'DATA_CONFIG': Key(REQUIRED, 'dataset, augmentation and data processing', module='DATASETS'),
@@ -186,15 +195,21 @@ _SECTIONS = {
 }
 
 
+_SECTION_MODULES = {name: __name__ for name in _SECTIONS}
+
+
 def register_section(name, keys, doc=''):
     """Declare a root section (e.g. ``OPTIMIZATION``) with its keys."""
     _SECTIONS[name] = Key(schema=keys, doc=doc)
+    _SECTION_MODULES[name] = sys._getframe(1).f_globals.get('__name__', '')   # who declared it
 
 
-def root_sections():
-    """The declared root sections (imports the packages that declare modules and sections)."""
+def root_sections(shipped_only=False):
+    """The declared root sections (imports the packages that declare modules and sections). ``shipped_only``:
+    only those the pdmssd package declares (not user code or tests)."""
     _import_declaring_packages()
-    return dict(_SECTIONS)
+    return {k: v for k, v in _SECTIONS.items()
+            if not shipped_only or _SECTION_MODULES[k].split('.')[0] == 'pdmssd'}
 
 
 def _import_declaring_packages():
@@ -203,8 +218,12 @@ def _import_declaring_packages():
         importlib.import_module(mod)
 
 
-def resolve_config(cfg):
-    """Resolve a whole config tree: every section, module and default. Returns an EasyDict."""
+def resolve_config(cfg, source='config'):
+    """Resolve a whole config tree: import its ``CUSTOM_IMPORTS``, then fill every section, module and default.
+    ``source`` (file or checkpoint it came from) is named in import errors. Returns an EasyDict."""
+    if isinstance(cfg, dict):
+        from pdmssd.registry import import_custom_modules
+        import_custom_modules(cfg.get('CUSTOM_IMPORTS'), source)
     return resolve_keys(cfg, root_sections(), where='cfg', allow=())
 
 
@@ -270,14 +289,61 @@ def _expand_bases(node, path, chain):
     return _deep_merge(merged, node)
 
 
+# YAML aliases (``*name``) share one parsed node, but every copy made later (bases merged, defaults filled, the
+# config saved) expands them: nine nested levels of nine aliases are 387 M values from a 20-line file. A shipped
+# config has a few hundred values.
+MAX_YAML_VALUES = 100_000
+
+
+def _count_values(node, sizes, source):
+    """Values under a composed YAML node with aliases followed (scalars, sequences and mappings, keys included),
+    memoised per node in ``sizes`` so that an aliased node costs once: linear in the size of the file."""
+    key = id(node)
+    if key in sizes:
+        if sizes[key] is None:                # still being counted: the node contains itself
+            raise ConfigError(f'{source}: recursive YAML alias at line {node.start_mark.line + 1}')
+        return sizes[key]
+    sizes[key] = None
+    kids = ([c for kv in node.value for c in kv] if isinstance(node, yaml.MappingNode) else
+            node.value if isinstance(node, yaml.SequenceNode) else ())
+    sizes[key] = 1 + sum(_count_values(c, sizes, source) for c in kids)
+    return sizes[key]
+
+
+def _safe_load(stream, source):
+    """``yaml.safe_load`` that builds nothing before counting the values the document expands to: above
+    MAX_YAML_VALUES (or for a recursive alias) it raises ConfigError naming ``source`` and the top-level key that
+    holds most of them."""
+    loader = yaml.SafeLoader(stream)
+    try:
+        try:
+            root = loader.get_single_node()
+            sizes = {}
+            if root is not None and _count_values(root, sizes, source) > MAX_YAML_VALUES:
+                where = ''
+                if isinstance(root, yaml.MappingNode) and root.value:
+                    k, v = max(root.value, key=lambda kv: sizes[id(kv[1])])
+                    where = f' (most under {k.value!r}, line {v.start_mark.line + 1})'
+                raise ConfigError(f'{source}: the YAML expands to {sizes[id(root)]} values with its aliases followed'
+                                  f'{where}, more than {MAX_YAML_VALUES}; a config has a few hundred (nested aliases?)')
+        except RecursionError:
+            raise ConfigError(f'{source}: YAML nested too deeply') from None
+        return None if root is None else loader.construct_document(root)
+    finally:
+        loader.dispose()
+
+
 def load_yaml(path, _chain=None):
-    """Read one YAML file and expand its ``_BASE_CONFIG_`` entries. Returns plain dicts."""
+    """Read one YAML file and expand its ``_BASE_CONFIG_`` entries. Returns plain dicts.
+
+    Raises ConfigError naming the file for invalid YAML, a non-mapping top level, or aliases that expand to
+    more than MAX_YAML_VALUES values."""
     path = os.path.abspath(path)
     if not os.path.isfile(path):
         raise ConfigError(f'config file not found: {path}')
     with open(path) as f:
         try:
-            data = yaml.safe_load(f)
+            data = _safe_load(f, path)
         except yaml.YAMLError as err:
             raise ConfigError(f'{path}: invalid YAML: {err}') from None
     data = {} if data is None else data
@@ -291,7 +357,7 @@ def _parse_text(text):
     if not isinstance(text, str):
         return text
     try:
-        value = yaml.safe_load(text)
+        value = _safe_load(text, f'--set value {text[:40]!r}')
     except yaml.YAMLError:
         return text
     if isinstance(value, str):       # YAML 1.1 reads '1e-3' as a string
@@ -381,9 +447,9 @@ def load_config(path, set_list=None):
     Returns an EasyDict. ``--set`` is applied to the resolved tree (so declared defaults can be overridden),
     then the result is validated again.
     """
-    cfg = resolve_config(load_yaml(path))
+    cfg = resolve_config(load_yaml(path), source=path)
     if set_list:
-        cfg = resolve_config(apply_set_list(cfg, set_list))
+        cfg = resolve_config(apply_set_list(cfg, set_list), source=path)
     return cfg
 
 

@@ -119,7 +119,10 @@ def test_pcd_xyz_only_and_nan_rows(tmp_path):
     (lambda h: h.replace(b'SIZE 4 4 4', b'SIZE 4 4'), "3 FIELDS but 2 SIZE"),
     (lambda h: h.replace(b'FIELDS x y z', b'FIELDS a b c'), "no x/y/z field"),
     (lambda h: h.replace(b'DATA ascii\n', b''), "ends before its DATA line"),
-    (lambda h: h.replace(b'POINTS 3', b'POINTS 9'), "3 data lines, header says POINTS 9"),
+    (lambda h: h.replace(b'WIDTH 3', b'WIDTH 9').replace(b'POINTS 3', b'POINTS 9'),
+     "3 data lines, header says POINTS 9"),
+    (lambda h: h.replace(b'POINTS 3', b'POINTS 2'), "WIDTH 3 x HEIGHT 1 = 3 but POINTS 2"),
+    (lambda h: h.replace(b'FIELDS x y z', b'FIELDS x y x'), "field(s) ['x'] more than once"),
     (lambda h: h.replace(b'1 2 3\n', b'1 2 oops\n'), "non-numeric"),
 ])
 def test_pcd_bad_headers(tmp_path, mutate, message):

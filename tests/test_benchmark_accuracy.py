@@ -1,5 +1,7 @@
-"""benchmarks/accuracy.py: run plan, recipe, formatting; and the --quick run end to end, stopped by its budget,
-resumed, and run again with nothing left to do."""
+"""benchmarks/accuracy.py: run plan, recipe, formatting, the imports between the benchmark scripts; and the --quick
+run end to end, stopped by its budget, resumed, and run again with nothing left to do."""
+import ast
+import graphlib
 import json
 import os
 import re
@@ -15,6 +17,7 @@ from conftest import REPO_ROOT
 sys.path.insert(0, os.path.join(REPO_ROOT, 'benchmarks'))
 import accuracy as acc  # noqa: E402
 import accuracy_eval as ev  # noqa: E402
+import accuracy_plan as plan  # noqa: E402
 import accuracy_report as report  # noqa: E402
 
 SCRIPT = os.path.join(REPO_ROOT, 'benchmarks', 'accuracy.py')
@@ -25,7 +28,7 @@ SECTIONS = ('## Table 2', '## Table 4', '## Box errors', '## SH degree (Table 5'
 
 
 def test_full_plan_has_every_variant():
-    specs = {s.name: s for s in acc.all_specs(acc.FULL)}
+    specs = {s.name: s for s in plan.all_specs(plan.FULL)}
     assert list(specs)[:3] == ['ia_ssd', 'pdm_a', 'pdm_j']
     assert specs['pdm_a'].sets == ('MODEL.NECK.MODE', 'auxiliary')
     extra = {n: s.sets for n, s in specs.items() if s.group != 'main'}
@@ -35,29 +38,58 @@ def test_full_plan_has_every_variant():
         'pdm_j_fusion_straight': ('MODEL.NECK.FUSION', 'straight'),
         'pdm_j_loss_fixed': ('MODEL.POINT_HEAD.LOSS_CONFIG.REFERENCE_RES_LOSS', 'False',
                              'MODEL.POINT_HEAD.LOSS_CONFIG.CORNER_LOSS_ANCHOR', 'gt')}
-    rows = acc.ablation_rows(acc.FULL)
+    rows = plan.ablation_rows(plan.FULL)
     assert [label for label, _ in rows['sh']] == ['degree 2', 'degree 3', 'degree 4']
-    assert dict(rows['sh'])['degree 3'] is acc.ABLATION_BASE       # the config's own value is the main run
-    assert len(acc.all_specs(acc.QUICK)) == 6                       # 3 models + one value per ablation
+    assert dict(rows['sh'])['degree 3'] is plan.ABLATION_BASE       # the config's own value is the main run
+    assert len(plan.all_specs(plan.QUICK)) == 6                       # 3 models + one value per ablation
 
 
 def test_every_variant_has_the_same_recipe():
-    specs = acc.all_specs(acc.FULL)
-    acc.check_same_recipe(specs)                  # raises SystemExit on a difference
-    cfg = acc.spec_cfg(specs[0])
+    specs = plan.all_specs(plan.FULL)
+    plan.check_same_recipe(specs)                  # raises SystemExit on a difference
+    cfg = plan.spec_cfg(specs[0])
     groups = [a for a in cfg.DATA_CONFIG.DATA_AUGMENTOR.AUG_CONFIG_LIST if a.NAME == 'gt_sampling'][0].SAMPLE_GROUPS
-    assert list(groups) == json.loads(acc.recipe_sets()[1])
-    assert acc.spec_cfg(specs[3]).MODEL.NECK.SH_DEGREE == 2
+    assert list(groups) == json.loads(plan.recipe_sets()[1])
+    assert plan.spec_cfg(specs[3]).MODEL.NECK.SH_DEGREE == 2
 
 
 def test_step_plan_and_curve_steps():
     args = acc.parse_args(['--out', '/tmp/unused'])
-    ctx = acc.make_ctx(args)
+    ctx = plan.make_ctx(args)
     assert ctx.steps_per_epoch == 600 and ctx.total_steps == 1200 and ctx.report.endswith('docs/results.md')
-    assert ctx.curve_steps(acc.MAIN[0]) == [200, 400, 600, 800, 1000, 1200]
-    assert ctx.curve_steps(acc.all_specs(acc.FULL)[-1]) == [1200]          # ablations: final checkpoint only
-    quick = acc.make_ctx(acc.parse_args(['--quick', '--out', '/tmp/unused']))
+    assert ctx.curve_steps(plan.MAIN[0]) == [200, 400, 600, 800, 1000, 1200]
+    assert ctx.curve_steps(plan.all_specs(plan.FULL)[-1]) == [1200]          # ablations: final checkpoint only
+    quick = plan.make_ctx(acc.parse_args(['--quick', '--out', '/tmp/unused']))
     assert quick.total_steps == 6 and not quick.report.startswith(os.path.join(REPO_ROOT, 'docs'))
+
+
+def benchmark_imports():
+    """{module: the benchmarks/*.py modules it imports}, from the source (imports inside functions too)."""
+    bench = os.path.join(REPO_ROOT, 'benchmarks')
+    names = {f[:-3] for f in os.listdir(bench) if f.endswith('.py')}
+    graph = {}
+    for name in names:
+        with open(os.path.join(bench, name + '.py')) as f:
+            tree = ast.parse(f.read())
+        deps = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                deps |= {a.name.split('.')[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                deps.add(node.module.split('.')[0])
+        graph[name] = (deps & names) - {name}
+    return graph
+
+
+def test_benchmark_scripts_import_each_other_without_a_circle():
+    """The run plan is its own module: the evaluations and the report import it, nothing imports the orchestrator
+    (accuracy.py) back, and the imports between all benchmark scripts form no circle."""
+    graph = benchmark_imports()
+    assert graph['accuracy_plan'] == set()
+    assert 'accuracy_plan' in graph['accuracy_eval'] and 'accuracy_eval' in graph['accuracy_report']
+    assert 'accuracy_report' in graph['accuracy']
+    assert sorted(m for m, deps in graph.items() if 'accuracy' in deps) == []
+    list(graphlib.TopologicalSorter(graph).static_order())          # raises graphlib.CycleError on a circle
 
 
 def test_statistics_format():
@@ -67,21 +99,21 @@ def test_statistics_format():
 
 
 def test_work_order_main_models_first_and_ablation_seeds():
-    ctx = acc.make_ctx(acc.parse_args(['--out', '/tmp/unused']))
-    order = [ctx.run_id(s, k) for s, k in acc.work_order(ctx, acc.all_specs(ctx.scale))]
+    ctx = plan.make_ctx(acc.parse_args(['--out', '/tmp/unused']))
+    order = [ctx.run_id(s, k) for s, k in acc.work_order(ctx, plan.all_specs(ctx.scale))]
     assert order == ['ia_ssd_seed0', 'pdm_a_seed0', 'pdm_j_seed0', 'ia_ssd_seed1', 'pdm_a_seed1', 'pdm_j_seed1',
                      'pdm_j_sh_degree_2_seed0', 'pdm_j_sh_degree_4_seed0', 'pdm_j_fusion_straight_seed0',
                      'pdm_j_loss_fixed_seed0']
-    two = acc.make_ctx(acc.parse_args(['--out', '/tmp/unused', '--ablation-seeds', '2']))
-    assert len(acc.work_order(two, acc.all_specs(two.scale))) == 14
+    two = plan.make_ctx(acc.parse_args(['--out', '/tmp/unused', '--ablation-seeds', '2']))
+    assert len(acc.work_order(two, plan.all_specs(two.scale))) == 14
     assert two.work == ctx.work          # more ablation seeds add runs to the same folder
 
 
 def test_models_and_report_for_a_longer_run(tmp_path):
     args = acc.parse_args(['--out', str(tmp_path), '--steps', '3000', '--seeds', '0', '--models', 'pdm_a', 'ia_ssd',
                            '--report', str(tmp_path / 'long.md')])
-    ctx = acc.make_ctx(args)
-    specs = acc.all_specs(ctx.scale, args.models)
+    ctx = plan.make_ctx(args)
+    specs = plan.all_specs(ctx.scale, args.models)
     assert [ctx.run_id(s, k) for s, k in acc.work_order(ctx, specs)] == ['ia_ssd_seed0', 'pdm_a_seed0']
     assert ctx.total_steps == 3000 and ctx.work.endswith('full_1200f_3000steps')
     assert ctx.report == str(tmp_path / 'long.md') and ctx.curves_png == str(tmp_path / 'long_curves.png')
@@ -90,11 +122,11 @@ def test_models_and_report_for_a_longer_run(tmp_path):
 def test_budget_table_collects_every_step_budget(tmp_path):
     """The training-budget table lists the final results of the same models from every work folder of the data
     scale (one per --steps), in model, seed, step order; with a single budget it is left out."""
-    ctx = acc.make_ctx(acc.parse_args(['--out', str(tmp_path)]))
+    ctx = plan.make_ctx(acc.parse_args(['--out', str(tmp_path)]))
     def put(steps, run, car, minutes):
         d = tmp_path / f'full_1200f_{steps}steps' / 'results' / run
         d.mkdir(parents=True)
-        (d / 'final.json').write_text(json.dumps({'metrics': {acc.HEADLINE: car, 'recall/rcnn_0.7': 0.1}}))
+        (d / 'final.json').write_text(json.dumps({'metrics': {plan.HEADLINE: car, 'recall/rcnn_0.7': 0.1}}))
         (d / 'train.json').write_text(json.dumps({'segments': [{'it': steps, 'minutes': minutes}]}))
     put(1200, 'pdm_a_seed0', 10.5, 13.0)
     assert report.table_budget(ctx) == []

@@ -394,7 +394,8 @@ def test_stage_table_and_no_positive_warning():
 
 
 def test_ctr_aware_sampling_follows_previous_layer_scores():
-    """SA2 centres = SA1 points in descending sigmoid(max logit) order; SA3 = gather of SA2 by SA2's scores (§3)."""
+    """SA2 centres = SA1 points in descending sigmoid(max logit) order; SA3 = gather of SA2 by SA2's scores (IA-SSD's
+    ctr-aware top-k sampling)."""
     net = build().eval()
     with torch.no_grad():
         bd = net.backbone_3d.encode(make_batch([0, 1]))

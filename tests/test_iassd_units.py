@@ -205,7 +205,8 @@ def _head(**loss_cfg):
 
 
 def test_head_cls_and_box_loss_normalisation():
-    """§6.3 / §6.4 computed by hand on 4 centres: 2 positives, 1 ignored, 1 background."""
+    """Centre classification and box losses (normalised by the positives) computed by hand on 4 centres:
+    2 positives, 1 ignored, 1 background."""
     gen = torch.Generator().manual_seed(0)
     cls_preds = torch.randn(4, 3, generator=gen)
     box_preds = torch.randn(4, 30, generator=gen)

@@ -58,7 +58,7 @@ class OpenPCDetStyleDetector(nn.Module):
         m = NECKS.get(cfg.NAME)(model_cfg=cfg, input_channels=model_info_dict['vote_input_channels'],
                                 num_class=self.num_class, point_cloud_range=model_info_dict['point_cloud_range'])
         model_info_dict['module_list'].append(m)
-        model_info_dict.update(num_bev_features=m.num_bev_features, bev_grid=m.grid, pdm_mode=m.mode)
+        model_info_dict.update(num_bev_features=m.num_bev_features, bev_grid=m.grid, pdm_mode=m.pdm_mode)
         return m, model_info_dict
 
     def build_point_head(self, model_info_dict):
@@ -71,7 +71,7 @@ class OpenPCDetStyleDetector(nn.Module):
         return m, model_info_dict
 
     def forward(self, batch_dict):
-        if self.neck.mode == 'auxiliary':
+        if self.neck.pdm_mode == 'auxiliary':
             for cur_module in self.module_list:          # OpenPCDet's plain loop
                 batch_dict = cur_module(batch_dict)
         else:                                            # joint: the neck sits between the vote and the aggregation

@@ -67,11 +67,13 @@ def test_datasets_and_api_share_the_reader(tmp_path):
     assert kitti_readers.read_points_bin is point_io.read_points_bin
     with pytest.raises(ModuleNotFoundError):
         importlib.import_module('pdmssd.datasets.points_io')
-    # the lower layer does not import the datasets package
-    tree = ast.parse(open(point_io.__file__).read())
-    imported = [n.module or '' for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)] + \
-        [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
-    assert not any(m.startswith('pdmssd') for m in imported), imported
+    # the lower layer (the readers, their checks, the PCD format) imports nothing of pdmssd but itself
+    from pdmssd.utils import pcd_io, point_checks
+    for mod in (point_io, pcd_io, point_checks):
+        tree = ast.parse(open(mod.__file__).read())
+        imported = [('.' * n.level) + (n.module or '') for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)] + \
+            [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+        assert all(m in ('.pcd_io', '.point_checks') or not m.startswith(('pdmssd', '.')) for m in imported), imported
     # a custom dataset frame stored as .pcd
     (tmp_path / 'points').mkdir()
     pts = _kitti_points()[:100]

@@ -3,10 +3,12 @@
 For each ``cfgs/kitti_models/*.yaml``: the config resolves, the real KittiDataset pipeline (infos, GT database,
 GT sampling, flip / rotation / scaling, point sampling) produces a batch of 2, the detector trains one step
 (finite losses, gradients on every parameter) and, in eval mode, returns well-formed predictions.
-The config reference in docs/ is checked to be current.
+The config reference in docs/ is checked to be current and to list only what the package ships; no file cites a
+document the repository does not hold.
 """
 import glob
 import os
+import re
 
 import numpy as np
 import pytest
@@ -73,3 +75,38 @@ def test_config_trains_and_predicts(path, kitti_root):
 
 def test_config_reference_is_current():
     assert load_tool('config_reference').main(['--check']) == 0, 'run: python tools/config_reference.py'
+
+
+def test_config_reference_lists_only_what_the_package_ships():
+    """A class or root section registered outside pdmssd (a CUSTOM_IMPORTS module, a test) leaves the reference
+    unchanged, so such code never makes test_config_reference_is_current fail."""
+    from pdmssd import config as C
+    from pdmssd.config import Key
+    from pdmssd.models.necks import PDMNeck
+    from pdmssd.registry import NECKS
+    tool = load_tool('config_reference')
+    before = tool.render()
+
+    class OutsideNeck(PDMNeck):
+        CONFIG_KEYS = {**PDMNeck.CONFIG_KEYS, 'EXTRA': Key(1, 'a key of user code')}
+    NECKS.register()(OutsideNeck)
+    C.register_section('OUTSIDE_SECTION', {'A': Key(1, 'a section of user code')})
+    try:
+        assert 'OutsideNeck' in NECKS and 'OUTSIDE_SECTION' in C.root_sections()
+        assert 'OUTSIDE_SECTION' not in C.root_sections(shipped_only=True)
+        assert tool.render() == before
+    finally:
+        del NECKS._entries['OutsideNeck']
+        del C._SECTIONS['OUTSIDE_SECTION']
+
+
+def test_no_comments_cite_documents_outside_the_repository():
+    """Comments state the fact or cite the paper or docs/, not sections of documents the repository lacks."""
+    needle = re.compile('\u00a7|' + '|'.join(n + '_' + m for n, m in (('iassd', 'facts'), ('kitti', 'facts'),
+                                                                        ('pdm', 'design'), ('cpu_ops', 'notes'),
+                                                                        ('user', 'needs'))))
+    exts = ('.py', '.md', '.cpp', '.cu', '.h', '.yaml', '.sh')
+    files = [p for top in ('pdmssd', 'tools', 'tests', 'cfgs', 'csrc', 'benchmarks', 'docs')
+             for p in glob.glob(os.path.join(REPO, top, '**', '*'), recursive=True) if p.endswith(exts)]
+    hits = [f'{p}:{i}' for p in files for i, line in enumerate(open(p, errors='replace'), 1) if needle.search(line)]
+    assert files and hits == []

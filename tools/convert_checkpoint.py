@@ -16,6 +16,8 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if REPO not in sys.path:
     sys.path.insert(0, REPO)
 
+from pdmssd.utils import cli  # noqa: E402
+
 
 def model_state_for(cfg_file):
     """The state dict of a freshly built model of ``cfg_file`` (names and shapes to check against)."""
@@ -29,10 +31,14 @@ def convert(src, dst, cfg_file=None, allow_unsafe=None):
     """Convert ``src`` to ``dst``; returns the report dict."""
     from pdmssd.train import checkpoint as C
     from pdmssd.train import checkpoint_compat as X
+    same = os.path.exists(src) and os.path.exists(dst) and os.path.samefile(src, dst)   # also a hard link
+    if same or os.path.realpath(src) == os.path.realpath(dst):
+        raise ValueError(f'{dst} is the input file {src}: write the converted checkpoint to another file '
+                         f'(the input stays as it is)')
     ckpt = C.load_checkpoint_file(src, allow_unsafe=allow_unsafe)
     state = C.model_state_of(ckpt)
     if not isinstance(state, dict):
-        raise SystemExit(f'{src}: no model_state dict in this file')
+        raise ValueError(f'{src}: no model_state dict in this file')
     renamed, mapped = X.rename_legacy_keys(state)
     report = {'source': os.path.abspath(src), 'written': os.path.abspath(dst),
               'origin': X.describe_checkpoint(ckpt), 'mapped': mapped}
@@ -64,6 +70,7 @@ def main(argv=None):
     p.add_argument('--allow_unsafe_checkpoint', action='store_true', default=None,
                    help='load checkpoints that only a full unpickle can read: this runs code the file may hold, '
                         'so only for files you trust (same as PDMSSD_ALLOW_UNSAFE_CKPT=1; default: refuse)')
+    cli.add_debug_flag(p)
     args = p.parse_args(argv)
     report = convert(args.src, args.dst, args.cfg_file, allow_unsafe=args.allow_unsafe_checkpoint)
     print_report(report)
@@ -75,4 +82,4 @@ def main(argv=None):
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    cli.run_main(main)

@@ -8,8 +8,7 @@ Example::
 Writes custom_infos_{train,val,test}.pkl (for each ImageSets/<split>.txt present), gt_database/*.bin
 and custom_dbinfos_train.pkl into --save-path (default: --data-path). Run tools/validate_dataset.py first.
 """
-import sys
-
+from pdmssd.utils import cli
 from pdmssd.datasets.infos_cli import check_infos_args, infos_arg_parser, run_infos
 
 
@@ -30,4 +29,4 @@ def main(argv=None):
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    cli.run_main(main)

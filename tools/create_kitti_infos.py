@@ -8,8 +8,7 @@ Example::
 Writes kitti_infos_{train,val,trainval,test}.pkl (test only if testing/ and ImageSets/test.txt exist),
 gt_database/*.bin and kitti_dbinfos_train.pkl into --save-path (default: --data-path).
 """
-import sys
-
+from pdmssd.utils import cli
 from pdmssd.datasets.infos_cli import check_infos_args, infos_arg_parser, run_infos
 
 
@@ -25,4 +24,4 @@ def main(argv=None):
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    cli.run_main(main)

@@ -20,6 +20,8 @@ import time
 
 import numpy as np
 
+from pdmssd.utils import cli
+
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0],
@@ -32,17 +34,20 @@ def parse_args(argv=None):
     p.add_argument('--save_json', action='store_true', help='write json/<frame>.json')
     p.add_argument('--save_kitti', action='store_true', help='write kitti/<frame>.txt (KITTI label + score)')
     p.add_argument('--vis', action='store_true', help='write vis/<frame>_*.png pictures')
-    p.add_argument('--vis_thresh', type=float, default=0.3, help='pictures draw predictions with at least this score')
+    p.add_argument('--vis_thresh', type=cli.score_threshold, default=0.3,
+                   help='pictures draw predictions with at least this score')
     p.add_argument('--show', action='store_true', help='open the interactive Open3D viewer (needs open3d)')
     p.add_argument('--no_fuse', action='store_true', help='run the model as trained (no BatchNorm folding)')
-    p.add_argument('--score_thresh', type=float, default=None, help='extra score threshold on the detections')
+    p.add_argument('--score_thresh', '--score-thresh', type=cli.score_threshold, default=None,
+                   help='extra score threshold on the detections, in [0, 1]')
     p.add_argument('--device', default='cpu', help="'cpu' or 'cuda'")
-    p.add_argument('--batch_size', type=int, default=1, help='frames per forward pass')
+    p.add_argument('--batch_size', type=cli.positive_int, default=1, help='frames per forward pass')
     p.add_argument('--set', dest='set_cfgs', nargs='+', default=None, help='config overrides KEY VALUE ...')
     p.add_argument('--allow_unsafe_checkpoint', action='store_true', default=None,
                    help='load checkpoints that only a full unpickle can read: this runs code the file may hold, '
                         'so only for files you trust (same as PDMSSD_ALLOW_UNSAFE_CKPT=1; default: refuse)')
     p.add_argument('--quiet', action='store_true', help='do not print every box')
+    cli.add_debug_flag(p)
     return p.parse_args(argv)
 
 
@@ -209,5 +214,4 @@ def main(argv=None):
 
 
 if __name__ == '__main__':
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    sys.exit(1 if main().failed else 0)
+    cli.run_main(lambda argv: 1 if main(argv).failed else 0)

@@ -5,18 +5,20 @@
 
 Without --split-file every ``*.txt`` in --label-dir is evaluated. A listed frame without a
 prediction file counts as "no detections" (a warning gives the count); a missing label file is an
-error, and so are a prediction folder without a file for any listed frame and prediction rows without
-a score (15 columns; --missing-score S evaluates them with score S). Prints the official result blocks
+error, and so are a prediction folder without a file for any listed frame, prediction rows without
+a score (15 columns; --missing-score S evaluates them with score S) and a negative box size in a GT or
+prediction row (named by file and line). Class names the metric does not know (``Cars``, ``Automobile``)
+are ignored by it, as by the devkit, with a warning counting them per name. Prints the official result blocks
 followed by the distance / point-count breakdowns.
 """
 import argparse
-import sys
 import warnings
 
 from pdmssd.datasets.kitti.eval import evaluate
 from pdmssd.datasets.kitti.eval.breakdown import BreakdownConfig
 from pdmssd.datasets.kitti.eval.submission import (gt_annos_from_infos, list_frames, read_labels,
                                                    read_predictions, read_split)
+from pdmssd.utils import cli
 
 
 def parse_args(argv=None):
@@ -29,15 +31,16 @@ def parse_args(argv=None):
     p.add_argument('--classes', nargs='+', default=['Car', 'Pedestrian', 'Cyclist'],
                    help='any of Car Pedestrian Cyclist Van Person_sitting Truck')
     p.add_argument('--json', help='write all metrics, entries and breakdown tables to this JSON file')
-    p.add_argument('--score-thresh', type=float, default=None,
+    p.add_argument('--score-thresh', type=cli.finite_float, default=None,
                    help='ignore predictions with a lower score (default: keep all)')
     p.add_argument('--distance-cuts', type=float, nargs='*', default=[20.0, 40.0],
                    help='distance bin edges in m: bins [0,a), [a,b), ..., [last,inf)')
     p.add_argument('--points-cuts', type=float, nargs='*', default=[50, 200],
                    help='point-count bin edges (bins <=a, a<n<=b, ..., >last); needs --infos')
     p.add_argument('--no-breakdown', action='store_true', help='print only the official tables')
-    p.add_argument('--missing-score', type=float, default=None,
+    p.add_argument('--missing-score', type=cli.finite_float, default=None,
                    help='score for 15-column prediction rows (no score); default: such rows are an error')
+    cli.add_debug_flag(p)
     args = p.parse_args(argv)
     if bool(args.label_dir) == bool(args.infos):
         p.error('give exactly one of --label-dir and --infos')
@@ -77,7 +80,7 @@ def main(argv=None):
         print(f'WARNING: {len(missing)} of {len(frame_ids)} frames have no prediction file in '
               f'{args.pred_dir} and were evaluated as "no detections" (e.g. {missing[:5]})')
     for w in caught:
-        if 'ground-truth boxes' not in str(w.message):  # those are already in res.text
+        if str(w.message) not in res.warnings:          # those are already in res.text
             print(f'WARNING: {w.message}')
     if res.headline is not None:
         print(f'Headline {res.headline:.4f} = Car 3D AP_R40 moderate (IoU 0.70), {len(frame_ids)} frames')
@@ -89,7 +92,4 @@ def main(argv=None):
 
 
 if __name__ == '__main__':
-    try:
-        sys.exit(main())
-    except (OSError, ValueError) as err:      # bad folders / files: one line naming them, no traceback
-        sys.exit(f'error: {err}')
+    cli.run_main(main)   # bad folders / files: one line naming them; the traceback only with --debug

@@ -7,7 +7,7 @@ Example::
 """
 import argparse
 import os
-import sys
+from pdmssd.utils import cli
 
 
 def parse_args(argv=None):
@@ -21,6 +21,7 @@ def parse_args(argv=None):
     p.add_argument('--azimuth-columns', type=int, default=2048,
                    help='LiDAR azimuth steps per revolution (2048 ~ KITTI 10 Hz; 4500 = 0.08 deg, 5 Hz mode)')
     p.add_argument('--quiet', action='store_true', help='no per-frame progress lines')
+    cli.add_debug_flag(p)
     args = p.parse_args(argv)
     for name in ('num_train', 'num_val', 'num_test'):
         if getattr(args, name) < 0:
@@ -54,4 +55,4 @@ def main(argv=None):
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    cli.run_main(main)

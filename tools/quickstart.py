@@ -50,6 +50,7 @@ def parse_args(argv=None):
                    help="pictures draw predictions with at least this score (0.1 = the model's SCORE_THRESH: a "
                         "few minutes of training give low scores)")
     p.add_argument('--regenerate', action='store_true', help='rebuild the dataset even if an identical one exists')
+    p.add_argument('--debug', action='store_true', help='on an error, show the full traceback')
     args = p.parse_args(argv)
     if args.minutes is None:
         args.minutes = 1.5 if args.smoke else 12.0
@@ -390,4 +391,5 @@ def format_summary(s):
 
 if __name__ == '__main__':
     sys.path.insert(0, REPO)
-    main()
+    from pdmssd.utils import cli
+    cli.run_main(lambda argv: main(argv) is None)   # exit 0: main returns its summary

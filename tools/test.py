@@ -9,7 +9,6 @@ Output: <output_dir>/<cfg name>/<extra_tag>/eval/epoch_<E>/<split>/<eval_tag>/{r
 log_eval_<time>.txt, infer_time.json}. See docs/training.md.
 """
 import argparse
-import datetime
 import glob
 import json
 import os
@@ -18,6 +17,7 @@ import sys
 import time
 
 from pdmssd.train import runs  # run folder, device, dataset and model builders shared with tools/train.py
+from pdmssd.utils import cli
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -28,26 +28,30 @@ def parse_args(argv=None):
     p.add_argument('--ckpt', default=None, help='checkpoint to evaluate')
     p.add_argument('--eval_all', action='store_true', help='evaluate every checkpoint_epoch_*.pth of the run')
     p.add_argument('--ckpt_dir', default=None, help='with --eval_all: folder to scan (default: the run\'s ckpt/)')
-    p.add_argument('--start_epoch', type=int, default=0, help='with --eval_all: skip epochs below this')
+    p.add_argument('--start_epoch', type=cli.non_negative_int, default=0,
+                   help='with --eval_all: skip epochs below this')
     p.add_argument('--wait', action='store_true', help='with --eval_all: keep polling for new checkpoints')
-    p.add_argument('--max_waiting_mins', type=float, default=30.0, help='stop waiting after this long without one')
-    p.add_argument('--poll_seconds', type=float, default=30.0, help='polling period of --wait')
-    p.add_argument('--batch_size', type=int, default=None, help='total batch (default BATCH_SIZE_PER_GPU x world)')
-    p.add_argument('--workers', type=int, default=4, help='dataloader workers')
-    p.add_argument('--extra_tag', default='default', help='run name under output/<cfg name>/')
+    p.add_argument('--max_waiting_mins', type=cli.finite_float, default=30.0,
+                   help='stop waiting after this long without one')
+    p.add_argument('--poll_seconds', type=cli.finite_float, default=30.0, help='polling period of --wait')
+    p.add_argument('--batch_size', type=cli.positive_int, default=None,
+                   help='total batch (default BATCH_SIZE_PER_GPU x world)')
+    p.add_argument('--workers', type=cli.non_negative_int, default=4, help='dataloader workers')
+    p.add_argument('--extra_tag', type=cli.run_tag, default='default',
+                   help='run name: a folder under <output_dir>/<cfg name>/ (no absolute path, no "..")')
     p.add_argument('--eval_tag', default='default', help='name of this evaluation under eval/epoch_<E>/<split>/')
     p.add_argument('--output_dir', default=os.path.join(REPO_ROOT, 'output'), help='root of the run folders')
     p.add_argument('--data_path', '--data-path', dest='data_path', default=None, help='dataset root')
     p.add_argument('--save_to_file', action='store_true', help='write KITTI-format prediction txt files')
     p.add_argument('--infer_time', action='store_true',
                    help='report batch-1 latency and throughput at --batch_size (warm-up, cuda sync, medians)')
-    p.add_argument('--infer_frames', type=int, default=50, help='timed frames for --infer_time')
-    p.add_argument('--infer_warmup', type=int, default=5, help='warm-up batches for --infer_time')
+    p.add_argument('--infer_frames', type=cli.positive_int, default=50, help='timed frames for --infer_time')
+    p.add_argument('--infer_warmup', type=cli.non_negative_int, default=5, help='warm-up batches for --infer_time')
     p.add_argument('--skip_eval', action='store_true', help='with --infer_time: timing only, no metric')
     p.add_argument('--set', dest='set_cfgs', default=None, nargs=argparse.REMAINDER, help='config overrides')
     p.add_argument('--launcher', choices=['none', 'pytorch'], default='none')
     p.add_argument('--dist_backend', choices=['nccl', 'gloo'], default=None)
-    p.add_argument('--dist_timeout', type=float, default=30.0)
+    p.add_argument('--dist_timeout', type=cli.finite_float, default=30.0)
     p.add_argument('--device', default=None, help="'cpu' or 'cuda' (default: cuda when available)")
     p.add_argument('--seed', type=int, default=0, help='seed of the (deterministic) evaluation data pipeline')
     p.add_argument('--allow_unsafe_checkpoint', action='store_true', default=None,
@@ -56,6 +60,7 @@ def parse_args(argv=None):
     p.add_argument('--no_fuse', action='store_true',
                    help='evaluate the model as trained, without folding BatchNorm into the weights (the fused '
                         'inference path gives the same predictions up to float rounding, faster)')
+    cli.add_debug_flag(p)
     return p.parse_args(argv)
 
 
@@ -94,9 +99,8 @@ def main(argv=None):
         raise SystemExit(f'--batch_size {args.batch_size} is smaller than the number of processes ({world})')
     run = runs.run_dir(args)
     split = str(cfg.DATA_CONFIG.get('DATA_SPLIT', {}).get('test', 'test'))
-    stamp = datetime.datetime.now().strftime('%Y%m%d-%H%M%S')
     log_dir = os.path.join(run, 'eval', 'eval_all_' + args.eval_tag if args.eval_all else '')
-    logger = common_utils.create_logger(os.path.join(log_dir, f'log_eval_{stamp}.txt'), rank=rank)
+    logger = common_utils.create_logger(runs.new_log_file(log_dir, 'log_eval') if rank == 0 else None, rank=rank)
     logger.info(f'command: {" ".join(sys.argv)}; device {device}; world size {world}; torch {torch.__version__}')
 
     try:
@@ -198,10 +202,5 @@ def main(argv=None):
 
 
 if __name__ == '__main__':
-    from pdmssd.config import ConfigError
-    from pdmssd.train.checkpoint import CheckpointError
-    try:
-        res = main()
-    except (ConfigError, FileNotFoundError, CheckpointError) as err:
-        sys.exit(f'error: {err}')
-    sys.exit(1 if res.get('failed') else 0)     # --eval_all went past unreadable checkpoints: say so
+    # exit status 1 also when --eval_all went past unreadable checkpoints
+    cli.run_main(lambda argv: 1 if main(argv).get('failed') else 0)

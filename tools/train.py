@@ -9,13 +9,14 @@ An existing run folder is resumed from its newest checkpoint unless --no_auto_re
 See docs/training.md.
 """
 import argparse
-import datetime
 import os
+import signal
 import sys
 import time
 
 # the builders live in the package (tools/test.py and the benchmarks use them too); re-exported for scripts
 from pdmssd.train.runs import build_dataset, build_model, get_to_device, init_device, run_dir  # noqa: F401
+from pdmssd.utils import cli
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -23,11 +24,12 @@ REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('--cfg_file', required=True, help='model config YAML')
-    p.add_argument('--batch_size', type=int, default=None,
+    p.add_argument('--batch_size', type=cli.positive_int, default=None,
                    help='TOTAL frames per forward over all processes (default: BATCH_SIZE_PER_GPU x world size)')
-    p.add_argument('--epochs', type=int, default=None, help='override OPTIMIZATION.NUM_EPOCHS')
-    p.add_argument('--workers', type=int, default=4, help='dataloader worker processes per rank')
-    p.add_argument('--extra_tag', default='default', help='run name under output/<cfg name>/')
+    p.add_argument('--epochs', type=cli.positive_int, default=None, help='override OPTIMIZATION.NUM_EPOCHS')
+    p.add_argument('--workers', type=cli.non_negative_int, default=4, help='dataloader worker processes per rank')
+    p.add_argument('--extra_tag', type=cli.run_tag, default='default',
+                   help='run name: a folder under <output_dir>/<cfg name>/ (no absolute path, no "..")')
     p.add_argument('--output_dir', default=os.path.join(REPO_ROOT, 'output'), help='root of the run folders')
     p.add_argument('--data_path', '--data-path', dest='data_path', default=None,
                    help='dataset root (overrides DATA_CONFIG.DATA_PATH, which is relative to the working folder)')
@@ -39,7 +41,9 @@ def parse_args(argv=None):
                         '(they are overwritten / deleted by retention); without it that is refused')
     p.add_argument('--pretrained_model', default=None,
                    help='weights to start from; tensors with other names/shapes (e.g. another class count) '
-                        'are skipped and logged')
+                        'are skipped with a warning; matching fewer than half of the model\'s tensors is an error')
+    p.add_argument('--allow_partial_pretrained', action='store_true',
+                   help='with --pretrained_model: go on even if it matches fewer than half of the model\'s tensors')
     p.add_argument('--allow_unsafe_checkpoint', action='store_true', default=None,
                    help='load checkpoints that only a full unpickle can read: this runs code the file may hold, '
                         'so only for files you trust (same as PDMSSD_ALLOW_UNSAFE_CKPT=1; default: refuse)')
@@ -49,24 +53,28 @@ def parse_args(argv=None):
                    help='config overrides: --set OPTIMIZATION.LR 0.005 MODEL.NECK.SH_DEGREE 2')
     p.add_argument('--launcher', choices=['none', 'pytorch'], default='none', help="'pytorch' = started by torchrun")
     p.add_argument('--dist_backend', choices=['nccl', 'gloo'], default=None, help='default: nccl with CUDA, else gloo')
-    p.add_argument('--dist_timeout', type=float, default=30.0, help='minutes before a stuck collective fails')
+    p.add_argument('--dist_timeout', type=cli.finite_float, default=30.0,
+                   help='minutes before a stuck collective fails')
     p.add_argument('--sync_bn', action='store_true', help='SyncBatchNorm under DDP')
     p.add_argument('--find_unused_parameters', action='store_true', help='DDP: for models with unused branches')
     p.add_argument('--fix_random_seed', action='store_true', help='seed 666 (OpenPCDet) unless --seed is given')
     p.add_argument('--seed', type=int, default=None, help='random seed (implies a fixed seed)')
     p.add_argument('--deterministic', action='store_true', help='torch.use_deterministic_algorithms(True)')
-    p.add_argument('--ckpt_save_interval', type=int, default=1, help='save a checkpoint every N epochs')
-    p.add_argument('--max_ckpt_save_num', type=int, default=30, help='keep the newest N checkpoints')
+    p.add_argument('--ckpt_save_interval', type=cli.positive_int, default=1, help='save a checkpoint every N epochs')
+    p.add_argument('--max_ckpt_save_num', type=cli.keep_count, default=30,
+                   help='keep the newest N checkpoints (-1: keep all)')
     p.add_argument('--eval_after_epoch', action='store_true', help='evaluate after every saved epoch')
     p.add_argument('--skip_eval', action='store_true', help='no evaluation at all (default: evaluate at the end)')
-    p.add_argument('--max_iters', type=int, default=None,
+    p.add_argument('--max_iters', type=cli.positive_int, default=None,
                    help='stop at this global optimizer step (schedule unchanged; writes a resumable checkpoint)')
-    p.add_argument('--max_minutes', type=float, default=None, help='stop after this many minutes of training')
+    p.add_argument('--max_minutes', type=cli.finite_float, default=None,
+                   help='stop after this many minutes of training')
     p.add_argument('--stop_on_nan', action='store_true', help='stop at the first non-finite loss (else NAN_POLICY)')
     p.add_argument('--use_amp', action='store_true', help='mixed precision (CUDA only)')
     p.add_argument('--device', default=None, help="'cpu' or 'cuda' (default: cuda when available)")
-    p.add_argument('--log_interval', type=int, default=20, help='log a line every N steps')
+    p.add_argument('--log_interval', type=cli.positive_int, default=20, help='log a line every N steps')
     p.add_argument('--no_progress', action='store_true', help='no tqdm bars')
+    cli.add_debug_flag(p)
     return p.parse_args(argv)
 
 
@@ -86,9 +94,9 @@ def refuse_overwrite(args, ckpt_dir):
 
 def setup(args):
     """Config, distributed init, seeding, output folders, logger. Returns a dict of the pieces."""
-    import torch
-    from pdmssd.config import load_config, save_config
+    from pdmssd.config import load_config
     from pdmssd.train import dist as dist_utils
+    from pdmssd.train.runs import RunLock, RunLockError
     from pdmssd.utils import common_utils
 
     cfg = load_config(args.cfg_file, args.set_cfgs)
@@ -111,11 +119,36 @@ def setup(args):
         common_utils.set_deterministic(True)
 
     out = run_dir(args)
+    lock, lock_error = None, None
+    if rank == 0:   # one training per run folder: only rank 0 locks, the others learn the outcome by broadcast
+        try:
+            lock = RunLock(out).acquire()
+        except RunLockError as err:
+            lock_error = err
+    lock_error = dist_utils.broadcast_object(lock_error)
+    if lock_error is not None:
+        raise lock_error
+    try:
+        s = _setup_locked(args, cfg, rank, world, device, seed, out)
+        if lock is not None and lock.took_over:
+            s['logger'].warning(lock.took_over)
+        return dict(s, lock=lock)
+    except BaseException:
+        if lock is not None:
+            lock.release()
+        raise
+
+
+def _setup_locked(args, cfg, rank, world, device, seed, out):
+    """The part of :func:`setup` that writes into the run folder (rank 0 holds its lock)."""
+    import torch
+    from pdmssd.config import save_config
+    from pdmssd.train.runs import new_log_file
+    from pdmssd.utils import common_utils
     ckpt_dir = os.path.join(out, 'ckpt')
     refuse_overwrite(args, ckpt_dir)
     os.makedirs(ckpt_dir, exist_ok=True)
-    stamp = datetime.datetime.now().strftime('%Y%m%d-%H%M%S')
-    logger = common_utils.create_logger(os.path.join(out, f'log_train_{stamp}.txt'), rank=rank)
+    logger = common_utils.create_logger(new_log_file(out, 'log_train') if rank == 0 else None, rank=rank)
     logger.info(f'command: {" ".join(sys.argv)}')
     logger.info(f'run folder: {out}; device {device}; world size {world}; seed {seed}; '
                 f'deterministic {args.deterministic}; torch {torch.__version__}')
@@ -142,7 +175,7 @@ def main(argv=None):
     from pdmssd.train.eval_loop import eval_one_epoch
     from pdmssd.train.nan_guard import NanGuard, NonFiniteLossError
     from pdmssd.train.optimization import build_optimizer, build_scheduler, total_batch_size
-    from pdmssd.train.train_loop import Trainer, TrainState, iters_per_epoch
+    from pdmssd.train.train_loop import StopSignals, Trainer, TrainState, iters_per_epoch
 
     s = setup(args)
     cfg, rank, world, device, logger = s['cfg'], s['rank'], s['world'], s['device'], s['logger']
@@ -159,7 +192,8 @@ def main(argv=None):
                     f'({optim_cfg.BATCH_SIZE_PER_GPU}/gpu x {world} x accumulation {optim_cfg.GRAD_ACCUMULATION})')
         if args.pretrained_model:
             ckpt_utils.load_pretrained(model, args.pretrained_model, logger=logger,
-                                       allow_unsafe=args.allow_unsafe_checkpoint)
+                                       allow_unsafe=args.allow_unsafe_checkpoint,
+                                       allow_partial=args.allow_partial_pretrained)
 
         optimizer = build_optimizer(model, optim_cfg, world)
         batches = -(-sampler.per_rank // int(optim_cfg.BATCH_SIZE_PER_GPU))
@@ -171,7 +205,7 @@ def main(argv=None):
 
         ckpt_path, ckpt, load_error = None, None, None
         if rank == 0:   # only rank 0 reads the file; the others get it (or the error) by broadcast
-            for stale in ckpt_utils.remove_stale_temp_files(s['ckpt_dir']):
+            for stale in ckpt_utils.remove_stale_temp_files(s['ckpt_dir'], s['lock']):
                 logger.info(f'removed {stale}, left by a checkpoint write that was killed')
             try:
                 if args.ckpt is not None:
@@ -235,27 +269,42 @@ def main(argv=None):
         state, reason = trainer.train(state, int(optim_cfg.NUM_EPOCHS), max_iters=args.max_iters,
                                       max_minutes=args.max_minutes, eval_fn=eval_fn)
         logger.info(f'training stopped ({reason}) at {state} after {(time.time() - t0) / 60:.1f} min')
-        if not args.skip_eval and not (args.eval_after_epoch and reason == 'done'):
+        signalled = reason if reason in SIGNAL_EXIT_CODES else None   # agreed by every rank (a signal may reach one)
+        if signalled:   # the checkpoint is written and we are on the way out: a repeated signal must not kill us
+            for sig in StopSignals.SIGNALS:
+                signal.signal(sig, signal.SIG_IGN)
+            logger.warning(f'stopped by {signalled}: {trainer.last_saved[1]} holds step {state.it}; run the same '
+                           f'command again to resume (exit status {SIGNAL_EXIT_CODES[signalled]})')
+        elif not args.skip_eval and not (args.eval_after_epoch and reason == 'done'):
             evaluate(state.epoch if state.batch_in_epoch == 0 else f'{state.epoch}_it{state.it}', state.it)
         found = ckpt_utils.list_checkpoints(s['ckpt_dir'])
-        return {'state': state, 'reason': reason, 'run_dir': s['out'], 'last_ckpt': found[-1] if found else None,
-                'eval': eval_state.get('last'), 'history': trainer.history, 'model': ckpt_utils.unwrap_model(model)}
+        return {'state': state, 'reason': reason, 'signal': signalled, 'run_dir': s['out'],
+                'last_ckpt': found[-1] if found else None, 'eval': eval_state.get('last'), 'history': trainer.history,
+                'model': ckpt_utils.unwrap_model(model)}
     except NonFiniteLossError as err:
         logger.error(str(err))
         raise
     finally:
         if s['tb_log'] is not None:
             s['tb_log'].close()
+        if s['lock'] is not None:
+            s['lock'].release()
         dist_utils.destroy()
 
 
-if __name__ == '__main__':
-    from pdmssd.config import ConfigError
-    from pdmssd.train.checkpoint import CheckpointError, ResumeError
+SIGNAL_EXIT_CODES = {'SIGTERM': 143, 'SIGINT': 130}   # 128 + signal number, as a shell reports a killed process
+
+
+def cli_main(argv=None):
+    """The command line's exit status: 0 done / bounded stop, 3 non-finite loss with --stop_on_nan / NAN_POLICY
+    stop, 143 / 130 stopped by SIGTERM / SIGINT after writing a checkpoint."""
     from pdmssd.train.nan_guard import NonFiniteLossError
     try:
-        main()
+        result = main(argv)
     except NonFiniteLossError:
-        sys.exit(3)            # already logged with frame ids and loss terms
-    except (ConfigError, ResumeError, FileNotFoundError, CheckpointError) as err:
-        sys.exit(f'error: {err}')
+        return 3               # already logged with frame ids and loss terms
+    return SIGNAL_EXIT_CODES.get(result['signal'], 0)
+
+
+if __name__ == '__main__':
+    cli.run_main(cli_main)

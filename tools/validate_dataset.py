@@ -11,7 +11,7 @@ unreadable file. Exit code 0: no error; 1: errors (or warnings with --strict); 2
 import argparse
 import json
 import os
-import sys
+from pdmssd.utils import cli
 
 
 def parse_args(argv=None):
@@ -25,6 +25,7 @@ def parse_args(argv=None):
                    help='also report boxes whose centre is outside this range')
     p.add_argument('--json', default=None, help='also write the report as JSON here')
     p.add_argument('--strict', action='store_true', help='warnings count as errors for the exit code')
+    cli.add_debug_flag(p)
     args = p.parse_args(argv)
     if args.num_features < 3:
         p.error('--num-features must be >= 3')
@@ -47,4 +48,4 @@ def main(argv=None):
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    cli.run_main(main)

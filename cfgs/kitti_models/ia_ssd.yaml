@@ -1,5 +1,5 @@
-# IA-SSD (Zhang et al., CVPR 2022) on KITTI, 3 classes. Numbers of the official config (see
-# shared docs reference/iassd_facts.md); 2,697,642 trainable parameters.
+# IA-SSD (Zhang et al., CVPR 2022) on KITTI, 3 classes. Numbers of the official IA-SSD config (IA-SSD.yaml of
+# the authors' repository); 2,697,642 trainable parameters.
 # The losses are the reference's, as trained for the published numbers (REFERENCE_RES_LOSS: True,
 # CORNER_LOSS_ANCHOR: predicted). The two fixes (residual loss over positives only; corner loss decoded with the
 # GT class's mean size) are switches: --set MODEL.POINT_HEAD.LOSS_CONFIG.REFERENCE_RES_LOSS False

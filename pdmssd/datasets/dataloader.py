@@ -15,6 +15,7 @@ The loader does not depend on any hidden RNG state:
 import functools
 import math
 import random
+import signal
 
 import numpy as np
 import torch
@@ -153,11 +154,15 @@ def worker_init_fn(worker_id, base_seed=None, rank=0, epoch=0):
     Without: numpy's global RNG gets torch's per-worker seed (for third-party code that uses it). Either way a
     dataset with ``reseed`` (DatasetTemplate) gets its own stream from (seed, rank, worker id, epoch).
     """
+    # Ctrl-C reaches the whole process group: the training process stops gracefully after its step (it needs the
+    # workers' batches for that step) and then shuts the workers down itself.
+    info = get_worker_info()
+    if info is not None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     if base_seed is not None:
         set_random_seed(derive_seed(base_seed, rank, epoch, worker_id) % (2 ** 32))
     else:
         np.random.seed(int(torch.initial_seed()) % (2 ** 32))
-    info = get_worker_info()
     if info is not None and hasattr(info.dataset, 'reseed'):
         info.dataset.reseed(worker_id)
 

@@ -71,6 +71,9 @@ class DatasetTemplate(torch_data.Dataset):
     xyz), ``training``, ``mode``, ``root_path``, ``epoch``.
     """
     CONFIG_KEYS = TEMPLATE_KEYS
+    # (lo, hi) of the stored intensity column, so that the predict API can flag an input on another scale
+    # (None: not known, not checked)
+    INTENSITY_RANGE = None
 
     def __init__(self, dataset_cfg, class_names, training=True, root_path=None, logger=None, seed=None, rank=None):
         super().__init__()

@@ -4,6 +4,8 @@ import logging
 import os
 import sys
 
+from pdmssd.utils import cli
+
 
 def infos_arg_parser(description, data_help):
     """Parser with the flags every info tool takes: --data-path, --save-path, --workers, --splits, --no-gt-database."""
@@ -13,6 +15,7 @@ def infos_arg_parser(description, data_help):
     p.add_argument('--workers', type=int, default=4, help='threads for reading frames')
     p.add_argument('--splits', nargs='+', default=['train', 'val', 'test'], help='splits to process')
     p.add_argument('--no-gt-database', action='store_true', help='skip the GT database')
+    cli.add_debug_flag(p)
     return p
 
 

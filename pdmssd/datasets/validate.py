@@ -2,7 +2,8 @@
 
 Reports per-axis coordinate ranges of points and boxes, per-class box counts, frames with no points
 or no boxes, boxes containing no point (``points_in_boxes_cpu`` rule), boxes whose centre is outside
-an optional point-cloud range, and every unreadable / malformed file. Errors make the dataset
+an optional point-cloud range, and every unreadable / malformed file (KITTI: also a calibration whose
+P2 or R0_rect . Tr_velo_to_cam is degenerate). Errors make the dataset
 unusable (missing or corrupt files, bad label lines); warnings are worth a look but not fatal.
 """
 import os
@@ -55,9 +56,9 @@ def _load_frame(root, fmt, split, fid, num_features):
     from pdmssd.utils.point_io import read_points_bin
     paths = frame_paths(root, 'testing' if split == 'test' else 'training', fid)
     pts = read_points_bin(paths['velodyne'], num_features, nonfinite='error')
+    calib = Calibration.from_file(paths['calib'])      # the test split's too: its 2D result boxes need P2
     if split == 'test':
         return pts, None, None
-    calib = Calibration.from_file(paths['calib'])
     annos = read_label(paths['label'])
     names = np.asarray(annos['name']).astype(str)
     return pts, annos_to_lidar_boxes(annos, calib), names[names != 'DontCare']

@@ -109,6 +109,14 @@ class UnsafeCheckpointError(CheckpointError):
     """The file is a pickle that only a full (code-running) unpickle can rebuild, and that was not allowed."""
 
 
+class NonFiniteWeightsError(CheckpointError):
+    """The weights hold nan / inf values (names the tensors): a model loaded from them predicts nothing useful."""
+
+
+class PartialPretrainedError(CheckpointError):
+    """``--pretrained_model`` matches fewer than half of the model's tensors (probably another model's file)."""
+
+
 def unsafe_checkpoints_allowed(allow_unsafe=None):
     """``allow_unsafe`` if given, else whether the environment sets ``PDMSSD_ALLOW_UNSAFE_CKPT=1``."""
     return bool(allow_unsafe) if allow_unsafe is not None else os.environ.get(UNSAFE_CKPT_ENV, '') == '1'
@@ -231,9 +239,15 @@ def load_newest_checkpoint(ckpt_dir, logger=None, allow_unsafe=None):
     return None, None
 
 
-def remove_stale_temp_files(ckpt_dir):
+def remove_stale_temp_files(ckpt_dir, lock):
     """Delete the temporary files that writes killed mid-way left in ``ckpt_dir`` (:func:`atomic_torch_save`
-    names them ``.<target>.<random>.tmp``). Call it before training starts writing. Returns the removed paths."""
+    names them ``.<target>.<random>.tmp``). Call it before training starts writing, holding the run folder's
+    :class:`pdmssd.train.runs.RunLock` ``lock`` (without it a temp file may be another run's write in progress: a
+    RuntimeError). Returns the removed paths."""
+    inside = os.path.commonpath([os.path.abspath(ckpt_dir), os.path.abspath(lock.folder)]) == \
+        os.path.abspath(lock.folder)
+    if not (lock.held and inside):
+        raise RuntimeError(f'{ckpt_dir}: temp files may only be removed while holding the run folder lock')
     stale = glob.glob(os.path.join(glob.escape(ckpt_dir), '.*.pth.*.tmp'))
     for path in stale:
         os.remove(path)
@@ -259,12 +273,15 @@ def enforce_retention(ckpt_dir, max_keep, keep=()):
     return removed
 
 
-def load_model_state(model, state, strict_shapes=True, logger=None, source='checkpoint'):
+def load_model_state(model, state, strict_shapes=True, logger=None, source='checkpoint', min_fraction=0.0):
     """Load ``state`` into ``model``.
 
-    ``strict_shapes=True`` (resume): every key must exist with the same shape, else a ValueError listing the
-    problems. ``strict_shapes=False`` (``--pretrained_model``): tensors whose name is missing or whose shape
-    differs (e.g. a head for another class count) are skipped and logged. Returns (loaded, skipped) name lists.
+    ``strict_shapes=True`` (resume, evaluation, the predict API): every key must exist with the same shape, else a
+    ValueError listing the problems. ``strict_shapes=False`` (``--pretrained_model``): tensors whose name is missing
+    or whose shape differs (e.g. a head for another class count) are skipped (a warning with the count and the
+    first names, then one line per tensor); fewer than ``min_fraction`` of the model's tensors matching is a
+    :class:`PartialPretrainedError`. Either way tensors holding nan / inf are a :class:`NonFiniteWeightsError`
+    (:func:`check_finite`), and on any error the model is left untouched. Returns (loaded, skipped) name lists.
     """
     model = unwrap_model(model)
     own = model.state_dict()
@@ -287,8 +304,21 @@ def load_model_state(model, state, strict_shapes=True, logger=None, source='chec
         raise ValueError('\n'.join(lines))
     bad = {k for k, _, _ in mismatched}
     use = {k: v for k, v in state.items() if k in own and k not in bad}
+    skipped = sorted(bad | set(missing))
+    summary = (f'{source}: loaded {len(use)} of the model\'s {len(own)} tensors; {len(skipped)} keep their '
+               f'initialisation (missing in the file or of another shape): ' + ', '.join(skipped[:8])
+               + (', ...' if len(skipped) > 8 else ''))
+    if len(use) < min_fraction * len(own):
+        raise PartialPretrainedError(f'{summary}. Fewer than {min_fraction:.0%} match: is it a checkpoint of '
+                                     f'another model? Pass --allow_partial_pretrained to train from it anyway.')
+    check_finite(use, source)
     own.update(use)
     model.load_state_dict(own)
+    if skipped:
+        if logger is not None:
+            logger.warning(summary)
+        else:
+            warnings.warn(summary)
     if logger is not None:
         logger.info(f'loaded {len(use)}/{len(own)} tensors from {source}')
         for k, a, b in mismatched:
@@ -297,7 +327,18 @@ def load_model_state(model, state, strict_shapes=True, logger=None, source='chec
             logger.info(f'  kept initialisation (not in checkpoint): {k}')
         for k in unexpected:
             logger.info(f'  ignored (not in model): {k}')
-    return sorted(use), sorted(bad | set(missing))
+    return sorted(use), skipped
+
+
+def check_finite(state, source='checkpoint'):
+    """Raise :class:`NonFiniteWeightsError` naming every floating tensor of ``state`` (name -> tensor) that holds
+    nan / inf (parameters and buffers alike: a nan BatchNorm statistic zeroes every detection just as well)."""
+    bad = [f'{k} ({int((~torch.isfinite(v)).sum())} of {v.numel()} values)' for k, v in state.items()
+           if torch.is_tensor(v) and v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise NonFiniteWeightsError(f'{source}: {len(bad)} tensor(s) hold nan / inf values, so the model would '
+                                    f'not predict anything meaningful: ' + ', '.join(bad[:10])
+                                    + (f', ... ({len(bad) - 10} more)' if len(bad) > 10 else ''))
 
 
 def model_state_of(ckpt):
@@ -306,12 +347,18 @@ def model_state_of(ckpt):
     return ckpt.get('model_state', ckpt) if isinstance(ckpt, dict) else ckpt
 
 
-def load_pretrained(model, path, logger=None, allow_unsafe=None):
-    """``--pretrained_model``: load weights only, skipping tensors whose name/shape don't fit (logged)."""
+PRETRAINED_MIN_FRACTION = 0.5   # below this share of matching tensors a --pretrained_model is most likely wrong
+
+
+def load_pretrained(model, path, logger=None, allow_unsafe=None, allow_partial=False):
+    """``--pretrained_model``: load weights only, skipping tensors whose name/shape don't fit (a warning lists
+    them). Matching fewer than ``PRETRAINED_MIN_FRACTION`` of the model's tensors is an error unless
+    ``allow_partial`` (``--allow_partial_pretrained``). Returns (loaded, skipped) name lists."""
     ckpt = load_checkpoint_file(path, logger, allow_unsafe)
     if logger is not None:
         logger.info(f'{path}: {describe_checkpoint(ckpt)}')
-    return load_model_state(model, model_state_of(ckpt), strict_shapes=False, logger=logger, source=path)
+    return load_model_state(model, model_state_of(ckpt), strict_shapes=False, logger=logger, source=path,
+                            min_fraction=0.0 if allow_partial else PRETRAINED_MIN_FRACTION)
 
 
 def _flatten(d, prefix=''):

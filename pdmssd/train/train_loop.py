@@ -5,14 +5,17 @@ Per optimizer step t (global, from 0):
 (loss / #batches) -> unscale (AMP) -> clip the total gradient norm -> NaN check of the norm -> ``optimizer.step``
 (decoupled decay first, inside ``AdamDecoupledWD.step``).
 
-The loop can stop after ``max_iters`` global steps or ``max_minutes`` of wall time; it then writes a mid-epoch
-checkpoint (``checkpoint_iter_<t>.pth``) from which ``--ckpt`` continues exactly. Epoch checkpoints are written
+The loop can stop after ``max_iters`` global steps or ``max_minutes`` of wall time, or on SIGTERM / SIGINT (it
+finishes the step in progress first); it then writes a mid-epoch checkpoint (``checkpoint_iter_<t>.pth``) from
+which ``--ckpt`` (or auto-resume) continues exactly. Epoch checkpoints are written
 every ``ckpt_save_interval`` epochs (and after the last), keeping the newest ``max_ckpt_save_num``.
 """
 import contextlib
 import math
 import os
 import resource
+import signal
+import threading
 import time
 
 import torch
@@ -21,6 +24,36 @@ from torch.nn.utils import clip_grad_norm_
 from pdmssd.train import checkpoint as ckpt_utils
 from pdmssd.train import dist as dist_utils
 from pdmssd.utils.common_utils import get_rng_state
+
+
+STOP_REASONS = (None, 'max_iters', 'max_minutes', 'SIGINT', 'SIGTERM')   # ascending priority
+
+
+class StopSignals:
+    """While active (``with``, main thread only), SIGTERM and SIGINT do not kill the process: they only record
+    ``received`` (the first signal's name) for the loop to stop at the next step boundary. Further signals are
+    counted in ``ignored`` (the step and the checkpoint write finish; the write is atomic either way)."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self):
+        self.received, self.ignored, self._previous = None, 0, {}
+
+    def _handle(self, signum, frame):
+        if self.received is None:
+            self.received = signal.Signals(signum).name
+        else:
+            self.ignored += 1
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {sig: signal.signal(sig, self._handle) for sig in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc):
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous = {}
 
 
 class TrainState:
@@ -97,6 +130,7 @@ class Trainer:
         self.steps_per_epoch = iters_per_epoch(self.batches_per_epoch, self.accum)
         self.history = []   # (it, loss, {terms}, stepped) of every optimizer step, for tests and summaries
         self.last_saved = (None, None)   # (global step, path) of the newest checkpoint written
+        self.stop_signals = StopSignals()  # replaced by the active one during train()
 
     # ------------------------------------------------------------------------------------- checkpoints
     def save(self, state, name):
@@ -222,8 +256,22 @@ class Trainer:
     def train(self, state, total_epochs, max_iters=None, max_minutes=None, eval_fn=None):
         """Train from ``state`` until ``total_epochs`` (or a bound). Returns (final TrainState, reason).
 
-        ``reason`` is 'done', 'max_iters' or 'max_minutes'. ``eval_fn(epoch)`` runs after each saved epoch.
+        ``reason`` is 'done', 'max_iters', 'max_minutes', 'SIGTERM' or 'SIGINT' (every stop but 'done' writes a
+        checkpoint of the position reached). ``eval_fn(epoch)`` runs after each saved epoch.
         """
+        with StopSignals() as self.stop_signals:
+            return self._train(state, total_epochs, max_iters, max_minutes, eval_fn)
+
+    def _agreed(self, reason):
+        """Under DDP every rank must stop at the same step (a signal may reach one rank only, clocks differ): the
+        highest-priority reason of any rank."""
+        if not dist_utils.is_dist():
+            return reason
+        code = torch.tensor([STOP_REASONS.index(reason)], device=dist_utils.collective_device())
+        torch.distributed.all_reduce(code, op=torch.distributed.ReduceOp.MAX)
+        return STOP_REASONS[int(code.item())]
+
+    def _train(self, state, total_epochs, max_iters, max_minutes, eval_fn):
         t_start = time.time()
         tqdm = None
         if self.progress and self.rank == 0:
@@ -233,11 +281,12 @@ class Trainer:
                          f'batches/epoch/rank={self.batches_per_epoch} steps/epoch={self.steps_per_epoch} '
                          f'from {state}')
         def bound():
-            if max_iters is not None and state.it >= max_iters:
-                return 'max_iters'
-            if max_minutes is not None and (time.time() - t_start) / 60.0 >= max_minutes:
-                return 'max_minutes'
-            return None
+            reason = self.stop_signals.received
+            if reason is None and max_iters is not None and state.it >= max_iters:
+                reason = 'max_iters'
+            if reason is None and max_minutes is not None and (time.time() - t_start) / 60.0 >= max_minutes:
+                reason = 'max_minutes'
+            return self._agreed(reason)
 
         while state.epoch < total_epochs:
             reason = bound()
@@ -283,4 +332,7 @@ class Trainer:
         self.logger.info(f'stopping early ({reason}) at {state}')
         if not (state.batch_in_epoch == 0 and self.last_saved[0] == state.it):   # else the epoch ckpt is it
             self.save(state, f'checkpoint_iter_{state.it}.pth')
+        if self.stop_signals.ignored:
+            self.logger.warning(f'{self.stop_signals.ignored} further signal(s) arrived while stopping: ignored, '
+                                f'the step and the checkpoint were finished')
         return state, reason

@@ -19,6 +19,7 @@ __all__ = ['Calibration', 'pad_to_4x4', 'get_fov_flag']
 _FILE_KEYS = ('P0', 'P1', 'P2', 'P3', 'R0_rect', 'Tr_velo_to_cam', 'Tr_imu_to_velo')
 # Alternative spellings seen in KITTI raw/tracking calib files.
 _ALIASES = {'R_rect': 'R0_rect', 'R0': 'R0_rect', 'Tr_velo_cam': 'Tr_velo_to_cam', 'Tr_imu_velo': 'Tr_imu_to_velo'}
+MIN_FOCAL_PX = 1.0      # a camera focal length in pixels is hundreds or thousands; below one pixel P2 is broken
 
 
 def pad_to_4x4(mat, where='matrix'):
@@ -74,6 +75,13 @@ class Calibration:
         self._lidar_to_rect = pad_to_4x4(self.R0) @ pad_to_4x4(self.V2C)          # (4,4)
         if abs(np.linalg.det(self._lidar_to_rect[:3, :3])) < 1e-6:
             raise ValueError(f'{source}: R0_rect . Tr_velo_to_cam is singular; the calib file is broken')
+        # P2 = K [I | t] of the rectified camera: focal lengths in pixels (KITTI: ~721) and a depth row; an
+        # all-zero or degenerate P2 would put NaN/inf into every projected 2D box and field-of-view test
+        if not (self.P2[0, 0] >= MIN_FOCAL_PX and self.P2[1, 1] >= MIN_FOCAL_PX
+                and abs(np.linalg.det(self.P2[:, :3])) > 1e-6):
+            raise ValueError(f'{source}: P2 is degenerate (focal lengths fu = P2[0,0] = {self.P2[0, 0]:g}, '
+                             f'fv = P2[1,1] = {self.P2[1, 1]:g}, need >= {MIN_FOCAL_PX:g} px, and a non-singular '
+                             f'left 3x3 block); the calib file is broken')
         self._rect_to_lidar = np.linalg.inv(self._lidar_to_rect)
         self.cu, self.cv = self.P2[0, 2], self.P2[1, 2]
         self.fu, self.fv = self.P2[0, 0], self.P2[1, 1]

@@ -27,6 +27,7 @@ class KittiDataset(DatasetTemplate):
     Infos are read from ``INFO_PATH[mode]`` (relative to the data root); frames are under
     ``training/`` except for a split literally named ``test`` (``testing/``).
     """
+    INTENSITY_RANGE = (0.0, 1.0)          # KITTI stores the reflectance in [0, 1]
     CONFIG_KEYS = {
         **TEMPLATE_KEYS,
         'FOV_POINTS_ONLY': Key(True, 'keep only points that project into image_2 with rect depth >= 0'),

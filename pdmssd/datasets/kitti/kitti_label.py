@@ -59,7 +59,8 @@ def annos_from_lines(lines, source='<lines>'):
         annos dict (see module docstring); ``score`` is -1 for 15-column rows.
     Raises:
         ValueError: naming ``source`` and the 1-based line number for a row with a wrong number
-            of fields, a non-numeric or non-finite value, or a numeric class name.
+            of fields, a non-numeric or non-finite value, a numeric class name, or a negative box size (h, w or l
+            below 0 outside a DontCare row).
     """
     rows = []
     for lineno, raw in enumerate(lines, start=1):
@@ -80,6 +81,8 @@ def annos_from_lines(lines, source='<lines>'):
             raise ValueError(f'{source}:{lineno}: non-numeric field {bad!r} in {line!r}') from None
         if not all(math.isfinite(v) for v in vals):
             raise ValueError(f'{source}:{lineno}: non-finite value in {line!r}')
+        if name != 'DontCare' and min(vals[7:10]) < 0:     # fields 8-10: h w l; DontCare rows carry -1
+            raise ValueError(f'{source}:{lineno}: negative box size (h w l = {" ".join(fields[8:11])}) in {line!r}')
         rows.append((name, vals))
 
     annos = empty_annos()

@@ -11,7 +11,7 @@ import logging
 
 import numpy as np
 
-from pdmssd.config import Key
+from pdmssd.config import ConfigError, Key
 from pdmssd.registry import PROCESSORS
 from pdmssd.utils import box_utils
 
@@ -124,6 +124,12 @@ class SamplePoints:
     }
 
     def __init__(self, cfg, point_cloud_range, training, empty_frame_policy='dummy_point', **kwargs):
+        value = cfg['NUM_POINTS']
+        # both modes are checked, so that a bad test value already stops the training
+        for n in (value.values() if isinstance(value, dict) else [value]):
+            if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not (n == -1 or n > 0):
+                raise ConfigError(f'DATA_PROCESSOR sample_points.NUM_POINTS {value!r}: {n!r} is not valid; the '
+                                  f'points per frame are -1 (no sampling) or a positive integer')
         self.num_points = int(_mode_value(cfg['NUM_POINTS'], training, 'sample_points.NUM_POINTS'))
         self.far = float(cfg['FAR_DISTANCE'])
         self.pc_range = np.asarray(point_cloud_range, dtype=np.float32)

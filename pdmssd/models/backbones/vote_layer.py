@@ -9,8 +9,8 @@ from pdmssd.models.backbones.sa_layer import shared_mlp
 class VoteLayer(nn.Module):
     """Offsets Delta = Conv1d(MLP(f)) (B, N, 3); votes v = seeds + clamp(Delta, -m, m) per axis.
 
-    Every width of ``mlps`` becomes a Conv1d + BN + ReLU layer (the reference keeps only the last one, §10 #3; with
-    one width, as in IA-SSD, both are the same).
+    Every width of ``mlps`` becomes a Conv1d + BN + ReLU layer (IA-SSD's code resets its layer list inside the
+    builder loop, so only the last width survives there; with one width, as in IA-SSD's config, both are the same).
 
     Args:
         in_channels: seed feature channels.

@@ -2,11 +2,15 @@
 
 Forward (one switch, ``MODEL.NECK.MODE``):
 
-    backbone.encode  -> F4 = stack entry read by the vote layer: xyz (B, 256, 3), features (B, 256, 256)
-    backbone.vote    -> votes (B, 256, 3)
+    backbone.encode  -> encoder stack up to F4 (the entry read by the vote layer)
+    backbone.vote    -> votes (B, 256, 3); f4_xyz (B, 256, 3), f4_features (B, 256, 256) for the neck
     neck             -> BEV map, dilated mask, heatmap        [training always; inference only in 'joint']
     head.build_centers: votes (+ top-K heatmap cells in 'joint') -> centres (B, 256 [+ K], 3)
     backbone.aggregate(centres) -> head -> losses (+ loss_heatmap in training) / post-processing
+
+The joint / auxiliary switch is ``self.pdm_mode`` in code (the neck's and the head's too); ``mode`` of the
+detector template is OpenPCDet's 'TRAIN' / 'TEST'. A variant that weighs the losses differently overrides
+:meth:`combine_losses`.
 
 In 'auxiliary' mode inference is IA-SSD's forward exactly: the neck is not called, the head has IA-SSD's modules,
 and the state dict minus the ``neck.`` entries loads into an ``IASSD`` model (see :meth:`ia_ssd_state_dict`).
@@ -35,10 +39,15 @@ class PDMSSD(IASSD):
             raise ConfigError('PDMSSD: the neck needs the point cloud range (from the dataset, or pass '
                               'point_cloud_range= to build_detector)')
         neck = super().build_neck()  # input channels: the vote layer's input entry (F4)
-        bb = self.backbone_3d
-        self.f4_entry = bb.layer_input[bb.vote_index]
-        self.pdm_mode = neck.mode
+        self.pdm_mode = neck.pdm_mode
         return neck
+
+    @property
+    def f4_entry(self):
+        """Index of F4 in the backbone's encoder stack (the vote layer's input; ``vote`` writes f4_xyz/f4_features
+        from it)."""
+        bb = self.backbone_3d
+        return bb.layer_input[bb.vote_index]
 
     def build_point_head(self):
         cfg = self.model_cfg.POINT_HEAD
@@ -61,20 +70,27 @@ class PDMSSD(IASSD):
     def forward(self, batch_dict):
         bb, head = self.backbone_3d, self.point_head
         bb.encode(batch_dict)
-        batch_dict['f4_xyz'] = batch_dict['encoder_xyz'][self.f4_entry]
-        batch_dict['f4_features'] = batch_dict['encoder_features'][self.f4_entry]
-        bb.vote(batch_dict)
+        bb.vote(batch_dict)          # also writes f4_xyz / f4_features, the neck's input
         if self.runs_neck:
             self.neck(batch_dict)
         centers = head.build_centers(batch_dict) if hasattr(head, 'build_centers') else batch_dict['vote_xyz']
         bb.aggregate(batch_dict, centers)
         head(batch_dict)
         if self.training:
-            loss, tb_dict = head.get_loss()
+            loss_head, tb_dict = head.get_loss()
             loss_hm, tb_dict = self.neck.get_loss(batch_dict, tb_dict)
-            loss = loss + loss_hm
+            loss = self.combine_losses({'head': loss_head, 'heatmap': loss_hm}, tb_dict)
             return {'loss': loss}, tb_dict, {}
         return self.post_processing(batch_dict)
+
+    def combine_losses(self, losses, tb_dict):
+        """Total training loss from the named terms: ``head`` (IA-SSD's weighted terms) and ``heatmap`` (already
+        times HEATMAP.LOSS_WEIGHT), scalar tensors. Default: their sum. Override to weigh or add terms; entries
+        written to ``tb_dict`` are logged."""
+        total = None
+        for loss in losses.values():
+            total = loss if total is None else total + loss
+        return total
 
     def ia_ssd_state_dict(self):
         """State dict without the neck, loadable (strict) into an IASSD model with the same backbone/head config.

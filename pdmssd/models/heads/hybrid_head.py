@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from pdmssd.config import ConfigError, Key
 from pdmssd.models.heads.ia_ssd_head import IASSD_Head
 from pdmssd.models.necks.heatmap_branch import heatmap_peaks
+from pdmssd.models.necks.pdm_neck import PDM_MODES
 from pdmssd.models.model_utils.pointwise import mlp_rows
 from pdmssd.registry import HEADS
 
@@ -76,7 +77,7 @@ class PDM_HybridHead(IASSD_Head):
 
     def __init__(self, model_cfg, input_channels, num_class, predict_boxes_when_training=False,
                  pdm_mode='auxiliary', bev_channels=0, bev_grid=None, **kwargs):
-        if pdm_mode not in ('joint', 'auxiliary'):
+        if pdm_mode not in PDM_MODES:
             raise ConfigError(f"PDM_HybridHead: pdm_mode must be 'joint' or 'auxiliary', got {pdm_mode!r}")
         joint = pdm_mode == 'joint'
         if joint and (bev_grid is None or bev_channels <= 0):

@@ -20,6 +20,11 @@ from pdmssd.models.model_utils.segment_sum import SegmentPlan
 from pdmssd.models.model_utils.spherical_harmonics import num_sh_coefficients, offset_directions, real_sh_basis
 
 
+FUSIONS = ('split', 'straight')
+_SCALE_OUTPUTS = {'isotropic': 1, 'anisotropic': 3}      # scale branch outputs: sigma^2 / (sx^2, sy^2, theta)
+SCALE_TYPES = tuple(_SCALE_OUTPUTS)
+
+
 def gaussian_coefficients(offsets, sigma2, theta=None):
     """2-D Gaussian density N(delta; 0, Sigma) at each offset.
 
@@ -64,28 +69,27 @@ class FeatureFilling(nn.Module):
         cell_size: (sx, sy) metres, to turn offsets into metric directions.
         sh_degree: L; the SH branch predicts (L+1)^2 coefficients.
         sh_fc, scale_fc: hidden widths of the two branches.
-        fusion: 'split' or 'straight'.
+        fusion: one of ``FUSIONS``, 'split' or 'straight'.
         scale_eps: epsilon added to softplus for the variance (cells^2).
-        scale_type: 'isotropic' (one variance per centre, the paper) or 'anisotropic' (two variances + a rotation).
+        scale_type: one of ``SCALE_TYPES``, 'isotropic' (one variance per centre, the paper) or 'anisotropic'
+            (two variances + a rotation).
+    ``fusion`` and ``scale_type`` are validated by PDMNeck's CONFIG_KEYS (choices from the tuples above); the module
+    only checks what the config cannot see, the channel count.
     """
 
     def __init__(self, in_channels, offsets, cell_size, sh_degree=3, sh_fc=(128,), scale_fc=(128,),
                  fusion='split', scale_eps=1e-2, scale_type='isotropic'):
         super().__init__()
-        if scale_type not in ('isotropic', 'anisotropic'):
-            raise ValueError(f"MODEL.NECK.SCALE_TYPE must be 'isotropic' or 'anisotropic', got {scale_type!r}")
         self.scale_type = scale_type
-        if fusion not in ('split', 'straight'):
-            raise ValueError(f"MODEL.NECK.FUSION must be 'split' or 'straight', got {fusion!r}")
         if fusion == 'split' and in_channels % 2:
             raise ValueError(f'MODEL.NECK.FUSION split needs an even number of input channels, got {in_channels}')
         self.fusion = fusion
         self.in_channels = in_channels
-        self.out_channels = in_channels // 2 if fusion == 'split' else in_channels
+        self.out_channels = {'split': in_channels // 2, 'straight': in_channels}[fusion]
         self.scale_eps = float(scale_eps)
         self.num_sh = num_sh_coefficients(sh_degree)
         self.sh_branch = _mlp(in_channels, list(sh_fc), self.num_sh)
-        self.scale_branch = _mlp(in_channels, list(scale_fc), 1 if scale_type == 'isotropic' else 3)
+        self.scale_branch = _mlp(in_channels, list(scale_fc), _SCALE_OUTPUTS[scale_type])
         metric = offsets.float() * torch.tensor(cell_size, dtype=torch.float32)
         self.register_buffer('offsets', offsets.clone(), persistent=False)
         self.register_buffer('sh_basis', real_sh_basis(offset_directions(metric), sh_degree), persistent=False)

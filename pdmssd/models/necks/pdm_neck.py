@@ -21,7 +21,7 @@ import torch
 import torch.nn as nn
 
 from pdmssd.config import Key, resolve_keys
-from pdmssd.models.necks.feature_filling import FeatureFilling
+from pdmssd.models.necks.feature_filling import FUSIONS, SCALE_TYPES, FeatureFilling
 from pdmssd.models.necks.heatmap_branch import HeatmapBranch, centernet_focal_loss, draw_heatmap_targets
 from pdmssd.models.necks.point_dilation import (BEVGrid, dilate_cells, occupancy_map, project_points,
                                                 structuring_offsets)
@@ -40,7 +40,11 @@ class PDMNeck(nn.Module):
         num_class: heatmap channels.
         point_cloud_range: the dataset's range; with CELL_SIZE it defines the grid.
     Attributes:
-        mode ('joint' / 'auxiliary'), grid (:class:`BEVGrid`), num_bev_features (C_bev).
+        pdm_mode ('joint' / 'auxiliary', from MODE), grid (:class:`BEVGrid`), num_bev_features (C_bev),
+        offsets (K2, 2) the structuring element (held by the feature filling).
+
+    Override points for variants (docs/extending.md): :meth:`build_offsets` (the structuring element),
+    :meth:`build_filling` (the feature filling module) and :meth:`dilate` (centres -> (centre, offset) targets).
     """
     INPUT_XYZ_KEY = 'f4_xyz'
     INPUT_FEATURES_KEY = 'f4_features'
@@ -59,9 +63,9 @@ class PDMNeck(nn.Module):
         'SCALE_EPS': Key(0.01, 'variance = softplus(s) + SCALE_EPS, in cells^2'),
         'SCALE_TYPE': Key('isotropic', "Gaussian of the scale coefficient: 'isotropic' sigma^2 I (paper Eq. 13-14) or "
                           "'anisotropic' R diag(sx^2, sy^2) R^T with a learned rotation (the paper's future work).",
-                          choices=['isotropic', 'anisotropic']),
+                          choices=list(SCALE_TYPES)),
         'FUSION': Key('split', "coefficient fusion: 'split' = alpha*f[:C/2] + beta*f[C/2:] (C_bev = C/2); "
-                      "'straight' = (alpha+beta)*f (C_bev = C, paper Table 6).", choices=['split', 'straight']),
+                      "'straight' = (alpha+beta)*f (C_bev = C, paper Table 6).", choices=list(FUSIONS)),
         'HEATMAP': Key(schema={
             'NUM_FILTERS': Key([64, 64], 'widths of the 3x3 Conv+BN+ReLU layers before the class conv'),
             'INIT_STD': Key(0.01, 'std of the normal init of the heatmap conv weights'),
@@ -81,19 +85,38 @@ class PDMNeck(nn.Module):
         super().__init__()
         self.model_cfg = resolve_keys(model_cfg, self.CONFIG_KEYS, where='MODEL.NECK')
         cfg = self.model_cfg
-        self.mode = cfg.MODE
+        self.pdm_mode = cfg.MODE
         self.num_class = num_class
         self.input_channels = input_channels
         self.grid = BEVGrid(point_cloud_range, cfg.CELL_SIZE)
-        self.register_buffer('offsets', structuring_offsets(cfg.STRUCTURE_SIZE), persistent=False)
-        self.feature_filling = FeatureFilling(input_channels, self.offsets, self.grid.cell_size,
-                                              sh_degree=cfg.SH_DEGREE, sh_fc=cfg.SH_FC, scale_fc=cfg.SCALE_FC,
-                                              fusion=cfg.FUSION, scale_eps=cfg.SCALE_EPS,
-                                              scale_type=cfg.SCALE_TYPE)
+        self.feature_filling = self.build_filling(cfg, input_channels, self.build_offsets(cfg))
         self.num_bev_features = self.feature_filling.out_channels
         hm = cfg.HEATMAP
         self.heatmap_branch = HeatmapBranch(self.num_bev_features, hm.NUM_FILTERS, num_class,
                                             init_std=hm.INIT_STD, bias_init=hm.BIAS_INIT)
+
+    # ------------------------------------------------------------------------------------------- override points
+    def build_offsets(self, cfg):
+        """The structuring element of the dilation: (K2, 2) long offsets (dx, dy) in cells. Default: the all-ones
+        STRUCTURE_SIZE x STRUCTURE_SIZE square (its dilation equals a k x k max-pool of the occupancy)."""
+        return structuring_offsets(cfg.STRUCTURE_SIZE)
+
+    def build_filling(self, cfg, input_channels, offsets):
+        """The feature filling module: any module with ``offsets`` (K2, 2), ``out_channels`` (C_bev) and
+        :class:`FeatureFilling`'s forward contract. Default: the paper's SH angle + Gaussian scale filling."""
+        return FeatureFilling(input_channels, offsets, self.grid.cell_size, sh_degree=cfg.SH_DEGREE,
+                              sh_fc=cfg.SH_FC, scale_fc=cfg.SCALE_FC, fusion=cfg.FUSION, scale_eps=cfg.SCALE_EPS,
+                              scale_type=cfg.SCALE_TYPE)
+
+    @property
+    def offsets(self):
+        """(K2, 2) structuring element; one buffer, owned by the feature filling (it weighs each offset)."""
+        return self.feature_filling.offsets
+
+    def dilate(self, cells):
+        """Sparse dilation of the projected centres (:func:`project_points` output): target (M, K2) flat cell
+        indices into B*H*W and valid (M, K2) bool."""
+        return dilate_cells(self.grid, cells['cell_batch'], cells['cell_index'], self.offsets)
 
     # ------------------------------------------------------------------------------------------- forward
     def _inputs(self, batch_dict):
@@ -113,7 +136,7 @@ class PDMNeck(nn.Module):
         B = xyz.shape[0]
         grid = self.grid
         cells = project_points(grid, xyz, feats.transpose(1, 2))
-        target, valid = dilate_cells(grid, cells['cell_batch'], cells['cell_index'], self.offsets)
+        target, valid = self.dilate(cells)
         filled = self.feature_filling(cells['cell_features'], target, valid, B * grid.num_cells,
                                       cell_z=cells['cell_z'])
         # (B*H*W, C) -> (B, C, H, W) as a view: that is the channels_last layout, which the convolutions take

@@ -20,6 +20,8 @@ from ..kitti_label import check_annos
 from .matching import DIFFICULTIES, METRICS, EvalData, ap_r11, ap_r40
 
 CLASS_NAMES = ('Car', 'Pedestrian', 'Cyclist', 'Van', 'Person_sitting', 'Truck')
+# every class name of the KITTI object labels; the metric matches names case-insensitively, DontCare exactly
+LABEL_CLASS_NAMES = CLASS_NAMES + ('Tram', 'Misc', 'DontCare')
 # [iou set][metric bbox, bev, 3d][class in CLASS_NAMES order]
 MIN_OVERLAPS = np.array([
     [[0.7, 0.5, 0.5, 0.7, 0.5, 0.7],
@@ -35,7 +37,7 @@ HEADLINE_KEY = 'Car_3d/moderate_R40'
 
 
 class KittiEvalWarning(UserWarning):
-    """Suspicious evaluation input (a class without ground truth, missing prediction files)."""
+    """Suspicious evaluation input (a class without ground truth, missing prediction files, unknown class names)."""
 
 
 def resolve_classes(classes):
@@ -107,7 +109,22 @@ def align_frames(gt_annos, dt_annos, frame_ids=None):
                     (('score',) if side == 'predictions' else ()):
                 if not np.all(np.isfinite(np.asarray(a[key], np.float64))):
                     raise ValueError(f'{where}: {key!r} contains NaN/inf')
+            # a negative size makes every BEV / 3D overlap 0 (label files are checked line by line on reading)
+            dims = np.asarray(a['dimensions'], np.float64).reshape(-1, 3)
+            bad = np.flatnonzero((dims < 0).any(axis=1) & (np.asarray(a['name']).reshape(-1) != 'DontCare'))
+            if len(bad):
+                raise ValueError(f'{where}: box {int(bad[0])} has a negative size (l h w = {dims[bad[0]].tolist()}); '
+                                 f'{len(bad)} such box(es)')
     return gt_annos, dt_annos, names
+
+
+def unknown_class_counts(annos_list):
+    """{name: count} of the boxes whose class the KITTI metric does not know (see LABEL_CLASS_NAMES): they match
+    no evaluated class and no DontCare region, so they are ignored (a ``Cars`` GT is missed, an ``Automobile``
+    prediction never counts)."""
+    known = {c.lower() for c in LABEL_CLASS_NAMES if c != 'DontCare'}
+    names = [str(n) for a in annos_list for n in np.asarray(a['name']).reshape(-1)]
+    return dict(sorted(Counter(n for n in names if n != 'DontCare' and n.lower() not in known).items()))
 
 
 def _eval_table(data, class_idx, metrics=METRICS):
@@ -224,6 +241,13 @@ def evaluate(gt_annos, dt_annos, classes=('Car', 'Pedestrian', 'Cyclist'), frame
     data = EvalData(gt_annos, dt_annos)
     table = _eval_table(data, class_idx)
     text, metrics, entries, num_gt, warns = [], {}, [], {}, []
+    for side, annos in (('ground truth', gt_annos), ('predictions', dt_annos)):
+        unknown = unknown_class_counts(annos)
+        if unknown:
+            msg = (f'{side}: {sum(unknown.values())} boxes have a class name the KITTI metric does not know, and are '
+                   f'ignored: {unknown} (known: {", ".join(LABEL_CLASS_NAMES)})')
+            warnings.warn(msg, KittiEvalWarning, stacklevel=2)
+            warns.append(msg)
     for ci in class_idx:
         name = CLASS_NAMES[ci]
         num_gt[name] = {DIFFICULTIES[d]: table[ci][0]['bbox'][d]['num_gt'] for d in range(3)}
