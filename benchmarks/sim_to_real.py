@@ -1,12 +1,15 @@
-"""Sim-to-real probe: a detector trained on synthetic frames, run on the real KITTI frame 000008, and the measured
-ways in which the synthetic scenes differ from that frame.
+"""Sim-to-real: a detector trained on synthetic frames, run on real KITTI frames, and the measured ways in which
+the synthetic scenes differ from them.
 
-    python benchmarks/sim_to_real.py --ckpt RUN/ckpt/checkpoint_epoch_2.pth --data output/accuracy/data/... \
-        [--cfg cfgs/kitti_models/pdm_ssd_cpu.yaml] [--out output/sim_to_real]
+    python benchmarks/sim_to_real.py --ckpt RUN/ckpt/checkpoint_epoch_2.pth [--cfg cfgs/kitti_models/pdm_ssd_cpu.yaml] \
+        [--split tests/data/kitti_real] [--data output/accuracy/data/...] [--out output/sim_to_real]
 
-``benchmarks/accuracy.py`` runs :func:`probe` and :func:`compare_scenes` with its best main run and puts the
-result into docs/results.md. Both read frames through the one KITTI reader (``get_frame_info``, ``read_points``)
-and keep the camera field of view only, as the KITTI configs (``FOV_POINTS_ONLY``) do in training and testing.
+:func:`evaluate_split` runs a checkpoint on every frame of the real validation split (``tests/data/kitti_real``,
+docs/data.md): the KITTI metric over the split (moderate AP_R40, 3D and BEV, IoU 0.7 and 0.5 for Car) with each
+class's AP ceiling, per labelled object the best IoU and its score, and the confident false positives per frame.
+``benchmarks/accuracy.py`` runs :func:`probe` (one frame, 000008) and :func:`compare_scenes` with its best main run
+and puts the result into docs/results.md. Frames are read through the one KITTI reader (``get_frame_info``,
+``read_points``) and keep the camera field of view only, as the KITTI configs (``FOV_POINTS_ONLY``) do.
 """
 import argparse
 import json
@@ -20,6 +23,7 @@ REPO = os.path.dirname(BENCH)
 sys.path.insert(0, REPO)
 
 REAL_ROOT = os.path.join(REPO, 'tests', 'data', 'kitti')
+REAL_SPLIT = os.path.join(REPO, 'tests', 'data', 'kitti_real')     # the real validation split (docs/data.md)
 REAL_FRAME = '000008'
 GROUND_CELL = 4.0        # metres: BEV cell whose lowest point is taken as the local ground height
 GROUND_BAND = 0.25       # metres above the local ground that still count as ground
@@ -133,19 +137,18 @@ def compare_scenes(data_dir, split='val', frames=50, real_root=REAL_ROOT, real_f
     return {'frames': len(synth), 'split': split, 'rows': rows}
 
 
-def probe(ckpt, out_dir, cfg_file=None, set_list=None, real_root=REAL_ROOT, real_frame=REAL_FRAME):
-    """Detections of the checkpoint (None: random weights, for tests) on the real frame: for every labelled object (DontCare excluded) the best 3D and
-    BEV IoU with any detection and that detection's score and class; the detections no object explains; pictures.
-    Returns a JSON-ready dict."""
+def match_frame(det, root, frame, out_dir=None, score_thresh=0.3):
+    """Detections of ``det`` (an ``api.Detector``) on the FOV points of ``frame`` under ``root``: for every labelled
+    object (DontCare excluded) the best 3D and BEV IoU with any detection and that detection's score and class;
+    the detections no object explains (BEV IoU < 0.1 with all); pictures into ``out_dir`` when given.
+    Returns ``(JSON-ready dict, KITTI prediction annos, GT annos)``."""
     import torch
-    from pdmssd.api import Detector
+    from pdmssd.datasets.kitti.eval.submission import lidar_predictions_to_annos
     from pdmssd.ops.iou3d_nms import boxes_iou3d, boxes_iou_bev
-    from pdmssd.vis.pictures import save_frame_pictures
-    pts, info, calib, image = load_frame(real_root, real_frame)
+    pts, info, calib, image = load_frame(root, frame)
     names, boxes, counts = _objects(info['annos'])
     difficulty = info['annos']['difficulty'][info['annos']['name'] != 'DontCare']
-    det = Detector(cfg_file, ckpt=ckpt, device='cpu', set_list=set_list)
-    pred = det.predict(pts, frame_id=real_frame)
+    pred = det.predict(pts, frame_id=frame)
     pb = torch.from_numpy(pred['boxes'].astype(np.float32))
     gb = torch.from_numpy(boxes.astype(np.float32))
     iou3 = boxes_iou3d(gb, pb).numpy() if len(pb) and len(gb) else np.zeros((len(gb), len(pb)))
@@ -162,30 +165,115 @@ def probe(ckpt, out_dir, cfg_file=None, set_list=None, real_root=REAL_ROOT, real
     matched = (ioub.max(axis=0) >= 0.1) if len(gb) and len(pb) else np.zeros(len(pb), bool)
     unexplained = [{'score': float(s), 'class': str(n), 'distance': float(np.linalg.norm(b[:2]))}
                    for s, n, b, m in zip(pred['scores'], pred['names'], pred['boxes'], matched) if not m]
-    pics = save_frame_pictures(out_dir, real_frame, pts, pred, det.class_names, det.point_cloud_range,
-                               gt_boxes=boxes, image=image, calib=calib, score_thresh=0.3,
-                               title=f'real KITTI {real_frame}: {len(pred["boxes"])} detections, '
-                                     f'score >= 0.3 drawn, GT green')
-    return {'frame': real_frame, 'fov_points': int(len(pts)), 'detections': int(len(pred['boxes'])),
-            'detections_score_0.3': int((pred['scores'] >= 0.3).sum()), 'objects': objects,
-            'unexplained': unexplained, 'pictures': pics}
+    pics = {}
+    if out_dir is not None:
+        from pdmssd.vis.pictures import save_frame_pictures
+        pics = save_frame_pictures(out_dir, frame, pts, pred, det.class_names, det.point_cloud_range,
+                                   gt_boxes=boxes, image=image, calib=calib, score_thresh=score_thresh,
+                                   title=f'real KITTI {frame}: {len(pred["boxes"])} detections, '
+                                         f'score >= {score_thresh:g} drawn, GT green')
+    res = {'frame': frame, 'fov_points': int(len(pts)), 'detections': int(len(pred['boxes'])),
+           f'detections_score_{score_thresh:g}': int((pred['scores'] >= score_thresh).sum()), 'objects': objects,
+           'unexplained': unexplained,
+           'confident_false_positives': int(sum(u['score'] >= score_thresh for u in unexplained)),
+           'pictures': pics}
+    dt = lidar_predictions_to_annos(pred['boxes'], pred['scores'], pred['labels'], det.class_names, calib,
+                                    info['image']['image_shape'], frame_id=frame)
+    return res, dt, info['annos']
+
+
+def probe(ckpt, out_dir, cfg_file=None, set_list=None, real_root=REAL_ROOT, real_frame=REAL_FRAME):
+    """:func:`match_frame` of the checkpoint (None: random weights, for tests) on one real frame, with pictures.
+    Returns its JSON-ready dict."""
+    from pdmssd.api import Detector
+    det = Detector(cfg_file, ckpt=ckpt, device='cpu', set_list=set_list)
+    return match_frame(det, real_root, real_frame, out_dir)[0]
+
+
+def ap_r40_ceiling(n):
+    """Highest AP_R40 (percent) a class with ``n`` positives can reach: R40 averages the precision at recall
+    positions 1/40 ... 40/40, and ``n`` positives give at most ``n`` of the 41 positions (0 included) a value, so a
+    perfect detector scores (n - 1) / 40 below 41 positives."""
+    return 100.0 * min(max(int(n) - 1, 0), 40) / 40
+
+
+AP_KEYS = [   # (label, metric key of pdmssd.datasets.kitti.eval.evaluate; {c}: class)
+    ('3D strict', '{c}_3d/moderate_R40'), ('BEV strict', '{c}_bev/moderate_R40'),
+    ('3D loose', '{c}_3d/moderate_R40_loose'), ('BEV loose', '{c}_bev/moderate_R40_loose'),
+]
+
+
+def evaluate_split(ckpt, out_dir=None, cfg_file=None, set_list=None, root=REAL_SPLIT, split='val', frames=None,
+                   score_thresh=0.3, detector=None):
+    """A checkpoint (None: random weights, for tests) on every frame of ``root``'s ``ImageSets/<split>.txt`` (or
+    the ids ``frames``): the KITTI metric over the split (moderate AP_R40, 3D and BEV, strict and loose IoU
+    sets: Car 0.7 / 0.5, Pedestrian and Cyclist 0.5 / 0.25), the AP ceiling of each class, and
+    :func:`match_frame` per frame (pictures into ``out_dir`` when given). ``detector``: an ``api.Detector`` to
+    use instead of building one. Returns a JSON-ready dict."""
+    import warnings
+    from pdmssd.api import Detector
+    from pdmssd.datasets.kitti.eval import KittiEvalWarning, evaluate
+    from pdmssd.datasets.kitti.kitti_readers import read_split
+    det = detector or Detector(cfg_file, ckpt=ckpt, device='cpu', set_list=set_list)
+    ids = list(frames) if frames is not None else read_split(os.path.join(root, 'ImageSets', f'{split}.txt'))
+    per, dts, gts = [], [], []
+    for f in ids:
+        r, dt, gt = match_frame(det, root, f, out_dir, score_thresh)
+        per.append(r)
+        dts.append(dt)
+        gts.append(gt)
+    classes = [c for c in det.class_names if c in ('Car', 'Pedestrian', 'Cyclist')]
+    with warnings.catch_warnings():          # classes without positives: reported as n = 0 below
+        warnings.simplefilter('ignore', KittiEvalWarning)
+        res = evaluate(gts, dts, classes=classes, frame_ids=ids)
+    ap = {c: {'moderate_positives': int(res.num_gt[c]['moderate']),
+              'ap_ceiling': ap_r40_ceiling(res.num_gt[c]['moderate']),
+              **{label: res.metrics[key.format(c=c)] for label, key in AP_KEYS}} for c in classes}
+    return {'root': os.path.relpath(os.path.abspath(root), REPO), 'frames': ids, 'score_thresh': score_thresh,
+            'ap': ap, 'per_frame': per,
+            'confident_false_positives': {r['frame']: r['confident_false_positives'] for r in per}}
+
+
+def split_lines(result):
+    """Plain-text summary of :func:`evaluate_split`: AP per class with its ceiling, worst matches, FPs."""
+    L = [f"{len(result['frames'])} frames of {result['root']}: moderate AP_R40 (percent), IoU strict: Car 0.7, "
+         f"Pedestrian and Cyclist 0.5; loose: Car 0.5, Pedestrian and Cyclist 0.25"]
+    for c, a in result['ap'].items():
+        vals = ', '.join(f'{label} {a[label]:.2f}' for label, _ in AP_KEYS)
+        L.append(f"  {c}: {vals}; {a['moderate_positives']} moderate positives, ceiling "
+                 f"(n-1)/40 = {a['ap_ceiling']:.1f}")
+    L.append('per labelled object (frame, class, distance, points): best 3D / BEV IoU, its score')
+    for r in result['per_frame']:
+        for o in r['objects']:
+            score = '-' if o['score'] is None else f"{o['score']:.2f}"
+            L.append(f"  {r['frame']} {o['name']:<10} {o['distance']:5.1f} m {o['points']:5d} pts: "
+                     f"{o['best_iou3d']:.2f} / {o['best_iou_bev']:.2f}, {score}")
+    fp = result['confident_false_positives']
+    L.append(f"confident false positives (score >= {result['score_thresh']:g}, BEV IoU < 0.1 with every object) "
+             f"per frame: " + ', '.join(f'{k} {v}' for k, v in fp.items()) + f'; total {sum(fp.values())}')
+    return L
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     p.add_argument('--ckpt', required=True, help='checkpoint of a synthetic-trained model')
     p.add_argument('--cfg', default=None, help='model config (default: the one stored in the checkpoint)')
+    p.add_argument('--split', default=REAL_SPLIT, help='KITTI-format folder with ImageSets/val.txt (default: the '
+                                                       'real validation split)')
+    p.add_argument('--frames', nargs='+', default=None, help='only these frame ids')
     p.add_argument('--data', default=None, help='synthetic KITTI-format folder to compare the scenes with')
-    p.add_argument('--frames', type=int, default=50, help='synthetic val frames in the comparison')
+    p.add_argument('--scene-frames', type=int, default=50, help='synthetic val frames in the comparison')
+    p.add_argument('--no-pictures', action='store_true', help='no pictures')
     p.add_argument('--out', default=os.path.join(REPO, 'output', 'sim_to_real'), help='pictures and JSON')
     args = p.parse_args(argv)
-    out = {'probe': probe(args.ckpt, args.out, args.cfg)}
+    out = {'split': evaluate_split(args.ckpt, None if args.no_pictures else args.out, args.cfg, root=args.split,
+                                   frames=args.frames)}
     if args.data:
-        out['scenes'] = compare_scenes(args.data, frames=args.frames)
+        out['scenes'] = compare_scenes(args.data, frames=args.scene_frames)
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, 'sim_to_real.json'), 'w') as f:
         json.dump(out, f, indent=1)
-    print(json.dumps(out, indent=1))
+    print('\n'.join(split_lines(out['split'])))
     return out
 
 

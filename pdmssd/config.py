@@ -323,6 +323,11 @@ def _safe_load(stream, source):
                 where = ''
                 if isinstance(root, yaml.MappingNode) and root.value:
                     k, v = max(root.value, key=lambda kv: sizes[id(kv[1])])
+                    known = set(root_sections()) | {'_BASE_CONFIG_'}
+                    if k.value not in known:     # a misspelled / foreign key is the first thing to report
+                        raise ConfigError(f'{source}: unknown key {k.value!r} at line {k.start_mark.line + 1}'
+                                          f'{_did_you_mean(k.value, known)}; root keys: {sorted(known)} (its '
+                                          f'aliases also expand to {sizes[id(v)]} values)')
                     where = f' (most under {k.value!r}, line {v.start_mark.line + 1})'
                 raise ConfigError(f'{source}: the YAML expands to {sizes[id(root)]} values with its aliases followed'
                                   f'{where}, more than {MAX_YAML_VALUES}; a config has a few hundred (nested aliases?)')

@@ -152,10 +152,15 @@ def test_yaml_bomb_fails_fast_naming_the_file(tmp_path):
     path = tmp_path / 'bomb.yaml'
     path.write_text('CLASS_NAMES: [Car]\n' + ''.join(f'a{k}: {item}\n' for k, item in enumerate(_bomb())))
     t0 = time.perf_counter()
-    with pytest.raises(ConfigError, match=r"bomb.yaml: the YAML expands to \d+ values with its aliases followed "
-                                          r"\(most under 'a8', line 10\), more than 100000"):
+    with pytest.raises(ConfigError, match=r"bomb.yaml: unknown key 'a8' at line 10.*its aliases also expand to "
+                                          r"\d+ values"):
         load_config(str(path))
     assert time.perf_counter() - t0 < 5
+    # under a known root key: the size is the error
+    path.write_text('CLASS_NAMES: [Car]\nMODEL:\n' + ''.join(f'  a{k}: {item}\n' for k, item in enumerate(_bomb())))
+    with pytest.raises(ConfigError, match=r"bomb.yaml: the YAML expands to \d+ values with its aliases followed "
+                                          r"\(most under 'MODEL', line 3\), more than 100000"):
+        load_config(str(path))
     # as a base of another file, and as a --set value
     (tmp_path / 'top.yaml').write_text(f'_BASE_CONFIG_: {path}\n')
     with pytest.raises(ConfigError, match='bomb.yaml: the YAML expands to'):

@@ -75,3 +75,60 @@ def test_compare_scenes_rows(tmp_path):
     assert res['frames'] == 2 and [r['key'] for r in res['rows']] == [k for k, _ in s2r.STATS]
     cars = {r['key']: r for r in res['rows']}['cars']
     assert cars['real'] == 6 and cars['synthetic_p10'] <= cars['synthetic_median'] <= cars['synthetic_p90']
+
+
+REAL_SPLIT = os.path.join(TEST_DATA, 'kitti_real')
+
+
+def _moderate_positives(cls):
+    """Positives at moderate counted from the label files: class ``cls``, occlusion <= 1, truncation <= 0.3 and
+    2D box height > 25 px (the KITTI devkit's rule)."""
+    n = 0
+    for f in sorted(os.listdir(os.path.join(REAL_SPLIT, 'training', 'label_2'))):
+        for line in open(os.path.join(REAL_SPLIT, 'training', 'label_2', f)):
+            v = line.split()
+            if v and v[0] == cls and int(v[2]) <= 1 and float(v[1]) <= 0.3 and float(v[7]) - float(v[5]) > 25:
+                n += 1
+    return n
+
+
+def test_ap_r40_ceiling():
+    assert [s2r.ap_r40_ceiling(n) for n in (0, 1, 2, 21, 41, 100)] == [0.0, 0.0, 2.5, 50.0, 100.0, 100.0]
+
+
+def test_evaluate_split_with_the_labels_as_detections_reaches_the_ap_ceiling(monkeypatch):
+    from pdmssd import api
+    classes = ['Car', 'Pedestrian', 'Cyclist']
+
+    def predict(self, points, frame_id=None, **_):
+        _, info, _, _ = s2r.load_frame(REAL_SPLIT, frame_id)
+        names = info['annos']['name'][info['annos']['name'] != 'DontCare']
+        keep = np.isin(names, classes)
+        boxes = info['annos']['gt_boxes_lidar'][keep]
+        labels = np.array([classes.index(n) + 1 for n in names[keep]], np.int64)
+        scores = np.linspace(0.95, 0.5, len(boxes))
+        if frame_id == '000002':              # a confident detection far from every object, the lowest score
+            boxes = np.r_[boxes, [[30.0, 12.0, -1.0, 4.0, 1.7, 1.5, 0.3]]]
+            scores, labels = np.r_[scores, 0.31], np.r_[labels, 1]
+        return {'boxes': boxes.astype(np.float32), 'scores': scores, 'labels': labels,
+                'names': np.array([classes[i - 1] for i in labels]), 'frame_id': frame_id,
+                'num_points': len(points)}
+
+    monkeypatch.setattr(api.Detector, 'predict', predict)
+    cfg = os.path.join(REPO_ROOT, 'cfgs', 'kitti_models', 'ia_ssd_cpu.yaml')
+    with pytest.warns(UserWarning, match='random initial weights'):
+        out = s2r.evaluate_split(None, None, cfg_file=cfg)
+    assert out['frames'] == [f'{i:06d}' for i in range(11)]
+    n_car = _moderate_positives('Car')
+    car = out['ap']['Car']
+    assert car['moderate_positives'] == n_car and 10 < n_car <= 29
+    assert np.isclose(car['ap_ceiling'], 100 * (n_car - 1) / 40)
+    for label, _ in s2r.AP_KEYS:        # perfect boxes: exactly the ceiling, at 0.7 and at 0.5
+        assert np.isclose(car[label], car['ap_ceiling'], atol=1e-3), label
+    assert out['ap']['Pedestrian']['moderate_positives'] == _moderate_positives('Pedestrian')
+    objects = [o for r in out['per_frame'] for o in r['objects'] if o['name'] in classes]
+    assert len(objects) == 34 and all(np.isclose(o['best_iou3d'], 1.0, atol=1e-4) for o in objects)
+    fp = out['confident_false_positives']
+    assert fp['000002'] == 1 and sum(fp.values()) == 1
+    text = '\n'.join(s2r.split_lines(out))
+    assert f'ceiling (n-1)/40 = {100 * (n_car - 1) / 40:.1f}' in text and 'total 1' in text
