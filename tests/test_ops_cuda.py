@@ -100,3 +100,17 @@ def test_topk_matches_cpu():
     g = torch.Generator().manual_seed(4)
     scores = torch.rand(2, 1024, generator=g).round(decimals=2)   # many exact ties
     assert torch.equal(ops.topk_indices(scores.cuda(), 512).cpu(), ops.topk_indices(scores, 512))
+
+
+def _cases_on_cuda():
+    from test_ops_library import cases   # the opcheck inputs of the CPU suite, moved to the GPU
+    return [(name, op, tuple(a.detach().cuda().requires_grad_(a.requires_grad) if isinstance(a, torch.Tensor) else a
+                             for a in args)) for name, op, args in cases()]
+
+
+@pytest.mark.parametrize('case', ['fps', 'ball_query', 'grouping', 'gather', 'gather_backward', 'points_in_boxes',
+                                  'topk', 'iou3d', 'nms', 'grouping_empty'])
+def test_opcheck_on_cuda(case):
+    """The custom ops' kernels on CUDA tensors (CUDA kernels, or torch ops on the GPU) against their fake kernels."""
+    _, op, args = next(c for c in _cases_on_cuda() if c[0] == case)
+    torch.library.opcheck(op, args)

@@ -132,7 +132,7 @@ def test_topk_matches_numpy(backend, dtype):
         assert got.shape == (3, k) and got.dtype == torch.long
         for b in range(3):
             assert np.array_equal(got[b].numpy(), topk_numpy(scores[b].numpy(), k)), (k, b)
-    # saturated sigmoids tie at exactly 1.0 (IA-SSD §3): lowest index first
+    # saturated sigmoids tie at exactly 1.0 (IA-SSD takes top-k of sigmoid scores): lowest index first
     s = torch.sigmoid(torch.tensor([[3.0, 20.0, 30.0, -1.0, 25.0]], dtype=dtype))
     expected = [[1, 2, 4]] if dtype == torch.float32 else [[2, 4, 1]]  # float64 does not saturate
     assert ops.topk_indices(s, 3).tolist() == expected

@@ -2,7 +2,9 @@
 
 Every op has a compiled implementation (``pdmssd.ops._ext``: C++ CPU kernels, CUDA kernels when built
 with CUDA) and a pure-torch one that returns the same result. ``BACKEND`` tells which one CPU tensors
-use ('ext' or 'torch'); ``PDMSSD_OPS_BACKEND=torch`` forces the torch path. See docs/ops.md.
+use ('ext' or 'torch'); ``PDMSSD_OPS_BACKEND=torch`` forces the torch path. Each op is registered with
+``torch.library`` as ``torch.ops.pdmssd.<name>`` (a fake kernel for torch.compile / torch.export, autograd for
+the gathers); the functions here check their arguments and call it. See docs/ops.md.
 """
 from pdmssd.ops._backend import available_backends, set_backend, use_backend
 from pdmssd.ops.ball_query import ball_query

@@ -152,6 +152,36 @@ def _ball_query_grid_torch(r2, radius, nsample, xyz, new_xyz):
     return idx.view(B, M, nsample), count.view(B, M)
 
 
+@torch.library.custom_op('pdmssd::ball_query', mutates_args=())
+def _ball_query_op(radius: float, nsample: int, xyz: torch.Tensor,
+                   new_xyz: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The op behind :func:`ball_query` (arguments checked there): NaN/Inf check, backend, kernel -> (idx, count)."""
+    op = 'ball_query'
+    B, N, _ = xyz.shape
+    M = new_xyz.shape[1]
+    if B == 0 or M == 0 or N == 0:  # no kernel launch: every ball is empty
+        return (torch.zeros((B, M, nsample), dtype=torch.long, device=xyz.device),
+                torch.zeros((B, M), dtype=torch.long, device=xyz.device))
+    r = torch.tensor(radius, dtype=xyz.dtype)
+    r2 = r * r  # squared in the input dtype, exactly as the kernels do
+    ext = _backend.use_ext(op, xyz)
+    if not (ext and xyz.device.type == 'cpu'):  # the CPU kernel checks for NaN/Inf itself
+        check_finite(op, 'xyz', xyz)
+        check_finite(op, 'new_xyz', new_xyz)
+    if ext:
+        return _backend.state.ext.ball_query(float(r2), nsample, xyz.contiguous(), new_xyz.contiguous())
+    r2 = r2.to(xyz.device)
+    if B * N * M <= _BRUTE_MAX_PAIRS:  # tiny inputs: the grid's setup costs more than it saves
+        return _ball_query_torch(r2, nsample, xyz, new_xyz)
+    return _ball_query_grid_torch(r2, radius, nsample, xyz, new_xyz)
+
+
+@_ball_query_op.register_fake
+def _(radius, nsample, xyz, new_xyz):
+    B, M = new_xyz.shape[:2]
+    return xyz.new_empty((B, M, nsample), dtype=torch.long), xyz.new_empty((B, M), dtype=torch.long)
+
+
 def ball_query(radius, nsample, xyz, new_xyz, return_count=False):
     """Ball query with IA-SSD (pointnet2 CUDA) semantics.
 
@@ -180,24 +210,5 @@ def ball_query(radius, nsample, xyz, new_xyz, return_count=False):
         raise ValueError(f'{op}: argument \'radius\' must be a float, got {type(radius).__name__}') from None
     if not radius >= 0 or radius == float('inf'):
         raise ValueError(f'{op}: argument \'radius\' must be finite and >= 0, got {radius}')
-    B, N, _ = xyz.shape
-    M = new_xyz.shape[1]
-    if B == 0 or M == 0 or N == 0:  # no kernel launch: every ball is empty
-        idx = torch.zeros((B, M, nsample), dtype=torch.long, device=xyz.device)
-        count = torch.zeros((B, M), dtype=torch.long, device=xyz.device)
-        return (idx, count) if return_count else idx
-    r = torch.tensor(radius, dtype=xyz.dtype)
-    r2 = r * r  # squared in the input dtype, exactly as the kernels do
-    ext = _backend.use_ext(op, xyz)
-    if not (ext and xyz.device.type == 'cpu'):  # the CPU kernel checks for NaN/Inf itself
-        check_finite(op, 'xyz', xyz)
-        check_finite(op, 'new_xyz', new_xyz)
-    if ext:
-        idx, count = _backend.state.ext.ball_query(float(r2), nsample, xyz.contiguous(), new_xyz.contiguous())
-    else:
-        r2 = r2.to(xyz.device)
-        if B * N * M <= _BRUTE_MAX_PAIRS:  # tiny inputs: the grid's setup costs more than it saves
-            idx, count = _ball_query_torch(r2, nsample, xyz, new_xyz)
-        else:
-            idx, count = _ball_query_grid_torch(r2, radius, nsample, xyz, new_xyz)
+    idx, count = _ball_query_op(radius, nsample, xyz, new_xyz)
     return (idx, count) if return_count else idx

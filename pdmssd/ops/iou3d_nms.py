@@ -104,16 +104,21 @@ def _iou_torch(ca, cb, za=None, zb=None):
 
 
 def _check_boxes(op, name, boxes):
+    """Shape and dtype: checked in the public functions, before the op."""
     check_tensor(op, name, boxes, ndim=2, last=7, dtypes=FLOATS)
+
+
+def _check_box_values(op, name, boxes):
+    """Values: checked inside the ops, where the data is at hand also when the op runs in a compiled graph."""
     check_finite(op, name, boxes)
     if boxes.numel() and bool((boxes[:, 3:6] < 0).any()):
         raise ValueError(f'{op}: argument {name!r} has negative box sizes (columns dx, dy, dz)')
 
 
 def _iou(op, boxes_a, boxes_b, three_d):
-    _check_boxes(op, 'boxes_a', boxes_a)
-    _check_boxes(op, 'boxes_b', boxes_b)
-    check_same(op, ('boxes_a', 'boxes_b'), (boxes_a, boxes_b))
+    """The body of the IoU ops (arguments checked by :func:`_check_iou_args`)."""
+    _check_box_values(op, 'boxes_a', boxes_a)
+    _check_box_values(op, 'boxes_b', boxes_b)
     N, M = boxes_a.shape[0], boxes_b.shape[0]
     if N == 0 or M == 0:
         return boxes_a.new_zeros((N, M))
@@ -125,6 +130,26 @@ def _iou(op, boxes_a, boxes_b, three_d):
     return _iou_torch(ca, cb, za, zb)
 
 
+@torch.library.custom_op('pdmssd::boxes_iou_bev', mutates_args=())
+def _iou_bev_op(boxes_a: torch.Tensor, boxes_b: torch.Tensor) -> torch.Tensor:
+    return _iou('boxes_iou_bev', boxes_a, boxes_b, False)
+
+
+@torch.library.custom_op('pdmssd::boxes_iou3d', mutates_args=())
+def _iou3d_op(boxes_a: torch.Tensor, boxes_b: torch.Tensor) -> torch.Tensor:
+    return _iou('boxes_iou3d', boxes_a, boxes_b, True)
+
+
+for _op in (_iou_bev_op, _iou3d_op):
+    _op.register_fake(lambda boxes_a, boxes_b: boxes_a.new_empty((boxes_a.shape[0], boxes_b.shape[0])))
+
+
+def _check_iou_args(op, boxes_a, boxes_b):
+    _check_boxes(op, 'boxes_a', boxes_a)
+    _check_boxes(op, 'boxes_b', boxes_b)
+    check_same(op, ('boxes_a', 'boxes_b'), (boxes_a, boxes_b))
+
+
 def boxes_iou_bev(boxes_a, boxes_b):
     """Rotated bird's-eye-view IoU.
 
@@ -132,9 +157,10 @@ def boxes_iou_bev(boxes_a, boxes_b):
         boxes_a: (N, 7) float32/float64 LiDAR boxes (x, y, z, dx, dy, dz, heading); z, dz ignored.
         boxes_b: (M, 7), same dtype and device.
     Returns:
-        (N, M) IoU in [0, 1], same dtype; zero-area pairs give 0.
+        (N, M) IoU in [0, 1], same dtype; zero-area pairs give 0. Not differentiable.
     """
-    return _iou('boxes_iou_bev', boxes_a, boxes_b, False)
+    _check_iou_args('boxes_iou_bev', boxes_a, boxes_b)
+    return _iou_bev_op(boxes_a, boxes_b)
 
 
 def boxes_iou3d(boxes_a, boxes_b):
@@ -142,7 +168,8 @@ def boxes_iou3d(boxes_a, boxes_b):
 
     Args / Returns: as :func:`boxes_iou_bev`, z = geometric centre.
     """
-    return _iou('boxes_iou3d', boxes_a, boxes_b, True)
+    _check_iou_args('boxes_iou3d', boxes_a, boxes_b)
+    return _iou3d_op(boxes_a, boxes_b)
 
 
 def _nms_torch(corners, thresh):
@@ -157,6 +184,32 @@ def _nms_torch(corners, thresh):
         keep.append(i)
         removed |= over[i]   # row i: IoU(kept box i, box j), the same orientation as the C++ kernel
     return torch.as_tensor(keep, dtype=torch.long, device=corners.device)
+
+
+@torch.library.custom_op('pdmssd::nms_bev', mutates_args=())
+def _nms_op(boxes: torch.Tensor, scores: torch.Tensor, thresh: float) -> torch.Tensor:
+    """The op behind :func:`nms_bev` (arguments checked there): value checks, backend, kernel."""
+    op = 'nms_bev'
+    if boxes.shape[0] == 0:
+        return torch.zeros(0, dtype=torch.long, device=boxes.device)
+    _check_box_values(op, 'boxes', boxes)
+    if bool(torch.isnan(scores).any()):
+        raise ValueError(f"{op}: argument 'scores' contains NaN")
+    order = torch.sort(scores, descending=True, stable=True)[1]
+    corners = box_corners_bev(boxes[order])
+    if _backend.use_ext(op, boxes):
+        pos = _backend.state.ext.nms_bev(corners, thresh)
+    else:
+        pos = _nms_torch(corners, thresh)
+    return order[pos]
+
+
+@_nms_op.register_fake
+def _(boxes, scores, thresh):
+    # K, the number of kept boxes, depends on the data: a dynamic size in [0, N] (N when it is static)
+    n = boxes.shape[0]
+    k = torch.library.get_ctx().new_dynamic_size(max=n if isinstance(n, int) else None)
+    return boxes.new_empty((k,), dtype=torch.long)
 
 
 def nms_bev(boxes, scores, thresh):
@@ -178,15 +231,4 @@ def nms_bev(boxes, scores, thresh):
     check_same(op, ('boxes', 'scores'), (boxes, scores))
     if scores.shape[0] != boxes.shape[0]:
         raise ValueError(f'{op}: scores has {scores.shape[0]} entries but boxes has {boxes.shape[0]} rows')
-    thresh = float(thresh)
-    if boxes.shape[0] == 0:
-        return torch.zeros(0, dtype=torch.long, device=boxes.device)
-    if bool(torch.isnan(scores).any()):
-        raise ValueError(f"{op}: argument 'scores' contains NaN")
-    order = torch.sort(scores, descending=True, stable=True)[1]
-    corners = box_corners_bev(boxes[order])
-    if _backend.use_ext(op, boxes):
-        pos = _backend.state.ext.nms_bev(corners, thresh)
-    else:
-        pos = _nms_torch(corners, thresh)
-    return order[pos]
+    return _nms_op(boxes, scores, float(thresh))

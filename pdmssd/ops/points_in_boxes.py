@@ -37,6 +37,24 @@ def _points_in_boxes_torch(points, prm):
     return out
 
 
+@torch.library.custom_op('pdmssd::points_in_boxes', mutates_args=())
+def _points_in_boxes_op(points: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+    """The op behind :func:`points_in_boxes` (arguments checked there): NaN/Inf check, backend, kernel."""
+    B, N, _ = points.shape
+    if B == 0 or N == 0 or boxes.shape[1] == 0:
+        return torch.full((B, N), -1, dtype=torch.long, device=points.device)
+    check_finite('points_in_boxes', 'boxes', boxes)
+    prm = box_params(boxes)
+    if _backend.use_ext('points_in_boxes', points):
+        return _backend.state.ext.points_in_boxes(points.contiguous(), prm)
+    return _points_in_boxes_torch(points, prm)
+
+
+@_points_in_boxes_op.register_fake
+def _(points, boxes):
+    return points.new_empty(points.shape[:2], dtype=torch.long)
+
+
 def points_in_boxes(points, boxes):
     """Index of the box containing each point (IA-SSD rule), -1 outside all boxes.
 
@@ -54,12 +72,4 @@ def points_in_boxes(points, boxes):
     check_tensor(op, 'boxes', boxes, ndim=3, last=7, dtypes=FLOATS)
     check_same(op, ('points', 'boxes'), (points, boxes))
     check_batch(op, ('points', 'boxes'), (points, boxes))
-    B, N, _ = points.shape
-    M = boxes.shape[1]
-    if B == 0 or N == 0 or M == 0:
-        return torch.full((B, N), -1, dtype=torch.long, device=points.device)
-    check_finite(op, 'boxes', boxes)
-    prm = box_params(boxes)
-    if _backend.use_ext(op, points):
-        return _backend.state.ext.points_in_boxes(points.contiguous(), prm)
-    return _points_in_boxes_torch(points, prm)
+    return _points_in_boxes_op(points, boxes)

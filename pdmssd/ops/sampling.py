@@ -112,6 +112,28 @@ def _fps_torch(xyz, npoint):
     return out.t().contiguous()
 
 
+@torch.library.custom_op('pdmssd::furthest_point_sample', mutates_args=())
+def _fps_op(xyz: torch.Tensor, npoint: int) -> torch.Tensor:
+    """The op behind :func:`furthest_point_sample` (arguments checked there): NaN/Inf check, backend, kernel."""
+    B, N, _ = xyz.shape
+    if npoint == 0 or B == 0:
+        return torch.zeros((B, npoint), dtype=torch.long, device=xyz.device)
+    steps = min(N, npoint)
+    ext = _backend.use_ext('furthest_point_sample', xyz)
+    if not (ext and xyz.device.type == 'cpu'):  # the CPU kernel checks for NaN/Inf itself
+        check_finite('furthest_point_sample', 'xyz', xyz)
+    if ext:
+        idx = _backend.state.ext.furthest_point_sample(xyz.contiguous(), steps)
+    else:
+        idx = _fps_torch(xyz, steps)
+    return _pad_cyclic(idx, npoint)
+
+
+@_fps_op.register_fake
+def _(xyz, npoint):
+    return xyz.new_empty((xyz.shape[0], npoint), dtype=torch.long)
+
+
 def furthest_point_sample(xyz, npoint):
     """Distance furthest point sampling (D-FPS) with IA-SSD semantics.
 
@@ -131,20 +153,33 @@ def furthest_point_sample(xyz, npoint):
     check_tensor(op, 'xyz', xyz, ndim=3, last=3, dtypes=FLOATS)
     npoint = check_int(op, 'npoint', npoint)
     B, N, _ = xyz.shape
-    if npoint == 0 or B == 0:
-        return torch.zeros((B, npoint), dtype=torch.long, device=xyz.device)
-    if N == 0:
+    if N == 0 and npoint > 0 and B > 0:
         raise ValueError(f'{op}: cannot sample {npoint} points from an empty cloud (xyz has N = 0 points); '
                          'filter empty frames before the backbone')
-    steps = min(N, npoint)
-    ext = _backend.use_ext(op, xyz)
-    if not (ext and xyz.device.type == 'cpu'):  # the CPU kernel checks for NaN/Inf itself
-        check_finite(op, 'xyz', xyz)
-    if ext:
-        idx = _backend.state.ext.furthest_point_sample(xyz.contiguous(), steps)
+    return _fps_op(xyz, npoint)
+
+
+@torch.library.custom_op('pdmssd::topk_indices', mutates_args=())
+def _topk_op(scores: torch.Tensor, k: int) -> torch.Tensor:
+    """The op behind :func:`topk_indices` (arguments checked there): NaN check, backend, kernel."""
+    B, N = scores.shape
+    if k == 0 or B == 0:
+        return torch.zeros((B, k), dtype=torch.long, device=scores.device)
+    if bool(torch.isnan(scores).any()):
+        raise ValueError('topk_indices: argument \'scores\' contains NaN')
+    kk = min(k, N)
+    if _backend.use_ext('topk_indices', scores):
+        idx = _backend.state.ext.topk_indices(scores.contiguous(), kk)
     else:
-        idx = _fps_torch(xyz, steps)
-    return _pad_cyclic(idx, npoint)
+        # A stable descending sort keeps equal scores in index order: the tie rule in one call.
+        # contiguous: the fake kernel promises a dense (B, k) result
+        idx = torch.sort(scores, dim=1, descending=True, stable=True)[1][:, :kk].contiguous()
+    return _pad_cyclic(idx, k)
+
+
+@_topk_op.register_fake
+def _(scores, k):
+    return scores.new_empty((scores.shape[0], k), dtype=torch.long)
 
 
 def topk_indices(scores, k):
@@ -164,16 +199,6 @@ def topk_indices(scores, k):
     check_tensor(op, 'scores', scores, ndim=2, dtypes=FLOATS)
     k = check_int(op, 'k', k)
     B, N = scores.shape
-    if k == 0 or B == 0:
-        return torch.zeros((B, k), dtype=torch.long, device=scores.device)
-    if N == 0:
+    if N == 0 and k > 0 and B > 0:
         raise ValueError(f'{op}: cannot take the top {k} of 0 scores (scores has N = 0 columns)')
-    if bool(torch.isnan(scores).any()):
-        raise ValueError(f'{op}: argument \'scores\' contains NaN')
-    kk = min(k, N)
-    if _backend.use_ext(op, scores):
-        idx = _backend.state.ext.topk_indices(scores.contiguous(), kk)
-    else:
-        # A stable descending sort keeps equal scores in index order: the tie rule in one call.
-        idx = torch.sort(scores, dim=1, descending=True, stable=True)[1][:, :kk]
-    return _pad_cyclic(idx, k)
+    return _topk_op(scores, k)
