@@ -35,15 +35,38 @@ def tool(name):
 
 
 # ------------------------------------------------------------------------------------------------ data
+def retire_old_generator_runs(ctx):
+    """Runs trained on data of an older synthetic generator do not count: when ``ctx.data_dir`` was made by
+    another generator version, move ``ctx.work`` aside (kept, named after that version; :func:`make_data` then
+    regenerates the data). Returns the new folder or None."""
+    from pdmssd.datasets.synthetic.generate import dataset_generator_version, stale_reason
+    if not (os.path.isdir(ctx.data_dir) and os.path.isdir(ctx.work)):
+        return None
+    why = stale_reason(ctx.data_dir)
+    if why is None:
+        return None
+    old, k = f'{ctx.work}_generator_v{dataset_generator_version(ctx.data_dir)}', 1
+    while os.path.exists(old if k == 1 else f'{old}_{k}'):
+        k += 1
+    old = old if k == 1 else f'{old}_{k}'
+    os.rename(ctx.work, old)
+    print(f'{why}: its runs moved from {ctx.work} to {old}; the data is regenerated and the runs start again',
+          flush=True)
+    return old
+
+
 def make_data(ctx):
     """Synthetic train/val frames with infos and the GT database, generated once (stamped)."""
     s = ctx.scale
     stamp_path = os.path.join(ctx.data_dir, 'benchmark_stamp.json')
     stamp = {'train': s.train_frames, 'val': s.val_frames, 'seed': s.data_seed, 'columns': s.lidar_columns}
     have = read_json(stamp_path, {})
+    from pdmssd.datasets.synthetic.generate import generate_dataset, stale_reason
     if all(have.get(k) == v for k, v in stamp.items()):
-        return False
-    from pdmssd.datasets.synthetic.generate import generate_dataset
+        why = stale_reason(ctx.data_dir)
+        if why is None:
+            return False
+        print(f'  data: {why}: regenerating it', flush=True)
     t0 = time.time()
     stats = generate_dataset(ctx.data_dir, s.train_frames, s.val_frames, seed=s.data_seed,
                              workers=max(1, os.cpu_count() or 1), num_columns=s.lidar_columns)
@@ -198,6 +221,8 @@ def main(argv=None):
     ctx.cache['t0'] = t0
     specs = all_specs(ctx.scale, args.models)
     check_same_recipe(specs)
+    if not args.report_only:
+        retire_old_generator_runs(ctx)
     order = work_order(ctx, specs)
     done, total, lines, left = progress(ctx, specs)
     print(f'accuracy benchmark ({ctx.scale.name}): {len(specs)} variants, {len(order)} runs, '

@@ -215,6 +215,8 @@ def run(synthetic_frames=50, seed=0, data=None, real_root=REAL_SPLIT, real_frame
             generate_dataset(data, 0, synthetic_frames, seed=seed, workers=1)
             split_name = f'generated, seed {seed}'
         else:
+            from pdmssd.datasets.synthetic.generate import check_generator_version
+            check_generator_version(data)      # an old generator's folder would measure the old world
             split_name = os.path.relpath(os.path.abspath(data), REPO)
         synth = split_stats(data, 'val', synthetic_frames)
     real = split_stats(real_root, 'val', real_frames)

@@ -34,7 +34,7 @@ def _all_files(root):
 
 def test_layout_and_image_sets(dataset):
     ids = ['%06d' % i for i in range(5)]
-    expect = ['ImageSets/test.txt', 'ImageSets/train.txt', 'ImageSets/val.txt']
+    expect = ['ImageSets/test.txt', 'ImageSets/train.txt', 'ImageSets/val.txt', 'synthetic_generator.json']
     for sub, ext in (('calib', 'txt'), ('image_2', 'png'), ('label_2', 'txt'), ('planes', 'txt'), ('velodyne', 'bin')):
         expect += [f'training/{sub}/{i}.{ext}' for i in ids]
         if sub != 'label_2':

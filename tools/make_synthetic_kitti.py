@@ -36,7 +36,7 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     os.environ.setdefault('OMP_NUM_THREADS', '1')
-    from pdmssd.datasets.synthetic.generate import generate_dataset
+    from pdmssd.datasets.synthetic.generate import GENERATOR_VERSION, generate_dataset
 
     total = args.num_train + args.num_val + args.num_test
 
@@ -47,7 +47,7 @@ def main(argv=None):
 
     stats = generate_dataset(args.out, args.num_train, args.num_val, seed=args.seed, num_test=args.num_test,
                              workers=args.workers, num_columns=args.azimuth_columns, log=log)
-    print(f'wrote {stats["frames"]}/{total} frames to {args.out} in {stats["seconds"]:.1f} s '
+    print(f'wrote {stats["frames"]}/{total} frames (generator version {GENERATOR_VERSION}) to {args.out} in {stats["seconds"]:.1f} s '
           f'({stats["seconds"] / max(stats["frames"], 1):.3f} s/frame, {args.workers} worker(s)); '
           f'mean {stats["mean_points"]:.0f} points/frame, {stats["mean_points_fov"]:.0f} in the camera FOV; '
           f'{stats["labels"]} label rows')

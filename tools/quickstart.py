@@ -137,15 +137,19 @@ def make_data(data_dir, args):
     """Synthetic KITTI-format frames + infos + GT database; reused when an identical set already exists."""
     stamp_file = os.path.join(data_dir, 'quickstart_stamp.json')
     stamp = {'train': args.train_frames, 'val': args.val_frames, 'seed': args.seed, 'smoke': args.smoke}
+    from pdmssd.datasets.synthetic.generate import generate_dataset, stale_reason
     if not args.regenerate and os.path.isfile(stamp_file):
         with open(stamp_file) as f:
-            if json.load(f) == stamp and os.path.isfile(os.path.join(data_dir, 'kitti_dbinfos_train.pkl')):
-                print(f'reusing the dataset in {data_dir} (same frames and seed; --regenerate to rebuild)')
-                return False
+            same = json.load(f) == stamp and os.path.isfile(os.path.join(data_dir, 'kitti_dbinfos_train.pkl'))
+        why = stale_reason(data_dir) if same else None
+        if same and why is None:
+            print(f'reusing the dataset in {data_dir} (same frames and seed; --regenerate to rebuild)')
+            return False
+        if why:
+            print(f'{why}: regenerating it')
     if os.path.isdir(data_dir):
         shutil.rmtree(data_dir)
     from tqdm import tqdm
-    from pdmssd.datasets.synthetic.generate import generate_dataset
     total = args.train_frames + args.val_frames
     with tqdm(total=total, desc='synthetic frames', unit='frame', dynamic_ncols=True) as bar:
         # smoke: half the azimuth columns (half the rays) -- the frames only have to exercise the pipeline

@@ -8,9 +8,11 @@
 * :mod:`.labels` - KITTI label rows (truncation, occlusion, 2D box, camera box);
 * :mod:`.writer`, :mod:`.generate` - the KITTI on-disk layout and the dataset driver.
 """
-from .generate import Frame, frame_rng, generate_dataset, generate_frame
+from .generate import (GENERATOR_VERSION, Frame, check_generator_version, dataset_generator_version, frame_rng,
+                       generate_dataset, generate_frame, stale_reason)
 from .scene import Scene, SceneObject, flat_ground, sample_scene
 from .sensor import LidarModel, ScanResult
 
-__all__ = ['Frame', 'frame_rng', 'generate_dataset', 'generate_frame', 'Scene', 'SceneObject', 'flat_ground',
-           'sample_scene', 'LidarModel', 'ScanResult']
+__all__ = ['GENERATOR_VERSION', 'check_generator_version', 'dataset_generator_version', 'stale_reason', 'Frame',
+           'frame_rng', 'generate_dataset', 'generate_frame', 'Scene', 'SceneObject', 'flat_ground', 'sample_scene',
+           'LidarModel', 'ScanResult']

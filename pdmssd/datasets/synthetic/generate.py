@@ -1,9 +1,15 @@
 """Generate a synthetic KITTI-format dataset (scene sampling -> ray casting -> labels -> files).
 
+Version: ``GENERATOR_VERSION`` names the generator's physics and scene rules (2: the reflectance model with
+weak-return zeros, curbs, KITTI per-frame class counts, street-long clutter; see docs/synthetic.md). Every
+dataset folder gets a stamp ``synthetic_generator.json`` with it; :func:`check_generator_version` refuses a
+folder made by another version (no stamp = version 1) and names the command that regenerates it.
+
 Determinism: frame ``i`` of split ``training`` / ``testing`` draws all its randomness from
 ``numpy.random.default_rng(SeedSequence([seed, split_code, i]))`` (split_code 0 / 1), so a frame
 does not depend on the other frames, on the worker count or on the order of generation.
 """
+import json
 import os
 import time
 from dataclasses import dataclass
@@ -18,6 +24,40 @@ from .sensor import LidarModel
 from .writer import frame_id, write_frame, write_image_sets
 
 SPLIT_CODES = {'training': 0, 'testing': 1}
+GENERATOR_VERSION = 2
+STAMP_FILE = 'synthetic_generator.json'
+
+
+def dataset_generator_version(root):
+    """The generator version stamped in dataset folder ``root``: the stamp's ``generator_version``, 1 for a
+    folder without a stamp (the generator before version 2 wrote none)."""
+    path = os.path.join(root, STAMP_FILE)
+    if not os.path.isfile(path):
+        return 1
+    try:
+        with open(path) as f:
+            return int(json.load(f)['generator_version'])
+    except (ValueError, KeyError, TypeError) as err:
+        raise ValueError(f'{path}: unreadable generator stamp ({type(err).__name__}: {err}); regenerate the '
+                         f'folder with python tools/make_synthetic_kitti.py --out {root} ...') from None
+
+
+def stale_reason(root):
+    """None when ``root`` was made by this generator version, else a one-line reason naming the folder."""
+    v = dataset_generator_version(root)
+    if v == GENERATOR_VERSION:
+        return None
+    return (f'{root} holds synthetic data of generator version {v} (this generator is version '
+            f'{GENERATOR_VERSION})')
+
+
+def check_generator_version(root):
+    """ValueError naming ``root`` and the regeneration command unless it was made by this generator version."""
+    why = stale_reason(root)
+    if why:
+        raise ValueError(f'{why}; its frames follow the old scene and sensor rules. Regenerate it: '
+                         f'python tools/make_synthetic_kitti.py --out {root} --num-train N --num-val M '
+                         f'(or delete it and let the tool that made it rebuild it)')
 
 
 @dataclass
@@ -85,7 +125,8 @@ def generate_dataset(out, num_train, num_val, seed=0, num_test=0, workers=1, num
 
     training/ holds frames 0 .. num_train + num_val - 1 (ImageSets/train.txt = the first num_train,
     val.txt = the rest); testing/ holds frames 0 .. num_test - 1 (test.txt). Returns a dict of
-    statistics (frames, seconds, mean points per frame and in the camera FOV, labelled rows).
+    statistics (frames, seconds, mean points per frame and in the camera FOV, labelled rows). The folder gets
+    the version stamp ``STAMP_FILE`` first (see the module docstring).
     """
     for name, v in (('num_train', num_train), ('num_val', num_val), ('num_test', num_test)):
         if int(v) < 0:
@@ -99,6 +140,9 @@ def generate_dataset(out, num_train, num_val, seed=0, num_test=0, workers=1, num
     write_image_sets(out, [frame_id(i) for i in range(num_train)],
                      [frame_id(i) for i in range(num_train, n_training)],
                      [frame_id(i) for i in range(int(num_test))])
+    with open(os.path.join(out, STAMP_FILE), 'w') as f:  # before the frames: a partial folder is still stamped
+        json.dump({'generator_version': GENERATOR_VERSION, 'seed': int(seed), 'num_train': int(num_train),
+                   'num_val': int(num_val), 'num_test': int(num_test), 'num_columns': int(num_columns)}, f)
     t0 = time.perf_counter()
     results = []
     if workers == 1 or len(jobs) <= 1:

@@ -175,49 +175,96 @@ def cast_primitives(dirs, ptype, center, rot, half, group, col0, ncol, beam0, be
 
 
 @njit(cache=True)
-def cast_ground(dirs, plane, bump_k, bump_phase, bump_amp, max_range, depth, prim, normal):
-    """Intersect every ray with the ground z = plane . (x, y, 1) + bumps(x, y), in place.
+def _ground_t(dx, dy, den, c, off, bump_k, bump_phase, bump_amp):
+    """Ray parameter t where the ray meets ``z = plane + bumps`` (``den`` = dz - a dx - b dy < 0, ``c`` the
+    plane's offset), the bump offset there and its gradient (gx, gy): fixed-point iteration on the bump offset
+    from the guess ``off`` (the bumps are centimetres, so it converges; a neighbouring ray's offset is a good
+    guess), stopped once t moves less than 1 mm (the range noise is 2 cm), at most 4 steps."""
+    t = (c + off) / den
+    for _ in range(4):
+        x = t * dx
+        y = t * dy
+        off = 0.0
+        for k in range(bump_amp.shape[0]):
+            off += bump_amp[k] * math.sin(bump_k[k, 0] * x + bump_k[k, 1] * y + bump_phase[k])
+        t_new = (c + off) / den
+        done = abs(t_new - t) < 1e-3
+        t = t_new
+        if done:
+            break
+    gx = 0.0
+    gy = 0.0
+    x = t * dx
+    y = t * dy
+    for k in range(bump_amp.shape[0]):
+        cs = bump_amp[k] * math.cos(bump_k[k, 0] * x + bump_k[k, 1] * y + bump_phase[k])
+        gx += cs * bump_k[k, 0]
+        gy += cs * bump_k[k, 1]
+    return t, off, gx, gy
 
-    The ground is a plane with gentle slope plus a sum of low-amplitude sinusoids
-    ``sum_i amp_i sin(k_i . (x, y) + phase_i)``. The bumpy surface is solved by fixed-point
-    iteration on the plane offset (3 steps; the bumps are centimetres, so this converges).
-    A ground hit replaces the current hit when it is nearer; it is marked prim = -2.
+
+@njit(cache=True)
+def cast_ground(dirs, plane, bump_k, bump_phase, bump_amp, road, max_range, depth, prim, normal):
+    """Intersect every ray with the ground, in place.
+
+    The road is ``z = plane . (x, y, 1) + bumps(x, y)``: a plane with gentle slope plus a sum of low-amplitude
+    sinusoids ``sum_i amp_i sin(k_i . (x, y) + phase_i)``. With ``road = (cos yaw, sin yaw, ego_u, road_half,
+    curb_h)`` and ``curb_h > 0``, everything at ``|u| > road_half`` (u: the lateral road coordinate
+    ``-x sin + y cos + ego_u``) is raised by ``curb_h`` (sidewalks and terrain behind a kerb), and the kerb's
+    vertical face is hit where a ray crosses ``|u| = road_half`` below its top. A ground hit replaces the current
+    hit when it is nearer; it is marked prim = -2.
 
     Args:
         dirs: (B, C, 3) unit directions; plane: (3,) (a, b, c) with z = a x + b y + c.
         bump_k: (K, 2) wave vectors; bump_phase, bump_amp: (K,).
+        road: (5,) the kerb line above (curb_h = 0: no kerb; the sensor must be on the road, |ego_u| < road_half).
         depth, prim, normal: outputs of :func:`cast_primitives` (modified in place).
     """
     B, C = dirs.shape[0], dirs.shape[1]
     a, b, c = plane[0], plane[1], plane[2]
-    K = bump_amp.shape[0]
+    curb = road[4] > 0.0 and abs(road[2]) < road[3]
+    # the ground lies below z = plane + lift everywhere: a ray meets it no nearer than (c + lift) / den
+    lift = np.abs(bump_amp).sum() + (road[4] if curb else 0.0) + 1e-6
     for i in range(B):
+        guess = 0.0        # bump offset of the previous ray of this beam
         for j in range(C):
             dx, dy, dz = dirs[i, j, 0], dirs[i, j, 1], dirs[i, j, 2]
             den = dz - a * dx - b * dy
             if den >= -1e-9:  # ray parallel to or rising above the plane
                 continue
-            off = 0.0
-            t = 0.0
-            gx = 0.0
-            gy = 0.0
-            for _ in range(3):
-                t = (c + off) / den
-                x = t * dx
-                y = t * dy
-                off = 0.0
-                gx = 0.0
-                gy = 0.0
-                for k in range(K):
-                    ph = bump_k[k, 0] * x + bump_k[k, 1] * y + bump_phase[k]
-                    off += bump_amp[k] * math.sin(ph)
-                    gx += bump_amp[k] * math.cos(ph) * bump_k[k, 0]
-                    gy += bump_amp[k] * math.cos(ph) * bump_k[k, 1]
-            t = (c + off) / den
+            t_min = (c + lift) / den
+            if t_min > max_range or t_min >= depth[i, j]:   # out of range, or behind a nearer hit
+                continue
+            t, off, gx, gy = _ground_t(dx, dy, den, c, guess, bump_k, bump_phase, bump_amp)
+            guess = off
+            nlx = 0.0
+            nly = 0.0
+            face = False
+            if curb:
+                du = -dx * road[1] + dy * road[0]        # d(lateral u)/dt
+                if abs(du) > 1e-12:
+                    edge = road[3] if du > 0 else -road[3]
+                    tc = (edge - road[2]) / du            # where the ray crosses the kerb line
+                    if 0.0 < tc < t:                      # it reaches the kerb before the road surface
+                        # the ray's height above the road surface at the kerb line, from the plane offset only
+                        zr = tc * dz - (a * tc * dx + b * tc * dy + c)
+                        if zr < road[4]:                  # below the kerb's top: the vertical face
+                            t = tc
+                            face = True
+                            sgn = -1.0 if du > 0 else 1.0  # the face looks back at the road
+                            nlx = -road[1] * sgn
+                            nly = road[0] * sgn
+                        else:                             # above it: the raised sidewalk / terrain
+                            t, _, gx, gy = _ground_t(dx, dy, den, c + road[4], off, bump_k, bump_phase, bump_amp)
             if t <= 0.0 or t > max_range or t >= depth[i, j]:
                 continue
             depth[i, j] = t
             prim[i, j] = -2
+            if face:
+                normal[i, j, 0] = nlx
+                normal[i, j, 1] = nly
+                normal[i, j, 2] = 0.0
+                continue
             nx = -(a + gx)
             ny = -(b + gy)
             nn = math.sqrt(nx * nx + ny * ny + 1.0)

@@ -1,13 +1,16 @@
 """Random street scenes for the synthetic KITTI generator.
 
-A scene is a ground surface (gently sloped plane + centimetre bumps, painted as road / lane
-markings / sidewalk / terrain) and a list of :class:`SceneObject` s in the LiDAR frame: labelled
-candidates (Car, Van, Truck, Pedestrian, Cyclist, Misc) and unlabelled distractors (building
-facades, fences, poles with signs, trees and bushes). Objects stand on the ground and never
-overlap in bird's-eye view (oriented-rectangle separating-axis test with a margin).
+A scene is a ground surface (gently sloped plane + centimetre bumps, a kerb that raises the sidewalks and
+terrain, painted as road / lane markings / sidewalk / terrain) and a list of :class:`SceneObject` s in the
+LiDAR frame: road users (Car, Van, Truck, Pedestrian, Cyclist, Misc; label candidates) and unlabelled clutter
+(building facades out to the sensor's range, a far end of the street, fences, hedges and garden walls, poles
+with signs, trees, bushes, street furniture). Objects stand on the ground and never overlap in bird's-eye view
+(oriented-rectangle separating-axis test with a margin).
 
-The street runs roughly along LiDAR +x (yaw within +-0.15 rad); the ego vehicle is in one of its
-lanes. Most objects are placed ahead (the camera looks along +x), a quarter behind or beside.
+The street runs roughly along LiDAR +x (yaw within +-0.15 rad); the ego vehicle is in one of its lanes. The
+road users inside the camera's view follow KITTI's per-frame class counts (``KITTI_RATES``), spread uniformly
+along the street (a constant density of parked and moving vehicles) out to the labelled range; as many again
+stand on the rest of the street, out of the view, and distant traffic lies beyond the labelled range.
 """
 import math
 from dataclasses import dataclass, field
@@ -16,6 +19,30 @@ import numpy as np
 
 from . import shapes
 from .shapes import Primitives, rot_zyx
+
+# Road users per frame in the camera's view. KITTI's training set (7481 frames) labels 28 742 Car, 2 914 Van,
+# 1 094 Truck, 4 487 Pedestrian, 1 627 Cyclist and 973 Misc objects: the means below. Counts are negative
+# binomial (a gamma-mixed Poisson, shape k; None = Poisson): KITTI's drives go from empty roads to streets lined
+# with parked cars, and the dataset's own description says up to 15 cars and 30 pedestrians are visible in one
+# image, a tail a Poisson law of mean 3.8 / 0.6 does not have. People come in groups (shape 0.25 / 0.3), so most
+# frames have none.
+KITTI_RATES = {'Car': (3.84, 2.0), 'Van': (0.39, None), 'Truck': (0.146, None), 'Pedestrian': (0.60, 0.25),
+               'Cyclist': (0.217, 0.3), 'Misc': (0.13, None)}
+MAX_COUNT = {'Car': 15, 'Pedestrian': 30}     # KITTI: "up to 15 cars and 30 pedestrians visible per image"
+CLASS_ORDER = ('Truck', 'Van', 'Car', 'Cyclist', 'Pedestrian', 'Misc')   # big first: they are the hardest to fit
+CAMERA_HALF_FOV = math.radians(40.0)   # image_2: 1242 px at f ~ 721 px -> atan(621 / 721) = 40.7 deg
+VIEW_SPAN = (3.0, 70.0)     # m along the road: a 1.5 m car is 15 px tall (the DontCare limit) at ~72 m
+PERSON_RANGE = 50.0         # m: a 1.7 m person is 25 px tall (KITTI's smallest evaluated box) at ~50 m
+BEHIND_SPAN = (-45.0, 40.0)  # the rest of the street, placed outside the camera view
+FAR_SPAN = (72.0, 110.0)    # distant traffic, within the sensor's 120 m
+FAR_VEHICLES = 1.5          # KITTI: 11 295 DontCare rows over 7481 frames
+CURB_HEIGHT = (0.10, 0.15)  # m: the usual kerb reveal of urban streets
+STREET_END = 120.0          # m: facades line the street out to the sensor's 120 m range
+P_HEDGE_ROW = 0.6           # chance that a side gets a(nother) hedge or garden wall
+FURNITURE_PER_SIDE = 4.0    # bins, benches, bollards, cabinets, bicycle stands per side of the street
+P_STREET_END = 0.5          # chance of buildings / trees across the far end of the street
+END_SPAN = (60.0, 110.0)    # m along the road of that far end
+P_CURB = 0.85               # the rest: roads without a raised kerb (rural roads, KITTI's "Road" drives)
 
 
 @dataclass
@@ -34,13 +61,21 @@ class Ground:
     asphalt: float = 0.2
     concrete: float = 0.35
     terrain: float = 0.25
+    curb_h: float = 0.0                # kerb height: everything beyond the road edge is raised by it
 
     def height(self, xy):
-        """(N,) ground z at (N, 2) points (plane + bumps)."""
+        """(N,) ground z at (N, 2) points (plane + bumps, + the kerb height off the road)."""
         xy = np.asarray(xy, np.float64).reshape(-1, 2)
         z = xy @ self.plane[:2] + self.plane[2]
         ph = xy @ self.bump_k.T + self.bump_phase
+        if self.curb_h > 0:
+            z = z + self.curb_h * (np.abs(self.road_coords(xy)[1]) > self.road_half)
         return z + np.sin(ph) @ self.bump_amp
+
+    def road_array(self):
+        """(5,) (cos yaw, sin yaw, ego_u, road_half, curb_h): the kerb line for :func:`.raycast.cast_ground`."""
+        return np.array([math.cos(self.road_yaw), math.sin(self.road_yaw), self.ego_u, self.road_half,
+                         self.curb_h], np.float64)
 
     def road_coords(self, xy):
         """(s, u): along-road and lateral road coordinates of (N, 2) LiDAR points."""
@@ -175,23 +210,35 @@ def _sample_ground(rng, mount_height):
                   bump_phase=rng.uniform(0, 2 * np.pi, size=nk), bump_amp=rng.uniform(0.003, 0.015, size=nk),
                   road_yaw=float(rng.uniform(-0.15, 0.15)), ego_u=ego_u, road_half=road_half, lane_width=lane_w,
                   sidewalk=float(rng.uniform(1.5, 4.0)), asphalt=float(rng.uniform(0.3, 0.5)),
-                  concrete=float(rng.uniform(0.3, 0.5)), terrain=float(rng.uniform(0.15, 0.35)))
+                  concrete=float(rng.uniform(0.3, 0.5)), terrain=float(rng.uniform(0.15, 0.35)),
+                  curb_h=float(rng.uniform(*CURB_HEIGHT)) if rng.random() < P_CURB else 0.0)
 
 
-def _along(rng, fwd=(3.0, 72.0), back=(-45.0, 3.0), p_fwd=0.75):
-    lo, hi = fwd if rng.random() < p_fwd else back
-    return float(rng.uniform(lo, hi))
+def sample_counts(rng):
+    """{class: count} of one frame's road users in the camera view (``KITTI_RATES``, capped by ``MAX_COUNT``)."""
+    out = {}
+    for name in CLASS_ORDER:
+        mean, k = KITTI_RATES[name]
+        n = rng.poisson(mean) if k is None else rng.negative_binomial(k, k / (k + mean))
+        out[name] = int(min(n, MAX_COUNT.get(name, 10)))
+    return out
 
 
-def _place(scene, placer, rng, size, sampler, margin, tries=25):
-    """Sample a pose with ``sampler(rng, l, w) -> (s, u, yaw_rel)`` until it fits; returns
-    (xy, yaw) or None after ``tries`` rejections."""
+def _in_view(xy):
+    """True if a BEV point lies inside the camera's horizontal field of view (ahead, |azimuth| <= CAMERA_HALF_FOV)."""
+    return xy[0] > 0 and abs(math.atan2(xy[1], xy[0])) <= CAMERA_HALF_FOV
+
+
+def _place(scene, placer, rng, size, sampler, margin, span, view=None, tries=25):
+    """Sample a pose with ``sampler(rng, l, w, s_lo, s_hi) -> (s, u, yaw_rel)`` (s: along the road within
+    ``span`` = (s_lo, s_hi)) until it fits; ``view`` True / False also requires the centre inside / outside the
+    camera's field of view. Returns (xy, yaw) or None after ``tries`` rejections."""
     g = scene.ground
     l, w, _ = size
     for _ in range(tries):
-        s_c, u, yaw_rel = sampler(rng, l, w)
+        s_c, u, yaw_rel = sampler(rng, l, w, *span)
         xy = g.to_xy(s_c, u)
-        if math.hypot(xy[0], xy[1]) < 3.5:
+        if math.hypot(xy[0], xy[1]) < 3.5 or (view is not None and _in_view(xy) != view):
             continue
         yaw = float(np.arctan2(np.sin(g.road_yaw + yaw_rel), np.cos(g.road_yaw + yaw_rel)))
         if placer.try_add((xy[0], xy[1], l, w, yaw), margin):
@@ -199,9 +246,9 @@ def _place(scene, placer, rng, size, sampler, margin, tries=25):
     return None
 
 
-def _add_labelled(scene, placer, rng, name, sampler, margin):
+def _add_labelled(scene, placer, rng, name, sampler, margin, span, view):
     size = shapes.sample_size(name, rng)
-    pose = _place(scene, placer, rng, size, sampler, margin)
+    pose = _place(scene, placer, rng, size, sampler, margin, span, view)
     if pose is None:
         return None
     local = shapes.CLASS_BUILDERS[name](*size, rng)
@@ -221,7 +268,7 @@ def sample_scene(rng, mount_height=1.73):
         if rng.random() < 0.7:
             s_c = -60.0
             setback = float(rng.uniform(0.0, 4.0))
-            while s_c < 90.0:
+            while s_c < STREET_END:
                 seg = float(rng.uniform(6.0, 30.0))
                 if rng.random() > 0.25:
                     depth, height = float(rng.uniform(4, 12)), float(rng.uniform(3, 15))
@@ -242,54 +289,67 @@ def sample_scene(rng, mount_height=1.73):
                 scene.add(None, shapes.make_fence(length, float(rng.uniform(0.8, 2.0)), rng), xy, g.road_yaw,
                           (length, 0.06, 1.0))
 
+    # the street's far end: a junction or a bend within the sensor's range puts buildings or trees across the
+    # view (a modelling assumption: city streets seldom run straight for 120 m)
+    if rng.random() < P_STREET_END:
+        s_c = float(rng.uniform(*END_SPAN))
+        u = float(rng.uniform(-12.0, 12.0))
+        width = float(rng.uniform(20.0, 60.0))
+        depth, height = float(rng.uniform(6, 15)), float(rng.uniform(4, 18))
+        xy = g.to_xy(s_c + depth / 2, u)
+        if placer.try_add((xy[0], xy[1], depth, width, g.road_yaw), 0.0):
+            if rng.random() < 0.6:
+                wall = shapes.make_wall(width, depth, height, rng).transformed(rot_zyx(-math.pi / 2), np.zeros(3))
+            else:
+                wall = shapes.make_hedge(width, depth, height, rng).transformed(rot_zyx(math.pi / 2), np.zeros(3))
+            scene.add(None, wall, xy, g.road_yaw, (depth, width, height))
+
     n_lanes = int(round(2 * rh / g.lane_width))
 
-    def lane_sampler(r, l, w):
+    def lane_sampler(r, l, w, s_lo, s_hi):
         k = int(r.integers(0, n_lanes))
         u = -rh + (k + 0.5) * g.lane_width + float(r.normal(0, 0.25))
         yaw = (0.0 if u < 0 else math.pi) + rel()
-        return _along(r), u, yaw
+        return float(r.uniform(s_lo, s_hi)), u, yaw
 
-    def parked_sampler(r, l, w):
+    def parked_sampler(r, l, w, s_lo, s_hi):
         side = -1 if r.random() < 0.6 else 1
+        s_c = float(r.uniform(s_lo, s_hi))
         if r.random() < 0.15:  # perpendicular parking just off the road
-            return _along(r), side * (rh + sw * 0.2 + l / 2), math.pi / 2 + rel() + (math.pi if r.random() < .5 else 0)
+            return s_c, side * (rh + sw * 0.2 + l / 2), math.pi / 2 + rel() + (math.pi if r.random() < .5 else 0)
         u = side * (rh - w / 2 - float(r.uniform(0.05, 0.5)))
-        return _along(r), u, (math.pi if r.random() < 0.3 else 0.0) + rel()
+        return s_c, u, (math.pi if r.random() < 0.3 else 0.0) + rel()
 
-    def free_sampler(r, l, w):
-        return float(r.uniform(-50, 70)), float(r.uniform(-40, 40)), float(r.uniform(-math.pi, math.pi))
+    def free_sampler(r, l, w, s_lo, s_hi):
+        return float(r.uniform(s_lo, s_hi)), float(r.uniform(-40, 40)), float(r.uniform(-math.pi, math.pi))
 
-    def vehicle_sampler(r, l, w):
+    def vehicle_sampler(r, l, w, s_lo, s_hi):
         m = r.random()
-        return (lane_sampler if m < 0.5 else parked_sampler if m < 0.9 else free_sampler)(r, l, w)
+        return (lane_sampler if m < 0.5 else parked_sampler if m < 0.9 else free_sampler)(r, l, w, s_lo, s_hi)
 
-    def ped_sampler(r, l, w):
-        s_c = _along(r, fwd=(3.0, 50.0))
+    def ped_sampler(r, l, w, s_lo, s_hi):
         if r.random() < 0.75:
             u = (-1 if r.random() < 0.5 else 1) * float(r.uniform(rh + 0.3, rh + max(sw - 0.3, 0.4)))
         else:
             u = float(r.uniform(-rh, rh))
-        return s_c, u, float(r.uniform(-math.pi, math.pi))
+        return float(r.uniform(s_lo, min(s_hi, PERSON_RANGE))), u, float(r.uniform(-math.pi, math.pi))
 
-    def cyc_sampler(r, l, w):
+    def cyc_sampler(r, l, w, s_lo, s_hi):
         side = -1 if r.random() < 0.6 else 1
         u = side * float(r.uniform(rh - 1.6, rh - 0.4)) if r.random() < 0.8 else float(r.uniform(-rh, rh))
-        return _along(r, fwd=(3.0, 55.0)), u, (math.pi if side > 0 else 0.0) + float(r.normal(0, 0.1))
+        return (float(r.uniform(s_lo, min(s_hi, PERSON_RANGE))), u,
+                (math.pi if side > 0 else 0.0) + float(r.normal(0, 0.1)))
 
-    # 2. labelled objects, big first (they are the hardest to fit)
-    counts = {'Truck': int(rng.random() < 0.3), 'Van': int(rng.integers(0, 3)), 'Car': int(rng.integers(2, 13)),
-              'Cyclist': int(rng.integers(0, 4)), 'Pedestrian': int(rng.integers(0, 8)),
-              'Misc': int(rng.random() < 0.3)}
-    for name in ('Truck', 'Van', 'Car'):
-        for _ in range(counts[name]):
-            _add_labelled(scene, placer, rng, name, vehicle_sampler, 0.3)
-    for _ in range(counts['Cyclist']):
-        _add_labelled(scene, placer, rng, 'Cyclist', cyc_sampler, 0.2)
-    for _ in range(counts['Pedestrian']):
-        _add_labelled(scene, placer, rng, 'Pedestrian', ped_sampler, 0.08)
-    for _ in range(counts['Misc']):
-        _add_labelled(scene, placer, rng, 'Misc', vehicle_sampler, 0.2)
+    # 2. road users, big first (they are the hardest to fit): KITTI's per-frame counts inside the camera's view
+    # (these get label rows), as many again on the rest of the street (behind and beside the car: unlabelled, as
+    # in KITTI), and distant traffic beyond the labelled range (DontCare rows or none)
+    samplers = {'Truck': (vehicle_sampler, 0.3), 'Van': (vehicle_sampler, 0.3), 'Car': (vehicle_sampler, 0.3),
+                'Cyclist': (cyc_sampler, 0.2), 'Pedestrian': (ped_sampler, 0.08), 'Misc': (vehicle_sampler, 0.2)}
+    for view, span, counts in ((True, VIEW_SPAN, sample_counts(rng)), (False, BEHIND_SPAN, sample_counts(rng)),
+                               (True, FAR_SPAN, {'Car': int(rng.poisson(FAR_VEHICLES))})):
+        for name in CLASS_ORDER:
+            for _ in range(counts.get(name, 0)):
+                _add_labelled(scene, placer, rng, name, *samplers[name], span, view)
 
     # 3. poles and trees along the sidewalks, bushes anywhere off the road
     for side in (-1, 1):
@@ -313,6 +373,23 @@ def sample_scene(rng, mount_height=1.73):
                     trunk = float(rng.uniform(1.8, 3.5))
                     blob = shapes.make_blob(crown, trunk + crown * 0.6, int(rng.integers(15, 35)), rng, trunk=True)
                     scene.add(None, blob, xy, 0.0, (2 * crown, 2 * crown, trunk + 2 * crown))
+        # hedges / low garden walls in front of the buildings or the open ground, and street furniture
+        s_c = float(rng.uniform(-40, 0))
+        while s_c < 90 and rng.random() < P_HEDGE_ROW:
+            length = float(rng.uniform(4.0, 20.0))
+            depth = float(rng.uniform(0.5, 1.2))
+            u = side * (rh + sw + depth / 2 + 0.05)
+            xy = g.to_xy(s_c + length / 2, u)
+            if placer.try_add((xy[0], xy[1], length, depth, g.road_yaw), 0.05):
+                height = float(rng.uniform(0.6, 1.8))
+                scene.add(None, shapes.make_hedge(length, depth, height, rng), xy, g.road_yaw, (length, depth, height))
+            s_c += length + float(rng.uniform(2.0, 25.0))
+        for _ in range(int(rng.poisson(FURNITURE_PER_SIDE))):
+            xy = g.to_xy(float(rng.uniform(-40, 80)), side * (rh + float(rng.uniform(0.3, max(sw - 0.3, 0.5)))))
+            size = shapes.furniture_size(rng)
+            yaw = g.road_yaw + (0.0 if rng.random() < 0.7 else math.pi / 2)
+            if placer.try_add((xy[0], xy[1], size[0], size[1], yaw), 0.1):
+                scene.add(None, shapes.make_furniture(*size, rng), xy, yaw, size)
     for _ in range(int(rng.integers(0, 9))):
         side = -1 if rng.random() < 0.5 else 1
         rad = float(rng.uniform(0.4, 1.5))

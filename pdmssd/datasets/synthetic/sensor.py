@@ -4,16 +4,20 @@ The sensor sits at the LiDAR-frame origin (1.73 m above the road). Each frame ca
 (B = 64 beams, C azimuth columns) with :mod:`.raycast`, then turns hits into points with
 range noise, physically motivated dropout and a reflectance value:
 
-* received signal ``s = albedo * (0.1 + 0.9 cos i) * (R_ref / r)^2`` (i = incidence angle);
-  a return is detected with probability ``1 - exp(-(s / s_th)^2)`` (so dark, grazing and far
-  surfaces fade out: a 10 %-albedo wall at normal incidence is detected with 63 % probability
-  at 50 m, the road mostly vanishes beyond ~40 m as in real KITTI scans), times
-  ``1 - base_dropout`` and ``1 - material dropout``;
-* reflectance ``albedo * cos(i)^e / (1 + (r / 40)^6) + N(0, 0.03) - 0.03``, clipped to [0, 1]
-  and quantised to 0.01 like the KITTI files; e is the material's gloss exponent (0.15 for
-  the road, 0.3 for other diffuse surfaces, 2-5 for car paint and glass, which therefore often
-  read 0 like real cars do), and the range term keeps the value nearly flat to ~30 m, halves
-  it at 40 m and drives most returns beyond 50 m to ~0, as in real KITTI scans;
+* received signal ``s = albedo * (f + (1 - f) cos i) * (R_ref / r)^2`` (i = incidence angle, 1/r^2 energy;
+  f = ``grazing_floor``, the share of the signal a rough surface still scatters back at grazing incidence);
+  a return is detected with probability ``1 - exp(-(s / s_th)^2)``, times ``1 - base_dropout`` and
+  ``1 - material dropout``. The numbers follow the HDL-64E data sheet: 50 m range on pavement, 120 m on cars
+  and foliage (a 0.8-albedo target at 120 m gets s = 0.14, above s_th = 0.1; f = 0.18 puts the 50 % point of a
+  0.4-albedo road, seen at its grazing angle, at 50 m);
+* reflectance: the sensor reports a range-compensated estimate of the surface's diffuse reflectivity less
+  its dark level, ``albedo * cos(i)^e - 0.03 + N(0, 0.03)`` (e: the material's gloss exponent, 0.15 for the
+  road, 0.3 for other diffuse surfaces, 1-5 for car paint and glass, so specular paint seen off-normal reads
+  near 0), clipped to [0, 1] and quantised to 0.01 like the KITTI files. A weak return, whose diffuse
+  signal ``albedo * cos(i)^e * (R_ref / r)^2`` is below ``zero_threshold``, reads exactly 0: the sensor
+  compensates range, but an echo that barely clears detection carries no intensity above the lowest code
+  (twice the detection threshold is a modelling choice, not a published figure). Dark paint, glass, specular
+  surfaces seen off-normal and far surfaces therefore read 0;
 * range noise N(0, 2 cm) along the ray; hits beyond ``max_range`` (120 m) are dropped.
 """
 from dataclasses import dataclass
@@ -64,6 +68,9 @@ class LidarModel:
     max_range: float = 120.0
     ref_range: float = 50.0
     detect_threshold: float = 0.1
+    grazing_floor: float = 0.18
+    zero_threshold: float = 0.2
+    dark_level: float = 0.03
     intensity_noise: float = 0.03
 
     def __post_init__(self):
@@ -91,9 +98,17 @@ class LidarModel:
             dirs, arr['ptype'], arr['center'], arr['rot'], arr['half'], group, col0, ncol, b0, b1,
             float(self.max_range), len(scene.objects))
         g = scene.ground
-        cast_ground(dirs, g.plane, g.bump_k, g.bump_phase, g.bump_amp, float(self.max_range), depth, prim,
-                    normal)
+        cast_ground(dirs, g.plane, g.bump_k, g.bump_phase, g.bump_amp, g.road_array(), float(self.max_range),
+                    depth, prim, normal)
         return dirs, depth, prim, normal, alone, arr, group
+
+    def reflectance(self, albedo, cosi, r, gloss, noise):
+        """(N,) reported reflectance of returns with albedo, cos(incidence), range (m), gloss exponent and
+        intensity noise (all (N,)): the diffuse estimate ``albedo cos^gloss - dark_level + noise`` in [0, 1] at
+        0.01 steps, exactly 0 for weak returns (module docstring)."""
+        diffuse = albedo * np.maximum(cosi, 1e-6) ** gloss
+        weak = diffuse * (self.ref_range / np.maximum(r, 1.0)) ** 2 < self.zero_threshold
+        return np.where(weak, 0.0, np.round(np.clip(diffuse - self.dark_level + noise, 0.0, 1.0), 2))
 
     def scan(self, scene, rng, az_offset=None):
         """Simulate one revolution over ``scene`` (a :class:`.scene.Scene`); returns ScanResult."""
@@ -117,7 +132,8 @@ class LidarModel:
             extra_drop[is_obj] = arr['drop'][p[is_obj]]
         albedo[~is_obj] = scene.ground.albedo(pts_xyz[~is_obj, :2], rng)
         cosi = np.abs(np.einsum('ij,ij->i', n, d))
-        sig = albedo * (0.1 + 0.9 * cosi) * (self.ref_range / np.maximum(r, 1.0)) ** 2
+        gain = (self.ref_range / np.maximum(r, 1.0)) ** 2
+        sig = albedo * (self.grazing_floor + (1 - self.grazing_floor) * cosi) * gain
         p_det = (1 - np.exp(-(sig / self.detect_threshold) ** 2)) * (1 - self.base_dropout) * (1 - extra_drop)
         keep = rng.random(r.shape) < p_det
         r_noisy = r + rng.normal(0.0, self.range_noise, size=r.shape)
@@ -125,9 +141,7 @@ class LidarModel:
         gloss = np.full(r.shape, 0.15)  # the road: nearly angle-independent reflectance
         if len(group):
             gloss[is_obj] = arr['gloss'][p[is_obj]]
-        inten = (albedo * np.maximum(cosi, 1e-6) ** gloss / (1.0 + (r / 40.0) ** 6)
-                 + rng.normal(0, self.intensity_noise, r.shape) - 0.03)
-        inten = np.round(np.clip(inten, 0.0, 1.0), 2)
+        inten = self.reflectance(albedo, cosi, r, gloss, rng.normal(0, self.intensity_noise, r.shape))
         xyz = d[keep] * r_noisy[keep, None]
         points = np.concatenate([xyz, inten[keep, None]], axis=1).astype(np.float32)
         return ScanResult(points=points, group=pg[keep], alone=alone, visible=visible)

@@ -316,3 +316,36 @@ def make_blob(radius, height, n, rng, trunk=False):
         s = rng.uniform(0.15, 0.45, size=3) * min(1.0, radius)
         pr.ellipsoid(c, s, leaf, yaw=float(rng.uniform(0, math.pi)))
     return pr
+
+
+def make_hedge(length, depth, height, rng):
+    """Hedge (vegetation: a few boxes of uneven height) or, one time in three, a low garden wall."""
+    pr = Primitives()
+    if rng.random() < 1 / 3:
+        pr.box((-length / 2, -depth / 2, -0.3), (length / 2, depth / 2, min(height, 1.2)),
+               (float(rng.uniform(0.2, 0.5)), 0.0))
+        return pr
+    leaf = (float(rng.uniform(0.12, 0.3)), 0.3)
+    n = max(1, int(length // 2))
+    edges = np.linspace(-length / 2, length / 2, n + 1)
+    for a, b in zip(edges[:-1], edges[1:]):
+        pr.box((a, -depth / 2, -0.3), (b, depth / 2, height * float(rng.uniform(0.8, 1.0))), leaf)
+    return pr
+
+
+# street furniture: (l, w, h) ranges of a bin, a bench, a bollard, a utility cabinet and a bicycle stand
+FURNITURE = (((0.5, 0.7), (0.5, 0.7), (0.9, 1.2)), ((1.5, 2.0), (0.5, 0.7), (0.45, 0.9)),
+             ((0.12, 0.2), (0.12, 0.2), (0.8, 1.1)), ((0.6, 1.2), (0.3, 0.5), (1.0, 1.6)),
+             ((1.5, 3.0), (0.05, 0.1), (0.7, 0.9)))
+
+
+def furniture_size(rng):
+    """(l, w, h) of a random street-furniture item (``FURNITURE``)."""
+    return tuple(float(rng.uniform(*r)) for r in FURNITURE[int(rng.integers(0, len(FURNITURE)))])
+
+
+def make_furniture(l, w, h, rng):
+    """A street-furniture item: one painted-metal or concrete box."""
+    pr = Primitives()
+    pr.box((-l / 2, -w / 2, 0.0), (l / 2, w / 2, h), (float(rng.uniform(0.1, 0.6)), 0.02, float(rng.uniform(0.3, 2.0))))
+    return pr

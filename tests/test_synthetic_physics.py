@@ -1,0 +1,270 @@
+"""Synthetic generator version 2: reflectance model, kerbs, clutter, KITTI per-frame class counts, version stamp."""
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from pdmssd.datasets.synthetic import shapes
+from pdmssd.datasets.synthetic.generate import (GENERATOR_VERSION, STAMP_FILE, check_generator_version,
+                                                dataset_generator_version, generate_dataset, stale_reason)
+from pdmssd.datasets.synthetic.scene import (CAMERA_HALF_FOV, KITTI_RATES, MAX_COUNT, Scene, flat_ground,
+                                             sample_counts, sample_scene)
+from pdmssd.datasets.synthetic.sensor import LidarModel
+from conftest import load_tool
+
+H = 1.73
+
+
+# ------------------------------------------------------------------------------------------------ reflectance
+def _refl(albedo, cosi, r, gloss=0.3, noise=0.0):
+    n = np.broadcast(albedo, cosi, r, gloss).shape
+    return LidarModel().reflectance(*(np.broadcast_to(np.asarray(v, float), n) for v in (albedo, cosi, r, gloss)),
+                                    np.full(n, noise))
+
+
+def test_reflectance_is_the_diffuse_albedo_less_the_dark_level_for_strong_returns():
+    lm = LidarModel()
+    got = _refl([0.3, 0.6, 0.9], 1.0, 10.0)
+    assert np.allclose(got, np.array([0.3, 0.6, 0.9]) - lm.dark_level, atol=1e-9)
+    assert np.allclose(got * 100, np.round(got * 100))          # KITTI's 0.01 steps
+
+
+@pytest.mark.parametrize('albedo,cosi,r,gloss,why', [
+    (0.02, 1.0, 10.0, 0.3, 'dark surface'),
+    (0.05, 0.9, 8.0, 4.0, 'glass'),
+    (0.6, 0.3, 10.0, 4.0, 'glossy paint seen off-normal'),
+    (0.4, 1.0, 80.0, 0.3, 'weak: far'),
+    (0.4, 0.05, 60.0, 0.3, 'weak: grazing and far'),
+])
+def test_reflectance_is_zero_for_dark_specular_and_weak_returns(albedo, cosi, r, gloss, why):
+    assert _refl(albedo, cosi, r, gloss)[()] == 0.0, why
+
+
+def test_reflectance_falls_monotonically_with_range_and_incidence():
+    r = np.linspace(2.0, 120.0, 400)
+    for gloss in (0.15, 0.3, 3.0):
+        along_r = _refl(0.5, 0.8, r, gloss)
+        assert (np.diff(along_r) <= 0).all() and along_r[0] > 0 and along_r[-1] == 0
+        cosi = np.linspace(1.0, 0.01, 400)      # incidence angle from 0 towards 90 deg
+        along_i = _refl(0.5, cosi, 20.0, gloss)
+        assert (np.diff(along_i) <= 0).all() and along_i[0] > 0
+    # a brighter surface reads at least as much, everywhere
+    a = np.linspace(0.0, 1.0, 50)
+    assert (np.diff(_refl(a, 0.7, 30.0)) >= 0).all()
+
+
+def test_weak_return_zeros_in_a_scan_grow_with_range():
+    """A flat road alone: the share of exact zeros rises with range (weak, grazing returns) and the near road
+    reads its albedo."""
+    scene = Scene(ground=flat_ground(H))
+    pts = LidarModel().scan(scene, np.random.default_rng(0), az_offset=0.0).points
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    zero = pts[:, 3] == 0
+    shares = [zero[(r >= lo) & (r < hi)].mean() for lo, hi in ((5, 15), (25, 40), (50, 120))]
+    assert shares[0] < 0.05 and shares[0] <= shares[1] < shares[2] and shares[2] > 0.5
+    assert (r > 45).sum() > 100       # the data sheet's 50 m on pavement: the road does not end at 40 m
+
+
+# ------------------------------------------------------------------------------------------------ ground
+def _kerb_ground(curb_h=0.13, road_half=4.0, ego_u=-1.5, yaw=0.1):
+    g = flat_ground(H)
+    g.road_yaw, g.ego_u, g.road_half, g.curb_h = yaw, ego_u, road_half, curb_h
+    return g
+
+
+def test_kerb_raises_the_sidewalk_and_the_ray_cast_agrees_with_the_height_function():
+    g = _kerb_ground()
+    pts = LidarModel().scan(Scene(ground=g), np.random.default_rng(1), az_offset=0.0).points
+    near = np.hypot(pts[:, 0], pts[:, 1]) < 25
+    p = pts[near]
+    _, u = g.road_coords(p[:, :2])
+    road = np.abs(u) < g.road_half - 0.1
+    side = np.abs(u) > g.road_half + 0.1
+    assert road.sum() > 1000 and side.sum() > 1000
+    assert abs(np.median(p[road, 2]) + H) < 0.01
+    assert abs(np.median(p[side, 2]) - (-H + g.curb_h)) < 0.01
+    # every ground return lies on the surface that Ground.height describes (kerb face points between the two)
+    off = p[:, 2] - g.height(p[:, :2])
+    face = np.abs(np.abs(u) - g.road_half) < 0.05
+    assert np.percentile(np.abs(off[~face]), 99) < 0.08
+    assert ((p[face, 2] > -H - 0.08) & (p[face, 2] < -H + g.curb_h + 0.08)).all()
+
+
+def test_kerb_face_normal_faces_the_road():
+    lm = LidarModel(num_columns=512)
+    g = _kerb_ground(yaw=0.0, ego_u=0.0)
+    dirs, depth, prim, normal, *_ = lm.cast(Scene(ground=g))
+    hit = prim == -2
+    xyz = dirs[hit] * depth[hit][:, None]
+    u = xyz[:, 1]
+    face = (np.abs(np.abs(u) - g.road_half) < 1e-6) & (np.abs(normal[hit][:, 2]) < 1e-9)
+    assert face.sum() > 10
+    assert np.allclose(normal[hit][face, 1], -np.sign(u[face]))    # it looks back at the road
+
+
+def test_objects_on_the_sidewalk_stand_on_the_kerb():
+    g = _kerb_ground()
+    scene = Scene(ground=g)
+    xy = g.to_xy(10.0, g.road_half + 1.0)
+    obj = scene.add('Pedestrian', shapes.make_pedestrian(0.8, 0.6, 1.75, np.random.default_rng(0)), xy, 0.0,
+                    (0.8, 0.6, 1.75))
+    assert obj.box[2] - 1.75 / 2 == pytest.approx(-H + g.curb_h)
+
+
+# ------------------------------------------------------------------------------------------------ scenes
+def test_class_counts_follow_kitti_per_frame_rates():
+    """2000 frames' draws: per-class means within 10 % (Car, Pedestrian) / 20 % of KITTI's training-set rates,
+    most frames without a pedestrian or a cyclist, some without a car, a tail of busy frames, the caps kept."""
+    rng = np.random.default_rng(0)
+    draws = [sample_counts(rng) for _ in range(2000)]
+    for name, (mean, _) in KITTI_RATES.items():
+        got = np.array([d[name] for d in draws])
+        tol = 0.1 if name in ('Car', 'Pedestrian') else 0.2
+        assert abs(got.mean() - mean) < tol * mean + 0.01, name
+        assert got.max() <= MAX_COUNT.get(name, 10)
+    cars = np.array([d['Car'] for d in draws])
+    peds = np.array([d['Pedestrian'] for d in draws])
+    cycs = np.array([d['Cyclist'] for d in draws])
+    assert 0.05 < (cars == 0).mean() < 0.2 and (cars >= 10).mean() > 0.02       # over-dispersed, not Poisson
+    assert (peds == 0).mean() > 0.65 and (cycs == 0).mean() > 0.75 and peds.max() >= 5
+
+
+def test_scenes_put_kitti_like_counts_in_the_camera_view():
+    """40 scenes: road users inside the camera's horizontal view average close to KITTI's rates (a few fail to
+    fit and are dropped), all three detector classes occur, and there are unlabelled road users out of view."""
+    view = {'Car': 0, 'Pedestrian': 0, 'Cyclist': 0}
+    out_of_view = 0
+    for i in range(40):
+        scene = sample_scene(np.random.default_rng([5, i]))
+        for o in scene.objects:
+            if o.name is None:
+                continue
+            x, y = o.box[:2]
+            inside = x > 0 and abs(math.atan2(y, x)) <= CAMERA_HALF_FOV and math.hypot(x, y) < 72
+            if inside and o.name in view:
+                view[o.name] += 1
+            out_of_view += not inside
+    assert 2.8 < view['Car'] / 40 < 4.4
+    assert view['Pedestrian'] > 5 and view['Cyclist'] > 1
+    assert out_of_view / 40 > 2
+
+
+def test_scenes_carry_street_long_clutter():
+    """Unlabelled clutter of every kind in 20 scenes: facades reaching far along the street, vegetation, poles,
+    hedges or garden walls and street furniture on the sidewalks."""
+    far_facade = hedge = furniture = poles = 0
+    for i in range(20):
+        scene = sample_scene(np.random.default_rng([9, i]))
+        g = scene.ground
+        for o in scene.objects:
+            if o.name is not None:
+                continue
+            s_c, u = (v[0] for v in g.road_coords(o.box[None, :2]))
+            l, w, h = o.box[3:6]
+            if l >= 6 and h >= 3 and s_c > 60:
+                far_facade += 1
+            elif abs(u) > g.road_half and h <= 1.8 and l >= 4 and w <= 1.3:
+                hedge += 1
+            elif h < 5 and max(l, w) <= 3.0 and abs(u) <= g.road_half + g.sidewalk:
+                furniture += 1
+            if len(o.prims) <= 2 and o.prims.ptype[0] == shapes.CYLINDER:
+                poles += 1
+    assert far_facade >= 10 and hedge >= 10 and furniture >= 20 and poles >= 40
+
+
+# ------------------------------------------------------------------------------------------------ version
+def test_generated_folder_is_stamped_and_accepted(tmp_path):
+    out = tmp_path / 'synth'
+    generate_dataset(str(out), 1, 0, seed=3)
+    stamp = json.loads((out / STAMP_FILE).read_text())
+    assert stamp['generator_version'] == GENERATOR_VERSION == 2 and stamp['seed'] == 3
+    assert dataset_generator_version(str(out)) == 2 and stale_reason(str(out)) is None
+    check_generator_version(str(out))
+
+
+@pytest.mark.parametrize('stamp', [None, {'generator_version': 1}])
+def test_old_generator_folder_is_refused_with_the_command_to_regenerate(tmp_path, stamp):
+    old = tmp_path / 'old_synth'
+    (old / 'training' / 'velodyne').mkdir(parents=True)
+    if stamp is not None:
+        (old / STAMP_FILE).write_text(json.dumps(stamp))
+    assert dataset_generator_version(str(old)) == 1
+    with pytest.raises(ValueError) as err:
+        check_generator_version(str(old))
+    msg = str(err.value)
+    assert str(old) in msg and 'version 1' in msg and 'tools/make_synthetic_kitti.py --out' in msg
+
+
+def test_unreadable_stamp_names_the_file(tmp_path):
+    (tmp_path / STAMP_FILE).write_text('{"generator_version": "two"}')
+    with pytest.raises(ValueError, match=STAMP_FILE):
+        dataset_generator_version(str(tmp_path))
+
+
+def test_realism_refuses_an_old_synthetic_folder(tmp_path):
+    import sys
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'benchmarks'))
+    import realism
+    (tmp_path / 'ImageSets').mkdir()
+    with pytest.raises(ValueError, match='generator version 1'):
+        realism.run(data=str(tmp_path), log=lambda *a: None)
+
+
+class Regenerated(Exception):
+    """Raised by the stand-in generator: the caller decided to regenerate."""
+
+
+def _refuse_to_generate(*args, **kwargs):
+    raise Regenerated
+
+
+def test_quickstart_regenerates_an_old_generator_dataset(tmp_path, monkeypatch, capsys):
+    """quickstart's cache: the same frames and seed but no version-2 stamp -> it says why and regenerates."""
+    from pdmssd.datasets.synthetic import generate
+    qs = load_tool('quickstart')
+    args = qs.parse_args(['--smoke', '--train_frames', '2', '--val_frames', '1'])
+    data = tmp_path / 'data'
+    data.mkdir()
+    stamp = {'train': args.train_frames, 'val': args.val_frames, 'seed': args.seed, 'smoke': args.smoke}
+    (data / 'quickstart_stamp.json').write_text(json.dumps(stamp))
+    (data / 'kitti_dbinfos_train.pkl').write_bytes(b'')
+    monkeypatch.setattr(generate, 'generate_dataset', _refuse_to_generate)
+    with pytest.raises(Regenerated):
+        qs.make_data(str(data), args)
+    out = capsys.readouterr().out
+    assert f'{data} holds synthetic data of generator version 1' in out and 'regenerating' in out
+
+
+def _bench(name):
+    import importlib
+    import sys
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'benchmarks'))
+    return importlib.import_module(name)
+
+
+def test_accuracy_benchmark_moves_runs_of_an_old_generator_aside(tmp_path, capsys):
+    acc = _bench('accuracy')
+    ctx = acc.make_ctx(acc.parse_args(['--quick', '--out', str(tmp_path)]))
+    os.makedirs(ctx.data_dir)
+    os.makedirs(os.path.join(ctx.work, 'results', 'ia_ssd_seed0'))
+    old = acc.retire_old_generator_runs(ctx)
+    assert old == ctx.work + '_generator_v1' and os.path.isdir(os.path.join(old, 'results', 'ia_ssd_seed0'))
+    assert not os.path.exists(ctx.work)
+    assert f'{ctx.data_dir} holds synthetic data of generator version 1' in capsys.readouterr().out
+    # a current folder keeps its runs
+    os.makedirs(ctx.work)
+    with open(os.path.join(ctx.data_dir, STAMP_FILE), 'w') as f:
+        json.dump({'generator_version': GENERATOR_VERSION}, f)
+    assert acc.retire_old_generator_runs(ctx) is None and os.path.isdir(ctx.work)
+
+
+def test_overfit_frames_of_an_old_generator_are_regenerated(tmp_path, monkeypatch, capsys):
+    from pdmssd.datasets.synthetic import generate
+    ov = _bench('overfit_ap')
+    (tmp_path / 'overfit_stamp.json').write_text(json.dumps({'frames': 2, 'seed': 0}))
+    monkeypatch.setattr(generate, 'generate_dataset', _refuse_to_generate)
+    with pytest.raises(Regenerated):
+        ov.make_frames(str(tmp_path), 2, 0)
+    assert 'generator version 1' in capsys.readouterr().out
