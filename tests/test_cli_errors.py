@@ -155,3 +155,34 @@ def test_demo_command_line_prints_one_error_line(garbage, tmp_path):
     assert proc.returncode == 1
     assert proc.stderr.strip().splitlines() == [f'error: {garbage}: not a readable checkpoint (no pickle data '
                                                 f'torch.save writes)'], proc.stderr
+
+
+def test_every_tool_reports_errors_through_the_shared_runner():
+    """One error style for every command line: each script's ``__main__`` block calls ``cli.run_main`` and its
+    parser has ``--debug`` (gpu_check.py, a GPU-machine report whose failures are table rows, is the exception)."""
+    import ast
+    tools = os.path.join(REPO_ROOT, 'tools')
+    missing = []
+    for name in sorted(os.listdir(tools)):
+        if not name.endswith('.py') or name == 'gpu_check.py':
+            continue
+        with open(os.path.join(tools, name)) as f:
+            text = f.read()
+        tree = ast.parse(text)
+        mains = [n for n in tree.body if isinstance(n, ast.If) and "__main__" in ast.unparse(n.test)]
+        debug = any(flag in text for flag in ('--debug', 'add_debug_flag', 'infos_arg_parser'))
+        if not mains or 'run_main(' not in ast.unparse(mains[0]) or not debug:
+            missing.append(name)
+    assert not missing, f'tools without the shared error style: {missing}'
+
+
+@pytest.mark.subprocess
+def test_a_tool_outside_training_prints_one_error_line(tmp_path):
+    out = tmp_path / 'no_such_folder' / 'ref.md'
+    cmd = [sys.executable, os.path.join(REPO_ROOT, 'tools', 'config_reference.py'), '--out', str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=dict(os.environ, OMP_NUM_THREADS='1'))
+    assert proc.returncode == 1
+    assert proc.stderr.strip().splitlines() == [f"error: [Errno 2] No such file or directory: '{out}'"], proc.stderr
+    proc = subprocess.run(cmd + ['--debug'], capture_output=True, text=True, timeout=300,
+                          env=dict(os.environ, OMP_NUM_THREADS='1'))
+    assert proc.returncode == 1 and 'Traceback' in proc.stderr

@@ -26,6 +26,8 @@ import numpy as np
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
+from pdmssd.utils import cli  # noqa: E402
+
 FRAMES = [f'{i:06d}' for i in range(11)]
 SAMPLE_FRAME = '000008'          # the one frame of kitti_sample; the others come from kitti_real
 PALETTE_COLOURS = 256
@@ -213,14 +215,11 @@ def main(argv=None):
     p.add_argument('--real', default=os.path.join(SHARED, 'kitti_real'), help='kitti_real (frames and PROVENANCE.tsv)')
     p.add_argument('--sample', default=os.path.join(SHARED, 'kitti_sample'), help='kitti_sample (frame 000008)')
     p.add_argument('--out', default=DEFAULT_OUT, help='output folder (replaced)')
+    cli.add_debug_flag(p)
     args = p.parse_args(argv)
-    try:
-        make_split(args.out, args.real, args.sample)
-    except (FileNotFoundError, ValueError) as err:
-        print(f'error: {err}', file=sys.stderr)
-        return 1
+    make_split(args.out, args.real, args.sample)
     return 0
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    cli.run_main(main)
