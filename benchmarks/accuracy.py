@@ -84,7 +84,8 @@ def train_argv(ctx, spec, seed):
     return ['--cfg_file', spec.cfg_file, '--data_path', ctx.data_dir, '--output_dir', os.path.join(ctx.work, 'train'),
             '--extra_tag', ctx.run_id(spec, seed), '--batch_size', str(ctx.batch), '--epochs', str(ctx.epochs),
             '--workers', '0', '--seed', str(seed), '--device', ctx.args.device, '--skip_eval', '--no_progress',
-            '--log_interval', '50', '--ckpt_save_interval', str(ctx.epochs), '--max_ckpt_save_num', '1000']
+            '--log_interval', '50', '--ckpt_save_interval', str(ctx.epochs), '--max_ckpt_save_num', '1000'] \
+        + (['--compile'] if getattr(ctx.args, 'compile', False) else [])
 
 
 def train_run(ctx, spec, seed):
@@ -202,6 +203,8 @@ def parse_args(argv=None):
                         'the same work folder')
     p.add_argument('--device', default='cpu', help="training device ('cpu' or 'cuda'); evaluation and latency "
                    "are always measured on the CPU")
+    p.add_argument('--compile', action='store_true', help='train with tools/train.py --compile (torch.compile; '
+                   'off by default, docs/training.md)')
     p.add_argument('--jobs', type=int, default=1, help='runs trained at the same time (worker processes sharing '
                    'the CPU threads); minutes in the curves are then those of a shared machine')
     p.add_argument('--report-only', action='store_true', help='only rewrite the report from the cached results')

@@ -71,6 +71,9 @@ def parse_args(argv=None):
                    help='stop after this many minutes of training')
     p.add_argument('--stop_on_nan', action='store_true', help='stop at the first non-finite loss (else NAN_POLICY)')
     p.add_argument('--use_amp', action='store_true', help='mixed precision (CUDA only)')
+    p.add_argument('--compile', action='store_true',
+                   help='torch.compile the training forward/backward (off by default: not faster yet on the CPU '
+                        'configs, and the first steps pay the compile time; docs/training.md)')
     p.add_argument('--device', default=None, help="'cpu' or 'cuda' (default: cuda when available)")
     p.add_argument('--log_interval', type=cli.positive_int, default=20, help='log a line every N steps')
     p.add_argument('--no_progress', action='store_true', help='no tqdm bars')
@@ -258,7 +261,7 @@ def main(argv=None):
         trainer = Trainer(model, optimizer, scheduler, loader, sampler, optim_cfg, to_device, guard, cfg,
                           s['ckpt_dir'], logger, tb_log=s['tb_log'], device=device, scaler=scaler,
                           ckpt_save_interval=args.ckpt_save_interval, max_ckpt_save_num=args.max_ckpt_save_num,
-                          log_interval=args.log_interval, progress=not args.no_progress)
+                          log_interval=args.log_interval, progress=not args.no_progress, compile=args.compile)
         t0 = time.time()
 
         def trainer_state_it():

@@ -41,6 +41,9 @@ def check_finite(op, name, t):
 
 
 def check_int(op, name, v, minimum=0):
+    if isinstance(v, torch.SymInt):   # a size inside a traced graph (export, dynamic shapes): checked there
+        torch._check(v >= minimum, lambda: f'{op}: argument {name!r} must be >= {minimum}')
+        return v
     if isinstance(v, bool) or not isinstance(v, int):
         try:
             import numpy as np

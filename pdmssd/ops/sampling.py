@@ -6,6 +6,8 @@ the first N entries are the regular result, entry j >= N repeats entry j % N.
 import math
 
 import torch
+# a plain bool in eager; False (skip the host-side check, the kernel sees real sizes) for a traced unknown size
+from torch.fx.experimental.symbolic_shapes import guard_or_false
 
 from pdmssd.ops import _backend
 from pdmssd.ops._validate import FLOATS, check_finite, check_int, check_tensor
@@ -153,7 +155,7 @@ def furthest_point_sample(xyz, npoint):
     check_tensor(op, 'xyz', xyz, ndim=3, last=3, dtypes=FLOATS)
     npoint = check_int(op, 'npoint', npoint)
     B, N, _ = xyz.shape
-    if N == 0 and npoint > 0 and B > 0:
+    if guard_or_false(N == 0) and npoint > 0 and B > 0:
         raise ValueError(f'{op}: cannot sample {npoint} points from an empty cloud (xyz has N = 0 points); '
                          'filter empty frames before the backbone')
     return _fps_op(xyz, npoint)
@@ -199,6 +201,6 @@ def topk_indices(scores, k):
     check_tensor(op, 'scores', scores, ndim=2, dtypes=FLOATS)
     k = check_int(op, 'k', k)
     B, N = scores.shape
-    if N == 0 and k > 0 and B > 0:
+    if guard_or_false(N == 0) and k > 0 and B > 0:
         raise ValueError(f'{op}: cannot take the top {k} of 0 scores (scores has N = 0 columns)')
     return _topk_op(scores, k)

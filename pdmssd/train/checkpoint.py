@@ -57,8 +57,12 @@ def code_version():
 
 
 def unwrap_model(model):
-    """The module inside DistributedDataParallel / DataParallel wrappers."""
-    return model.module if hasattr(model, 'module') and isinstance(model.module, torch.nn.Module) else model
+    """The module inside DistributedDataParallel / DataParallel and ``torch.compile`` (``_orig_mod``) wrappers,
+    in either nesting, so that state dicts never carry the wrappers' ``module.`` / ``_orig_mod.`` prefixes."""
+    model = getattr(model, '_orig_mod', model)
+    if hasattr(model, 'module') and isinstance(model.module, torch.nn.Module):
+        model = model.module
+    return getattr(model, '_orig_mod', model)
 
 
 def _fsync_dir(path):

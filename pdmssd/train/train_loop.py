@@ -110,12 +110,16 @@ class Trainer:
         ckpt_dir: where checkpoints go (rank 0 writes).
         tb_log: tensorboardX SummaryWriter or None; logger: logging.Logger.
         scaler: ``torch.amp.GradScaler`` for AMP, or None.
+        compile: run the training forward / backward through ``torch.compile`` (``tools/train.py --compile``).
     """
 
     def __init__(self, model, optimizer, scheduler, loader, sampler, optim_cfg, to_device, nan_guard, cfg,
                  ckpt_dir, logger, tb_log=None, device=torch.device('cpu'), scaler=None,
-                 ckpt_save_interval=1, max_ckpt_save_num=30, log_interval=20, progress=True):
+                 ckpt_save_interval=1, max_ckpt_save_num=30, log_interval=20, progress=True, compile=False):
         self.model, self.optimizer, self.scheduler = model, optimizer, scheduler
+        # --compile: only the training forward (and, through AOTAutograd, its backward) runs compiled; parameters,
+        # buffers, no_sync and checkpoints stay those of ``model`` itself, so a checkpoint has the plain names.
+        self.step_model = torch.compile(model) if compile else model
         self.loader, self.sampler = loader, sampler
         self.optim_cfg, self.to_device, self.guard, self.cfg = optim_cfg, to_device, nan_guard, cfg
         self.ckpt_dir, self.logger, self.tb_log, self.device, self.scaler = ckpt_dir, logger, tb_log, device, scaler
@@ -155,7 +159,7 @@ class Trainer:
         amp = self.scaler is not None
         ctx = torch.autocast(self.device.type, dtype=torch.float16) if amp else contextlib.nullcontext()
         with ctx:
-            ret_dict, tb_dict, disp_dict = self.model(batch)
+            ret_dict, tb_dict, disp_dict = self.step_model(batch)
         inner = ckpt_utils.unwrap_model(self.model)
         if hasattr(inner, 'update_global_step'):
             inner.update_global_step()

@@ -216,6 +216,14 @@ class IASSD_Backbone(nn.Module):
         if avail < self.in_feature_channels:
             raise ValueError(f'IASSD_Backbone: points have {avail} extra feature channels but the model was built '
                              f'for {self.in_feature_channels}')
+        if B == 1 and torch.compiler.is_exporting():
+            # One frame traced for deployment (tools/export.py builds the frame column and drops non-finite
+            # rows itself): a traced graph cannot branch on values, and the fast path below needs none.
+            per = points[None, :, 1:4 + self.in_feature_channels]
+            valid = torch.ones(1, dtype=torch.bool, device=points.device)
+            xyz = per[..., :3].contiguous()
+            feats = per[..., 3:].transpose(1, 2).contiguous() if self.in_feature_channels > 0 else None
+            return xyz, feats, valid, None
         bidx = points[:, 0].long()
         if points.shape[0] and (int(bidx.min()) < 0 or int(bidx.max()) >= B):
             raise ValueError(f'IASSD_Backbone: frame indices in points[:, 0] span [{int(bidx.min())}, '

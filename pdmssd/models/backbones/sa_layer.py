@@ -173,7 +173,9 @@ class SAModuleMSG(nn.Module):
             pre = F.linear(rel, w_xyz, layer.bias)
         else:
             pre = torch.addmm(point_part.index_select(0, idx), rel, w_xyz.t())
-        if bool(empty.any()):  # an empty ball sees zero input (see _group_channels_first)
+        # An empty ball sees zero input (see _group_channels_first). The test only skips a no-op where; a traced
+        # graph (export) cannot branch on it and always applies the where.
+        if torch.compiler.is_exporting() or bool(empty.any()):
             fill = layer.bias if layer.bias is not None else pre.new_zeros(pre.shape[1])
             pre = torch.where(empty.view(L, 1, 1), fill.to(pre.dtype), pre.view(L, K, -1)).view(-1, pre.shape[1])
         return pre

@@ -122,9 +122,10 @@ class PDM_HybridHead(IASSD_Head):
             pseudo = torch.cat([xy, z[..., None]], dim=-1).to(votes.dtype)
             # a frame without any covered cell (no F4 point in range) repeats its votes
             empty = ~eligible.any(dim=1)
-            if bool(empty.any()):
+            # (a select, not a masked write, and always taken when exported: a traced graph cannot branch on values)
+            if torch.compiler.is_exporting() or bool(empty.any()):
                 j = torch.arange(pseudo.shape[1], device=votes.device) % votes.shape[1]
-                pseudo[empty] = votes.detach()[empty][:, j]
+                pseudo = torch.where(empty[:, None, None], votes.detach()[:, j], pseudo)
         batch_dict['pdm_pseudo_centers'] = pseudo
         batch_dict['pdm_pseudo_scores'] = top
         batch_dict['pdm_pseudo_unique'] = eligible

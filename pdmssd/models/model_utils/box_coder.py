@@ -49,7 +49,9 @@ class PointResidualBinOriCoder:
             ones = like.new_ones((classes.shape[0], 3))
             return ones, ones[:, 0]
         ms = self.mean_size.to(device=like.device, dtype=like.dtype)
-        if classes.numel() and (int(classes.min()) < 1 or int(classes.max()) > ms.shape[0]):
+        # (not while exporting: a traced graph cannot read values; at inference the ids come from an arg-max + 1)
+        if not torch.compiler.is_exporting() and classes.numel() \
+                and (int(classes.min()) < 1 or int(classes.max()) > ms.shape[0]):
             raise ValueError(f'PointResidualBinOriCoder: class ids must lie in [1, {ms.shape[0]}] (one mean size per '
                              f'class), got [{int(classes.min())}, {int(classes.max())}]')
         a = ms[classes.long() - 1]

@@ -2,6 +2,7 @@
 (as IA-SSD's OpenPCDet config). The config schema ``POST_PROCESSING_KEYS`` is shared by every detector of the package.
 """
 import torch
+from torch.fx.experimental.symbolic_shapes import guard_or_false
 
 from pdmssd import ops
 from pdmssd.config import Key
@@ -37,9 +38,11 @@ def class_agnostic_nms(box_scores, box_preds, nms_config, score_thresh=None):
     if score_thresh is not None:
         keep = box_scores >= score_thresh
         idx, box_scores, box_preds = idx[keep], box_scores[keep], box_preds[keep]
-    if box_scores.numel() == 0:
+    # guard_or_false / sym_min: plain bool / min in eager; in an exported graph the size after the score threshold
+    # is data-dependent, and the general path below handles 0 boxes too.
+    if guard_or_false(box_scores.numel() == 0):
         return idx, box_scores
-    k = min(nms_config.NMS_PRE_MAXSIZE, box_scores.shape[0])
+    k = torch.sym_min(nms_config.NMS_PRE_MAXSIZE, box_scores.shape[0])
     order = ops.topk_indices(box_scores[None], k)[0]  # descending, ties -> lowest index (deterministic)
     keep = ops.nms_bev(box_preds[order].contiguous(), box_scores[order].contiguous(), nms_config.NMS_THRESH)
     sel = order[keep[:nms_config.NMS_POST_MAXSIZE]]
@@ -96,7 +99,8 @@ def post_process(batch_box_preds, batch_cls_preds, post_cfg, frame_valid=None, g
     pred_dicts, recall_dict = [], {}
     for b in range(batch_box_preds.shape[0]):
         boxes, logits = batch_box_preds[b], batch_cls_preds[b]
-        if frame_valid is not None and not bool(frame_valid[b]):
+        # (an exported frame is valid: tools/export.py requires >= 1 point, and a graph cannot branch on values)
+        if frame_valid is not None and not torch.compiler.is_exporting() and not bool(frame_valid[b]):
             boxes, logits = boxes[:0], logits[:0]
         probs = logits if cls_normalized else torch.sigmoid(logits)
         if nms_cfg.MULTI_CLASSES_NMS:

@@ -13,6 +13,7 @@ the thread count, the load or the other frames of the batch.
 """
 import torch
 from torch.autograd.function import once_differentiable
+from torch.fx.experimental.symbolic_shapes import guard_or_true
 
 
 class _SortedSegmentSum(torch.autograd.Function):
@@ -22,7 +23,7 @@ class _SortedSegmentSum(torch.autograd.Function):
     def forward(ctx, values, plan):
         ctx.plan = plan
         out = values.new_zeros((plan.num_segments,) + values.shape[1:])
-        if plan.order.numel():
+        if guard_or_true(plan.order.numel() != 0):   # traced: an unknown size takes this path, correct for 0 too
             out[plan.targets] = torch.segment_reduce(values[plan.order], 'sum', lengths=plan.lengths, axis=0,
                                                      unsafe=True)   # distinct targets: an order-free write
         return out
@@ -48,13 +49,14 @@ class SegmentPlan:
         if index.dim() != 1:
             raise ValueError(f'SegmentPlan: index must be 1-D, got shape {tuple(index.shape)}')
         self.num_rows = index.numel()
-        self.num_segments = int(num_segments)
+        # a SymInt stays one inside a traced graph (export: the number of occupied cells depends on the data)
+        self.num_segments = num_segments if isinstance(num_segments, torch.SymInt) else int(num_segments)
         keep = index >= 0
         # negative (dropped) rows are moved past every real target so that they sort last and can be cut off
         key = torch.where(keep, index, torch.full_like(index, self.num_segments))
         order = torch.argsort(key, stable=True)
-        num_kept = int(keep.sum())
-        self.order = order[:num_kept]
+        num_kept = keep.sum().item()      # int in eager; a data-dependent size when traced
+        self.order = order.narrow(0, 0, num_kept)   # = order[:num_kept]; AOTInductor mis-generates that slice
         self.row_target = key[self.order]
         self.targets, lengths = torch.unique_consecutive(self.row_target, return_counts=True)
         self.lengths = lengths

@@ -97,6 +97,8 @@ def project_points(grid, xyz, features):
     batch = torch.arange(B, device=xyz.device)[:, None].expand(B, N)
     key = (batch * grid.num_cells + iy * grid.W + ix)[inside]
     uniq, inverse = torch.unique(key, sorted=True, return_inverse=True)
+    # M <= B*N, the bound an exported graph needs (there M is a data-dependent size); always true in eager
+    torch._check(uniq.shape[0] <= B * N)
     # a deterministic sum in point order (not a scatter-add): a frame's cells get the same bits alone or in a batch
     plan = SegmentPlan(inverse, uniq.numel())
     feats = plan.sum(features[inside])                                                     # differentiable sum
