@@ -273,6 +273,7 @@ def evaluate_run(ctx, spec, seed):
     todo = [('final.json', lambda: evaluate(ctx, spec, final, breakdown=True))]
     if spec.group == 'main':
         todo.append(('box_errors.json', lambda: evaluate(ctx, spec, final, errors=True)))
+        todo.append(('real_split.json', lambda: evaluate_real_split(ctx, spec, final)))
         for thr in other_nms(spec_cfg(spec)):
             todo.append((f'nms_{thr:g}.json', lambda thr=thr: evaluate(ctx, spec, final,
                                                                        extra_sets=(NMS_KEY, str(thr)))))
@@ -315,6 +316,18 @@ def best_main_run(ctx):
             if v is not None and (best is None or v > best[0]):
                 best = (v, spec, seed)
     return None if best is None else best[1:]
+
+
+def evaluate_real_split(ctx, spec, ckpt_path):
+    """``sim_to_real.evaluate_split`` of a final checkpoint on the real validation split (tests/data/kitti_real):
+    the KITTI metric with its AP ceilings, per-object best IoU and score, confident false positives per frame. The
+    real frames only measure: nothing is chosen on them."""
+    import sim_to_real
+    t0 = time.time()
+    with quiet(os.path.join(ctx.work, 'results', 'real_split_log.txt')):
+        res = sim_to_real.evaluate_split(ckpt_path, cfg_file=spec.cfg_file, set_list=recipe_sets() + list(spec.sets))
+    car = res['ap'].get('Car', {})
+    return {'seconds': time.time() - t0, 'metrics': {HEADLINE: car.get('3D strict')}, 'real_split': res}
 
 
 def update_sim_to_real(ctx):

@@ -299,6 +299,7 @@ def write_report(ctx, specs):
           f'centre\'s BEV cell is in the dilated map (`pdm_bev_mask`); *pseudo* = a unique top-K pseudo centre '
           f'(`pdm_pseudo_centers`) lies within {REACH_RADIUS:g} m (BEV); *vote* = a vote (`vote_xyz`) does. In %.',
           ''] + table_reach(ctx) + ['']
+    L += ['## The real validation split', ''] + real_split_lines(ctx) + ['']
     L += ['## Sim-to-real: the real KITTI frame 000008', ''] + sim_to_real_lines(ctx) + ['']
     L += table_budget(ctx)
     plotted = plot_curves(ctx)
@@ -388,6 +389,33 @@ def curve_rows(ctx):
 
 # ------------------------------------------------------------------------------------------------ sim-to-real
 LEVELS = {0: 'easy', 1: 'moderate', 2: 'hard'}
+
+
+def real_split_lines(ctx):
+    """Every main run's final checkpoint on the real KITTI frames (``real_split.json``, benchmarks/sim_to_real.py):
+    moderate AP_R40 and the confident false positives, with each class's AP ceiling."""
+    cols = [('Car', '3D strict', 'Car 3D @0.7'), ('Car', 'BEV strict', 'Car BEV @0.7'),
+            ('Car', '3D loose', 'Car 3D @0.5'), ('Car', 'BEV loose', 'Car BEV @0.5'),
+            ('Pedestrian', '3D strict', 'Ped. 3D @0.5'), ('Cyclist', '3D strict', 'Cyc. 3D @0.5')]
+    rows, first = [], None
+    for spec in MAIN:
+        for seed in ctx.seeds(spec):
+            d = read_json(os.path.join(ctx.result_dir(spec, seed), 'real_split.json'))
+            if d is None:
+                continue
+            r = d['real_split']
+            first = first or r
+            fp = r['confident_false_positives']
+            rows.append([spec.label, seed] + [fmt1(r['ap'].get(c, {}).get(k)) for c, k, _ in cols]
+                        + [f'{sum(fp.values())} ({sum(fp.values()) / max(len(fp), 1):.1f} per frame)'])
+    if first is None:
+        return ['Not run yet: each main run is evaluated on it once it is trained.']
+    ceil = ', '.join(f"{c} {a['moderate_positives']} (ceiling {a['ap_ceiling']:.1f})" for c, a in first['ap'].items())
+    L = [f"The final checkpoint of every main run on the {len(first['frames'])} real KITTI frames of "
+         f"`{first['root']}` (camera field of view; never used to train or to choose anything), moderate AP_R40. "
+         f"Moderate positives and the AP ceiling (n − 1)/40 they allow: {ceil}. Confident false positives: "
+         f"detections with score ≥ {first['score_thresh']:g} and BEV IoU < 0.1 to every labelled object.", '']
+    return L + md_table(['model', 'seed'] + [name for _, _, name in cols] + ['confident FPs'], rows)
 
 
 def sim_to_real_lines(ctx):

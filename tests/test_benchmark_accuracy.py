@@ -24,7 +24,7 @@ SCRIPT = os.path.join(REPO_ROOT, 'benchmarks', 'accuracy.py')
 SECTIONS = ('## Table 2', '## Table 4', '## Box errors', '## SH degree (Table 5',
             '## Fusion (Table 6', '## Loss switches',
             '## 3D NMS threshold', '## Table 8', '## Sparse objects', '## AP and recall by distance',
-            '## Neck diagnostic', '## Sim-to-real', '## Learning curves')
+            '## Neck diagnostic', '## The real validation split', '## Sim-to-real', '## Learning curves')
 
 
 def test_full_plan_has_every_variant():
@@ -199,6 +199,9 @@ def test_quick_run_stops_resumes_and_skips_finished_work(tmp_path):
     for part in md.split('\n## ')[1:]:
         assert re.search(r'\| -?\d+(\.\d+)?( \(|\s*\|)', part), part[:200]
     assert '| PDM-SSD(J) | 3D AP_R40 |' in md and '| IA-SSD | 0.1 |' in md
+    real = md.split('## The real validation split')[1].split('\n## ')[0]
+    assert '11 real KITTI frames' in real and 'Car 17 (ceiling 40.0)' in real, real[:400]   # 29 Cars, 17 moderate
+    assert all(f'| {label} | 0 |' in real for label in ('IA-SSD', 'PDM-SSD(A)', 'PDM-SSD(J)')), real
 
     # 3) again: nothing to train or evaluate, done quickly
     stamps = {p: p.stat().st_mtime for p in (work / 'results').rglob('*.json')}
