@@ -108,7 +108,7 @@ def train_run(ctx, spec, seed):
         if math.isfinite(left):
             argv += ['--max_minutes', f'{left:.3f}']
         with quiet(os.path.join(ctx.train_dir(spec, seed), 'console.txt')):
-            ret = train_tool.main(argv + ['--set', *sets])
+            ret = train_tool.stop_if_signalled(train_tool.main(argv + ['--set', *sets]))
         it = int(ret['state'].it)
         rec['segments'].append({'it': it, 'minutes': (time.time() - t0) / 60, 'reason': ret['reason'],
                                 'checkpoint': os.path.basename(ret['last_ckpt'] or '')})

@@ -155,7 +155,7 @@ def run_one(cfg_file, data_dir, out_dir, args):
             '--seed', str(args.seed), '--skip_eval', '--no_progress', '--log_interval', str(args.log_interval),
             '--ckpt_save_interval', str(epochs), '--max_ckpt_save_num', '1', '--set', *sets]
     t0 = time.time()
-    ret = train_tool.main(argv)
+    ret = train_tool.stop_if_signalled(train_tool.main(argv))
     minutes = (time.time() - t0) / 60
     model = ret['model']
     logger = __import__('logging').getLogger('pdmssd')

@@ -104,3 +104,42 @@ def test_data_workers_ignore_ctrl_c_and_the_main_process_does_not():
     loader, _ = build_loader(_SigintHandlerOfTheLoadingProcess(), 1, shuffle=False, workers=1)
     assert [bool(b) for b in loader] == [True, True]
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+IN_PROCESS = '''
+import os, signal, sys, threading, importlib.util
+sys.path.insert(0, {tests!r})
+import test_train_standins  # registers the stand-in dataset / detector names
+from pdmssd.train import train_loop
+spec = importlib.util.spec_from_file_location('train_tool', {train!r})
+tool = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(tool)
+enter = train_loop.StopSignals.__enter__
+def armed(self):   # the signal arrives once training has installed its handlers, as a scheduler's would
+    out = enter(self)
+    threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGTERM)).start()
+    return out
+train_loop.StopSignals.__enter__ = armed
+before = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+res = tool.main(sys.argv[1:])
+print('signal', res['signal'], 'handlers restored', (signal.getsignal(signal.SIGTERM),
+                                                     signal.getsignal(signal.SIGINT)) == before, flush=True)
+tool.stop_if_signalled(res)
+print('not reached')
+'''
+
+
+@pytest.mark.slow
+@pytest.mark.subprocess
+def test_in_process_caller_gets_its_handlers_back_and_stops_too(tmp_path):
+    """quickstart and the benchmarks call train.main in their own process: after a signalled stop their Ctrl-C
+    works again, and ``stop_if_signalled`` ends them with the command line's exit status."""
+    from test_train_lock import REPO, TESTS
+    script = tmp_path / 'caller.py'
+    script.write_text(IN_PROCESS.format(tests=TESTS, train=os.path.join(REPO, 'tools', 'train.py')))
+    cfg = write_toy_cfg(tmp_path, epochs=20000, batch=2)
+    cmd = train_command(tmp_path, cfg, tmp_path / 'out', *COMMON)
+    proc = subprocess.run([cmd[0], str(script)] + cmd[2:], capture_output=True, text=True, timeout=600,
+                          env=dict(os.environ, OMP_NUM_THREADS='1'))
+    assert proc.returncode == 143, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert 'signal SIGTERM handlers restored True' in proc.stdout and 'not reached' not in proc.stdout

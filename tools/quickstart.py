@@ -335,11 +335,12 @@ def main(argv=None):
     if os.path.isdir(run):                 # a quickstart run always trains from scratch
         shutil.rmtree(run)
     with clock.stage('train', f'{run_name} for {epochs} epoch(s) (tools/train.py)'):
-        res = load_tool('train').main([
+        train_tool = load_tool('train')
+        res = train_tool.stop_if_signalled(train_tool.main([
             '--cfg_file', cfg_file, '--data_path', data_dir, '--output_dir', train_root, '--extra_tag', 'quickstart',
             '--epochs', str(epochs), '--workers', '0', '--seed', str(args.seed), '--device', args.device,
             '--skip_eval', '--max_minutes', f'{max(train_s, 30) / 60:.3f}', '--ckpt_save_interval', '1',
-            '--max_ckpt_save_num', '2'])
+            '--max_ckpt_save_num', '2']))
     ckpt = res['last_ckpt']
     if ckpt is None:
         raise RuntimeError(f'training wrote no checkpoint in {run}/ckpt')

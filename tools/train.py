@@ -183,6 +183,7 @@ def main(argv=None):
     s = setup(args)
     cfg, rank, world, device, logger = s['cfg'], s['rank'], s['world'], s['device'], s['logger']
     optim_cfg = cfg.OPTIMIZATION
+    held_signals = {}   # handlers replaced while a signalled stop finishes; restored on the way out
     try:
         train_set = build_dataset(cfg, True, logger, args.data_path)
         loader, sampler = build_loader(train_set, int(optim_cfg.BATCH_SIZE_PER_GPU), shuffle=True, seed=s['seed'],
@@ -274,8 +275,7 @@ def main(argv=None):
         logger.info(f'training stopped ({reason}) at {state} after {(time.time() - t0) / 60:.1f} min')
         signalled = reason if reason in SIGNAL_EXIT_CODES else None   # agreed by every rank (a signal may reach one)
         if signalled:   # the checkpoint is written and we are on the way out: a repeated signal must not kill us
-            for sig in StopSignals.SIGNALS:
-                signal.signal(sig, signal.SIG_IGN)
+            held_signals = {sig: signal.signal(sig, signal.SIG_IGN) for sig in StopSignals.SIGNALS}
             logger.warning(f'stopped by {signalled}: {trainer.last_saved[1]} holds step {state.it}; run the same '
                            f'command again to resume (exit status {SIGNAL_EXIT_CODES[signalled]})')
         elif not args.skip_eval and not (args.eval_after_epoch and reason == 'done'):
@@ -293,9 +293,19 @@ def main(argv=None):
         if s['lock'] is not None:
             s['lock'].release()
         dist_utils.destroy()
+        for sig, handler in held_signals.items():   # a caller in the same process (quickstart, benchmarks) gets
+            signal.signal(sig, handler)              # its own handlers back: Ctrl-C works there again
 
 
 SIGNAL_EXIT_CODES = {'SIGTERM': 143, 'SIGINT': 130}   # 128 + signal number, as a shell reports a killed process
+
+
+def stop_if_signalled(result):
+    """For callers of :func:`main` in their own process: a run stopped by SIGTERM / SIGINT (its checkpoint is
+    written) ends the caller too, as ``SystemExit`` with the command line's exit status (143 / 130)."""
+    if result.get('signal'):
+        raise SystemExit(SIGNAL_EXIT_CODES[result['signal']])
+    return result
 
 
 def cli_main(argv=None):
