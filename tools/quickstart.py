@@ -397,4 +397,4 @@ def format_summary(s):
 if __name__ == '__main__':
     sys.path.insert(0, REPO)
     from pdmssd.utils import cli
-    cli.run_main(lambda argv: main(argv) is None)   # exit 0: main returns its summary
+    cli.run_main(lambda argv: (main(argv), 0)[1])   # exit status 0; main returns its summary for scripts
