@@ -17,7 +17,8 @@ medians are reported):
     of boxes and scores between the two;
   * per-stage latency of the inference path (forward hooks);
   * throughput at batch 4, and latency versus input size (4096 / 16384 / 65536 points);
-  * training step (forward + backward + AdamW step) frames/s, reference layout vs rows layout.
+  * training step (forward + backward + AdamW step) frames/s: the reference code, channels first, the rows layout
+    (the default), compiled, and the default with its data pipeline in the loop.
 
 FLOPs: ``torch.utils.flop_counter.FlopCounterMode`` over one forward pass counts the dense aten ops (1 multiply-add
 = 2 FLOPs). "dense GFLOPs" is the model's (reference path); the inference path executes fewer (its first MLP layer
@@ -267,15 +268,39 @@ def train_points(cfg):
     return 16384
 
 
-TRAIN_VARIANTS = ('reference', 'default', 'rows')
+TRAIN_VARIANTS = ('reference', 'channels_first', 'default', 'compiled', 'with_data')
+BASE_VARIANTS = ('reference', 'channels_first', 'default')   # the others: CPU-sized configs, most threads
+BENCH_DATA = os.path.join(ROOT, 'output', 'model_bench_data')
 
 
-def train_stepper(name, n_points, batch_size, variant):
+def training_batches(cfg, batch_size, root=BENCH_DATA, frames=16):
+    """Endless training batches of config ``cfg``'s data pipeline (reading, GT sampling, augmentation, point
+    sampling, collation) over ``frames`` synthetic frames generated once into ``root``, loaded in the main
+    process (``--workers 0``, as benchmarks/accuracy.py trains)."""
+    import logging
+    from overfit_ap import make_frames
+    from pdmssd.datasets.dataloader import build_loader
+    from pdmssd.train.runs import build_dataset
+    make_frames(root, frames, 0)
+    dataset = build_dataset(cfg, True, logging.getLogger('pdmssd'), root)
+    loader, sampler = build_loader(dataset, batch_size, shuffle=True, seed=0, drop_last=True)
+    epoch = 0
+    while True:
+        sampler.set_epoch(epoch)
+        yield from loader
+        epoch += 1
+
+
+def train_stepper(name, n_points, batch_size, variant, data=None):
     """One training step (forward + backward + the config's optimizer) of config ``name``.
 
     ``variant``: 'reference' = channels-first MLPs and the optimizer updating one parameter at a time (the code
-    before the speed work); 'default' = what training runs by default (channels first, multi-tensor optimizer:
-    bitwise the reference); 'rows' = the rows layout (``PDMSSD_MLP_LAYOUT=rows``) with the multi-tensor optimizer.
+    before the speed work); 'channels_first' = channels first with the multi-tensor optimizer (the default before
+    the rows layout; bitwise the reference); 'default' = what ``tools/train.py`` runs by default (rows layout,
+    multi-tensor optimizer); 'compiled' = the default through ``torch.compile`` (``tools/train.py --compile``;
+    compiled here, before timing); 'with_data' = the default plus fetching the batch from the config's training
+    data pipeline (:func:`training_batches`; ``data``: its (root, frames)). The others step on one fixed synthetic
+    batch.
     """
     from pdmssd.train.optimization import build_optimizer
     model, cfg, n_feat = build(name)
@@ -285,11 +310,18 @@ def train_stepper(name, n_points, batch_size, variant):
     if variant == 'reference':
         for group in opt.param_groups:
             group['foreach'] = False
-    layout = 'rows' if variant == 'rows' else 'channels_first'
+    layout = 'channels_first' if variant in ('reference', 'channels_first') else 'rows'
+    step_model = torch.compile(model) if variant == 'compiled' else model
+    batches = training_batches(cfg, batch_size, *(data or ())) if variant == 'with_data' else None
 
     def step():
         with pointwise.use_layout(layout):
-            ret, _, _ = model(copy.copy(batch))
+            if batches is None:
+                inputs = copy.copy(batch)
+            else:
+                inputs = next(batches)
+                M.load_data_to_device(inputs, torch.device('cpu'))
+            ret, _, _ = step_model(inputs)
             opt.zero_grad(set_to_none=True)
             ret['loss'].backward()
             if variant == 'reference':
@@ -300,6 +332,11 @@ def train_stepper(name, n_points, batch_size, variant):
                 torch.optim.Adam.step(opt) if isinstance(opt, torch.optim.Adam) else opt.step()
             else:
                 opt.step()
+    if variant == 'compiled':
+        t0 = time.perf_counter()
+        step()
+        step()   # a second call may still specialise (e.g. on a now-known scalar); neither is timed
+        step.compile_s = time.perf_counter() - t0
     return step
 
 
@@ -362,24 +399,32 @@ def bench_sizes(configs, threads, sizes, repeats):
     return {name: {n: med[(name, n)] * 1e3 for n in sizes} for name in configs}
 
 
-def bench_train(configs, threads_list, batch_size, steps, quick_points=None):
+def bench_train(configs, threads_list, batch_size, steps, quick_points=None, data=None):
     """Training frames/s of every variant (:func:`train_stepper`), interleaved; the CPU-sized configs at every
-    thread count, the shipped ones at the largest only."""
+    thread count, the shipped ones at the largest only. 'compiled' and 'with_data' run for the CPU-sized configs
+    at the largest thread count (where the target is set); elsewhere they are None. ``--quick`` skips 'compiled'
+    (minutes of compile time; tests/test_train_compile.py covers it) and ``data`` = (root, frames) of 'with_data'."""
     rows = []
     for threads in threads_list:
         names = [c for c in configs if c in CPU_SIZED or threads == max(threads_list) or quick_points]
         if not names:
             continue
         torch.set_num_threads(threads)
-        fns, pts = {}, {}
+        fns, pts, compile_s = {}, {}, {}
         for name in names:
             n = quick_points or train_points(load_config(cfg_path(name)))
             pts[name] = n
-            for variant in TRAIN_VARIANTS:
-                fns[(name, variant)] = train_stepper(name, n, batch_size, variant)
+            full = name in CPU_SIZED and threads == max(threads_list)
+            for variant in TRAIN_VARIANTS if full else BASE_VARIANTS:
+                if variant == 'compiled' and quick_points:
+                    continue
+                fns[(name, variant)] = train_stepper(name, n, batch_size, variant, data)
+                if variant == 'compiled':
+                    compile_s[name] = fns[(name, variant)].compile_s
         med = interleaved(fns, steps)
-        rows += [dict(config=name, threads=threads, points=pts[name],
-                      **{f'{v}_fps': batch_size / med[(name, v)] for v in TRAIN_VARIANTS}) for name in names]
+        rows += [dict(config=name, threads=threads, points=pts[name], compile_s=compile_s.get(name),
+                      **{f'{v}_fps': batch_size / med[(name, v)] if (name, v) in med else None
+                         for v in TRAIN_VARIANTS}) for name in names]
     return rows
 
 
@@ -396,10 +441,10 @@ def profile_ops(fn, top=12):
 
 
 def bench_profiles(train_config, infer_config, threads, points, batch_size):
-    """Where the time goes: one training step (default layout) and one fused inference forward."""
+    """Where the time goes: one training step (the default, and channels first) and one fused inference forward."""
     torch.set_num_threads(threads)
     out = {}
-    for variant in ('default', 'rows'):
+    for variant in ('default', 'channels_first'):
         out[f'train {train_config} ({variant})'] = profile_ops(train_stepper(
             train_config, train_points(load_config(cfg_path(train_config))), batch_size, variant))
     model, cfg, n_feat = build(infer_config)
@@ -420,6 +465,8 @@ def main(argv=None):
     ap.add_argument('--sizes', type=int, nargs='*', default=[4096, 16384, 65536])
     ap.add_argument('--train-batch', type=int, default=2)
     ap.add_argument('--train-steps', type=int, default=3)
+    ap.add_argument('--train-data', default=BENCH_DATA, help='synthetic frames of the with-data training variant '
+                    '(generated there once)')
     ap.add_argument('--quick', action='store_true', help='1 run per variant, 1 thread, one size, 1 training step, '
                     'training at --points (smoke test of the script)')
     ap.add_argument('--out', default=os.path.join(ROOT, 'docs', 'performance.md'))
@@ -447,12 +494,13 @@ def main(argv=None):
         stages[name] = stage_times(fuse_for_inference(model), make_batch(args.points, 1, n_feat), args.repeats)
     batch = bench_batch(configs, args.threads, args.points, args.repeats, args.batch)
     sizes = bench_sizes(configs, top, args.sizes, args.repeats)
-    train = bench_train(train_configs, args.threads, args.train_batch, args.train_steps, quick_points) \
+    data = (args.train_data, 2 if args.quick else 16)
+    train = bench_train(train_configs, args.threads, args.train_batch, args.train_steps, quick_points, data) \
         if train_configs else []
     for r in train:
         print(f'  train {r["config"]:<14} {r["threads"]} thr {r["points"]} pts  reference {r["reference_fps"]:.2f} '
-              f'default {r["default_fps"]:.2f} ({r["default_fps"] / r["reference_fps"]:.2f}x)  rows '
-              f'{r["rows_fps"]:.2f} frames/s ({r["rows_fps"] / r["reference_fps"]:.2f}x)')
+              'frames/s; ' + '  '.join(f'{v} {r[v + "_fps"]:.2f} ({r[v + "_fps"] / r["reference_fps"]:.2f}x)'
+                                       for v in TRAIN_VARIANTS[1:] if r[v + '_fps'] is not None))
     cpu_sized = [c for c in train_configs if c in CPU_SIZED] or train_configs or configs
     profiles = {} if args.quick else bench_profiles(cpu_sized[0], configs[0], top, args.points, args.train_batch)
     args.load = (load_start, os.getloadavg()[0] if hasattr(os, 'getloadavg') else 0.0)

@@ -81,24 +81,40 @@ def report(args, inf, batch, sizes, train, stages, profiles, cpu_sized):
             L.append(f'| {name} | ' + ' | '.join(f'{d[n]:.0f}' for n in ns) + ' |')
         L.append('')
     if train:
+        variants = ('reference', 'channels_first', 'default', 'compiled', 'with_data')
         L += [f'## Training step (forward + backward + optimizer), batch {args.train_batch}', '',
               'Points per frame: the config\'s training NUM_POINTS; optimizer: the config\'s (`adam_onecycle`). '
               '*reference* = the code before the speed work: channels-first shared MLPs, the optimizer updating one '
-              'parameter at a time; *default* = what training runs by default: channels first, multi-tensor '
-              'optimizer (bitwise the same parameters as the reference); *rows* = the rows layout, opt-in for training '
-              'with `PDMSSD_MLP_LAYOUT=rows` (same parameters, same maths, other float rounding), multi-tensor '
-              'optimizer. The data pipeline is not in these numbers (`benchmarks/data_bench.py`).', '',
-              '| config | threads | points | reference frames/s | default frames/s | rows frames/s | default / ref | '
-              'rows / ref |', '|---|---|---|---|---|---|---|---|']
+              'parameter at a time; *channels_first* = the default before the rows layout: channels first, '
+              'multi-tensor optimizer (bitwise the same parameters as the reference); *default* = what '
+              '`tools/train.py` runs: the rows layout (same parameters, same maths, other float rounding; '
+              '`--mlp_layout channels_first` switches back), multi-tensor optimizer; *compiled* = the default through '
+              '`torch.compile` (`tools/train.py --compile`; the compile time is not in the rate but in its own '
+              'column); *with_data* = the default plus fetching each batch from the config\'s training data pipeline '
+              '(16 synthetic frames: reading, GT sampling, augmentation, point sampling, collation, in the main '
+              'process as benchmarks/accuracy.py trains). The other variants step on one fixed batch. *compiled* and '
+              '*with_data* run for the CPU-sized configs at the largest thread count.', '',
+              '| config | threads | points | ' + ' | '.join(f'{v} frames/s' for v in variants) + ' | ' +
+              ' | '.join(f'{v} / ref' for v in variants[1:]) + ' | compile s |',
+              '|---|---|---|' + '---|' * (2 * len(variants))]
+
+        def ratio(r, v):
+            return None if r[f'{v}_fps'] is None else r[f'{v}_fps'] / r['reference_fps']
         for r in train:
-            L.append(f'| {r["config"]} | {r["threads"]} | {r["points"]} | {r["reference_fps"]:.2f} | '
-                     f'{r["default_fps"]:.2f} | {r["rows_fps"]:.2f} | {r["default_fps"] / r["reference_fps"]:.2f}x | '
-                     f'{r["rows_fps"] / r["reference_fps"]:.2f}x |')
-        cpu = [r for r in train if r['config'] in cpu_sized]
-        if cpu:
-            met = ', '.join(f'{r["config"]} {r["threads"]} thr {r["rows_fps"] / r["reference_fps"]:.2f}x'
-                            for r in cpu)
-            L += ['', f'Target (CPU-sized configs train >= 1.5x faster than the reference): rows {met}']
+            fps = ' | '.join('-' if r[f'{v}_fps'] is None else f'{r[f"{v}_fps"]:.2f}' for v in variants)
+            rat = ' | '.join('-' if ratio(r, v) is None else f'{ratio(r, v):.2f}x' for v in variants[1:])
+            comp = '-' if r.get('compile_s') is None else f'{r["compile_s"]:.0f}'
+            L.append(f'| {r["config"]} | {r["threads"]} | {r["points"]} | {fps} | {rat} | {comp} |')
+        target = [r for r in train if r['config'] in cpu_sized and r['with_data_fps'] is not None]
+        if target:
+            def verdict(r):
+                x = ratio(r, 'with_data')
+                return f'{r["config"]} {x:.2f}x ' + ('met' if x >= 1.5 else 'not met')
+            L += ['', 'Target (CPU-sized configs, batch 2, most threads, data included: >= 1.5x the reference): ' +
+                  ', '.join(verdict(r) for r in target) + '. Model only: ' +
+                  ', '.join(f'{r["config"]} {r["threads"]} thr default {ratio(r, "default"):.2f}x' +
+                            (f', compiled {ratio(r, "compiled"):.2f}x' if r['compiled_fps'] is not None else '')
+                            for r in train if r['config'] in cpu_sized)]
         L.append('')
     for title, (ops_, total) in profiles.items():
         L += [f'## Profile: {title}, {top} threads ({total:.0f} ms of op time)', '',

@@ -220,13 +220,17 @@ def write_report(path, rows, argv):
     command, commit and machine of every invocation; nothing in that file is written by hand."""
     import datetime
     import torch
+    from pdmssd.datasets.synthetic.generate import GENERATOR_VERSION
+    from pdmssd.models.model_utils import pointwise
     store = os.path.splitext(path)[0] + '.json'
     runs = json.load(open(store)) if os.path.isfile(store) else []
     commit = git_commit()
     runs.append({'command': 'python benchmarks/overfit_ap.py ' + ' '.join(argv), 'commit': commit,
                  'when': datetime.datetime.now().isoformat(timespec='minutes'),
                  'machine': f'{os.cpu_count()} CPUs, torch {torch.__version__}, '
-                            f'OMP_NUM_THREADS={os.environ.get("OMP_NUM_THREADS", "unset")}', 'rows': rows})
+                            f'OMP_NUM_THREADS={os.environ.get("OMP_NUM_THREADS", "unset")}, training MLP layout '
+                            f'{pointwise.current_layout(training=True)}, generator version {GENERATOR_VERSION}',
+                 'rows': rows})
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(store, 'w') as f:
         json.dump(runs, f, indent=1)

@@ -102,11 +102,12 @@ def test_fusing_leaves_the_original_model_trainable():
 
 
 def test_layout_policy():
-    assert pointwise.current_layout(training=False) == 'rows'
-    assert pointwise.current_layout(training=True) == 'channels_first'
-    with pointwise.use_layout('rows'):
-        assert pointwise.current_layout(training=True) == 'rows'
-    assert pointwise.current_layout(training=True) == 'channels_first'
+    # the default ('auto'): rows in both modes; 'channels_first' is the switch back to the original NCHW code
+    assert pointwise.current_layout(training=False) == pointwise.current_layout(training=True) == 'rows'
+    with pointwise.use_layout('channels_first'):
+        assert pointwise.current_layout(training=True) == 'channels_first'
+        assert pointwise.current_layout(training=False) == 'channels_first'
+    assert pointwise.current_layout(training=True) == 'rows'
     with pytest.raises(ValueError):
         pointwise.set_layout('nhwc')
 

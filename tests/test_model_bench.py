@@ -10,7 +10,8 @@ import model_bench as mb  # noqa: E402
 
 def test_quick_run_writes_the_report(tmp_path):
     out = tmp_path / 'performance.md'
-    res = mb.main(['--quick', '--points', '1024', '--batch', '2', 'ia_ssd_cpu', '--out', str(out)])
+    res = mb.main(['--quick', '--points', '1024', '--batch', '2', 'ia_ssd_cpu', '--out', str(out),
+                   '--train-data', str(tmp_path / 'frames')])
     text = out.read_text()
     for heading in ('# Performance', '## Inference, batch 1', '## Batch and threads', '## Input size',
                     '## Training step', 'Target (inference / floor', 'Target (CPU-sized configs'):
@@ -20,4 +21,6 @@ def test_quick_run_writes_the_report(tmp_path):
     assert row['db'] is not None and row['db'] < 1e-3 and row['ds'] < 1e-4   # same predictions
     assert row['dense'] > row['executed'] > 0 and row['new_ms'] > 0 and row['rate'] > 0
     (train,) = res['train']
-    assert train['reference_fps'] > 0 and train['default_fps'] > 0 and train['rows_fps'] > 0
+    assert all(train[f'{v}_fps'] > 0 for v in ('reference', 'channels_first', 'default', 'with_data'))
+    assert train['compiled_fps'] is None            # --quick skips the compile (tests/test_train_compile.py)
+    assert 'data included: >= 1.5x the reference): ia_ssd_cpu ' in text

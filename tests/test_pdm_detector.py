@@ -179,18 +179,20 @@ def test_pseudo_centres_with_few_covered_cells(joint_model):
 
 @pytest.mark.slow
 def test_joint_short_overfit_lowers_heatmap_loss():
-    """A few Adam steps on one batch: the heatmap branch learns (its focal loss falls several-fold)."""
+    """A few Adam steps on one batch: the heatmap branch learns (its focal loss falls several-fold). At this
+    learning rate the first steps spike (by 2-10x, step 3 or 4) and where a spike lands depends on float rounding
+    (layout, thread count), so the check is on the best of the last four of 12 steps, not on one step."""
     model = _build(_model_section('joint'), seed=3).train()
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     hist = []
-    for _ in range(6):
+    for _ in range(12):
         ret, tb, _ = model(_batch(SCENES))
         opt.zero_grad()
         ret['loss'].backward()
         opt.step()
         hist.append(tb['loss_heatmap'])
     assert all(math.isfinite(h) for h in hist)
-    assert hist[-1] < 0.3 * hist[0], hist
+    assert min(hist[-4:]) < 0.3 * hist[0], hist
 
 
 def _kitti_000008():

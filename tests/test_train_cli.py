@@ -160,3 +160,16 @@ def test_command_line_errors_are_one_line(tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1 and proc.stderr.strip().startswith('error: config file not found')
     assert 'Traceback' not in proc.stderr
+
+
+def test_mlp_layout_switch_holds_for_the_run_only(toy_yaml, tmp_path):
+    """--mlp_layout channels_first: logged for the run, and an in-process caller keeps its own policy after it."""
+    from pdmssd.models.model_utils import pointwise
+    r = _train(toy_yaml(), tmp_path / 'out', '--max_iters', '1', '--skip_eval', '--mlp_layout', 'channels_first')
+    (log,) = glob.glob(os.path.join(r['run_dir'], 'log_train_*.txt'))
+    seen = [ln for ln in open(log) if 'shared MLP layout' in ln]
+    assert len(seen) == 1 and seen[0].rstrip().endswith('shared MLP layout: channels_first')
+    assert pointwise.current_layout(training=True) == 'rows'
+    r = _train(toy_yaml(), tmp_path / 'out', '--max_iters', '1', '--skip_eval', '--extra_tag', 'rows')
+    (log,) = glob.glob(os.path.join(r['run_dir'], 'log_train_*.txt'))
+    assert any(ln.rstrip().endswith('shared MLP layout: rows') for ln in open(log))

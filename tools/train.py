@@ -9,6 +9,7 @@ An existing run folder is resumed from its newest checkpoint unless --no_auto_re
 See docs/training.md.
 """
 import argparse
+import contextlib
 import os
 import signal
 import sys
@@ -74,6 +75,9 @@ def parse_args(argv=None):
     p.add_argument('--compile', action='store_true',
                    help='torch.compile the training forward/backward (off by default: not faster yet on the CPU '
                         'configs, and the first steps pay the compile time; docs/training.md)')
+    p.add_argument('--mlp_layout', choices=('rows', 'channels_first'), default=None,
+                   help="layout of the backbone's shared MLPs (default: rows, or env PDMSSD_MLP_LAYOUT); "
+                        "channels_first reproduces runs made before rows became the default bit for bit")
     p.add_argument('--device', default=None, help="'cpu' or 'cuda' (default: cuda when available)")
     p.add_argument('--log_interval', type=cli.positive_int, default=20, help='log a line every N steps')
     p.add_argument('--no_progress', action='store_true', help='no tqdm bars')
@@ -184,7 +188,12 @@ def main(argv=None):
     cfg, rank, world, device, logger = s['cfg'], s['rank'], s['world'], s['device'], s['logger']
     optim_cfg = cfg.OPTIMIZATION
     held_signals = {}   # handlers replaced while a signalled stop finishes; restored on the way out
+    from pdmssd.models.model_utils import pointwise
+    layout = contextlib.ExitStack()   # --mlp_layout holds for this run only (in-process callers keep theirs)
     try:
+        if args.mlp_layout:
+            layout.enter_context(pointwise.use_layout(args.mlp_layout))
+        logger.info(f'shared MLP layout: {pointwise.current_layout(training=True)}')
         train_set = build_dataset(cfg, True, logger, args.data_path)
         loader, sampler = build_loader(train_set, int(optim_cfg.BATCH_SIZE_PER_GPU), shuffle=True, seed=s['seed'],
                                        rank=rank, world_size=world, workers=args.workers,
@@ -293,6 +302,7 @@ def main(argv=None):
         if s['lock'] is not None:
             s['lock'].release()
         dist_utils.destroy()
+        layout.close()
         for sig, handler in held_signals.items():   # a caller in the same process (quickstart, benchmarks) gets
             signal.signal(sig, handler)              # its own handlers back: Ctrl-C works there again
 

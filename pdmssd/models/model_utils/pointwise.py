@@ -8,8 +8,8 @@ K rows. The maths is the same; only the summation order inside the products diff
 
 The modules are the usual ``nn.Sequential`` of Conv1d/Conv2d (1x1) / Linear, BatchNorm1d/2d and ReLU, so
 parameters, state-dict names and BatchNorm running statistics stay exactly those of the channels-first code.
-Which layout the point backbone uses is a policy (:func:`current_layout`): rows for inference, channels first for
-training unless ``PDMSSD_MLP_LAYOUT=rows``.
+Which layout the point backbone uses is a policy (:func:`current_layout`): rows, for training and inference, unless
+``PDMSSD_MLP_LAYOUT=channels_first`` (or ``tools/train.py --mlp_layout channels_first``).
 """
 import contextlib
 import os
@@ -29,14 +29,14 @@ if _layout[0] not in LAYOUTS:
 def current_layout(training=False):
     """Layout the point backbone's shared MLPs run on: 'rows' or 'channels_first' (the original NCHW code).
 
-    The policy (``set_layout`` / ``use_layout`` / env ``PDMSSD_MLP_LAYOUT``) is 'auto' by default: rows for
-    inference, channels first for training. Training on rows is the same maths and ~1.2x faster on CPU, but its
-    float rounding differs, and short chaotic training runs (a few steps at a high learning rate) then end
-    elsewhere; 'auto' keeps training bit-identical to the code before the rows layout existed.
+    The policy (``set_layout`` / ``use_layout`` / env ``PDMSSD_MLP_LAYOUT``) is 'auto' by default, which is rows for
+    inference and training: the same maths as channels first and 1.2-1.3x faster training steps on CPU
+    (docs/performance.md), with other float rounding; docs/memorisation.md and docs/training.md show that it learns
+    the same. 'channels_first' reproduces, bit for bit, training runs made before rows became the default.
+    ``training`` is kept for callers that ask per mode; both modes follow the same policy.
     """
-    if _layout[0] == 'auto':
-        return 'channels_first' if training else 'rows'
-    return _layout[0]
+    del training
+    return 'rows' if _layout[0] == 'auto' else _layout[0]
 
 
 def set_layout(name):
