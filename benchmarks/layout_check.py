@@ -101,16 +101,32 @@ def table(args):
     return lines
 
 
+def invocations(args, layout):
+    """'started, minutes, commit, OMP_NUM_THREADS x jobs' of every benchmarks/accuracy.py call of ``layout``."""
+    out, found = os.path.join(args.out, layout), []
+    for work in sorted(os.listdir(out)) if os.path.isdir(out) else []:
+        for inv in read(os.path.join(out, work, 'invocations.json')) or []:
+            found.append(f'{inv["started"]}, {inv["minutes"]:.1f} min, commit {inv["commit"]}, OMP_NUM_THREADS='
+                         f'{inv.get("omp_threads") or "unset"} x {inv.get("jobs")} jobs')
+    return found
+
+
 def write_doc(args, lines):
     import torch
     cmds = [f'`PDMSSD_MLP_LAYOUT={layout} python benchmarks/accuracy.py {" ".join(accuracy_argv(args, layout))}`'
             .replace(REPO + os.sep, '') for layout in LAYOUTS]
     text = ['# Layout check: training on rows against channels first', '',
             '_Written by `benchmarks/layout_check.py`; do not edit by hand._', '',
-            f'- command: `{" ".join(["python benchmarks/layout_check.py"] + args.argv)}`',
-            '- runs: ' + '; '.join(cmds),
-            f'- machine: {os.cpu_count()} CPUs, torch {torch.__version__}, OMP_NUM_THREADS='
-            f'{os.environ.get("OMP_NUM_THREADS", "unset")}, {args.jobs} jobs at a time',
+            '- command: `python benchmarks/layout_check.py` (it runs the two below, then writes this table)',
+            '- runs: ' + '; '.join(cmds)]
+    text += [f'- {layout} invocations: ' + ('; '.join(invocations(args, layout)) or 'none') for layout in LAYOUTS]
+    data = os.path.join(args.out, 'data')
+    for tag in sorted(os.listdir(data)) if os.path.isdir(data) else []:
+        stamp = read(os.path.join(data, tag, 'synthetic_generator.json')) or {}
+        text.append(f'- data (shared by both layouts): {tag}, synthetic generator version '
+                    f'{stamp.get("generator_version", "unknown")}')
+    text += [f'- table written by `{" ".join(["python benchmarks/layout_check.py"] + args.argv)}` with torch '
+             f'{torch.__version__} on {os.cpu_count()} CPUs',
             f'- budget, seeds and models fixed before the runs: {args.steps} steps, seeds '
             f'{" ".join(map(str, args.seeds))}, {" ".join(args.models)}', '',
             'Final checkpoints, KITTI AP_R40 moderate on the synthetic val split (strict IoU unless stated) and Car '
