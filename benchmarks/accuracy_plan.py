@@ -21,6 +21,7 @@ BENCH = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(BENCH)
 sys.path.insert(0, REPO)
 sys.path.insert(0, BENCH)
+from pdmssd.datasets.synthetic.sensor import NUM_COLUMNS  # noqa: E402  (the LiDAR measured on KITTI 000008)
 
 CFG_DIR = os.path.join(REPO, 'cfgs', 'kitti_models')
 CLASSES = ('Car', 'Pedestrian', 'Cyclist')
@@ -53,7 +54,7 @@ class Scale:
 
 
 FULL = Scale('full', train_frames=1200, val_frames=300, curve_val_frames=100, steps=1200, seeds=(0, 1),
-             ablation_seeds=1, curve_points=6, lidar_columns=2048, ablation_values=None, latency_frames=5,
+             ablation_seeds=1, curve_points=6, lidar_columns=NUM_COLUMNS, ablation_values=None, latency_frames=5,
              latency_repeats=5)
 QUICK = Scale('quick', train_frames=6, val_frames=3, curve_val_frames=3, steps=4, seeds=(0,), ablation_seeds=1,
               curve_points=2, lidar_columns=1024, ablation_values=1, latency_frames=1, latency_repeats=2)

@@ -1,4 +1,6 @@
-"""Synthetic generator version 2: reflectance model, kerbs, clutter, KITTI per-frame class counts, version stamp."""
+"""Synthetic generator versions 2 and 3: detection and reflectance model, the beam geometry measured on 000008, kerbs,
+clutter, KITTI per-frame class counts, version stamp."""
+import inspect
 import json
 import math
 import os
@@ -6,13 +8,15 @@ import os
 import numpy as np
 import pytest
 
+from pdmssd.datasets.kitti.calibration import Calibration
 from pdmssd.datasets.synthetic import shapes
 from pdmssd.datasets.synthetic.generate import (GENERATOR_VERSION, STAMP_FILE, check_generator_version,
                                                 dataset_generator_version, generate_dataset, stale_reason)
 from pdmssd.datasets.synthetic.scene import (CAMERA_HALF_FOV, KITTI_RATES, MAX_COUNT, Scene, flat_ground,
                                              sample_counts, sample_scene)
-from pdmssd.datasets.synthetic.sensor import LidarModel
-from conftest import load_tool
+from pdmssd.datasets.synthetic.sensor import (NUM_COLUMNS, SPEC_DETECTION, SPEC_ROAD, LidarModel, hdl64_elevations,
+                                              hdl64_emitter_heights)
+from conftest import TEST_DATA, load_tool
 
 H = 1.73
 
@@ -65,6 +69,130 @@ def test_weak_return_zeros_in_a_scan_grow_with_range():
     shares = [zero[(r >= lo) & (r < hi)].mean() for lo, hi in ((5, 15), (25, 40), (50, 120))]
     assert shares[0] < 0.05 and shares[0] <= shares[1] < shares[2] and shares[2] > 0.5
     assert (r > 45).sum() > 100       # the data sheet's 50 m on pavement: the road does not end at 40 m
+
+
+# ------------------------------------------------------------------------------------------------ detection
+def test_data_sheet_ranges_are_detected_with_90_percent_and_strong_surfaces_always():
+    """The data sheet's targets at its ranges (pavement at 50 m seen at its grazing angle, a 0.8-albedo car at
+    120 m) are detected with probability >= 0.9; a near-normal, bright, near surface with probability ~1: only the
+    base dropout remains (version 2 put the pavement at 50 %)."""
+    lm = LidarModel()
+    keep = 1 - lm.base_dropout
+    albedo, r = SPEC_ROAD
+    road = lm.detection_probability(np.array([albedo]), np.array([H / math.hypot(r, H)]), np.array([r]), 0.0)[0]
+    assert road / keep == pytest.approx(SPEC_DETECTION, abs=1e-3)
+    car = lm.detection_probability(np.array([0.8]), np.array([1.0]), np.array([120.0]), 0.0)[0]
+    assert car / keep > 0.99
+    strong = lm.detection_probability(np.array([0.3, 0.6]), np.array([0.9, 0.95]), np.array([15.0, 30.0]), 0.0)
+    assert np.allclose(strong, keep, atol=1e-9)
+    assert lm.detection_probability(np.array([0.3]), np.array([1.0]), np.array([10.0]), 0.6)[0] == \
+        pytest.approx(keep * 0.4)                                   # glass keeps its material dropout
+
+
+def test_weak_echoes_are_detected_and_read_zero():
+    """The detection floor lies below the intensity floor: an echo whose signal is half the intensity floor (at
+    normal incidence both signals are albedo (R_ref / r)^2) is detected with probability > 0.95 and reads 0."""
+    lm = LidarModel()
+    r = np.array([25.0, 50.0, 80.0])
+    albedo = 0.5 * lm.zero_threshold * (r / lm.ref_range) ** 2
+    one = np.ones(3)
+    assert (lm.detection_probability(albedo, one, r, 0.0) / (1 - lm.base_dropout) > 0.95).all()
+    assert (lm.reflectance(albedo, one, r, 0.3 * one, np.zeros(3)) == 0).all()
+
+
+def test_far_road_returns_are_kept_as_zero_reflectance_points():
+    """A flat road alone: 30-45 m away most rays that reach the road give a point, and 45-60 m away a good share
+    still does, nearly all reading 0 (weak echoes; version 2 returned 59 % and 17 %)."""
+    lm = LidarModel()
+    scene = Scene(ground=flat_ground(H))
+    dirs, depth, prim, *_ = lm.cast(scene)
+    ground = prim == -2
+    ray_r = depth[ground] * np.hypot(dirs[ground][:, 0], dirs[ground][:, 1])
+    pts = lm.scan(scene, np.random.default_rng(0), az_offset=0.0).points
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    band = lambda v, lo, hi: (v >= lo) & (v < hi)      # noqa: E731
+    assert band(r, 30, 45).sum() / band(ray_r, 30, 45).sum() > 0.8
+    far = band(r, 45, 60)
+    assert far.sum() / band(ray_r, 45, 60).sum() > 0.3 and (pts[far, 3] == 0).mean() > 0.9
+
+
+# ------------------------------------------------------------------------------------------------ beams
+REAL_8 = os.path.join(TEST_DATA, 'kitti_real', 'training')
+
+
+def _points_and_rings_000008():
+    """The real frame 000008: points (N, 4) f8, azimuth (N,) rad and laser ring (N,) of each point, top down. The
+    file stores the points ring by ring, each ring from azimuth 0 to +40 deg and (past the cropped back) from -40
+    to 0 deg, so every change of the azimuth's sign starts a half."""
+    p = np.fromfile(os.path.join(REAL_8, 'velodyne', '000008.bin'), np.float32).reshape(-1, 4).astype(np.float64)
+    az = np.arctan2(p[:, 1], p[:, 0])
+    return p, az, np.r_[0, np.cumsum(np.diff(az >= 0) != 0)] // 2
+
+
+def _rings_000008():
+    """Per laser ring of the real frame 000008, top down: (elevation deg, emitter height m, largest residual m) of
+    the least-squares line z = h + rho tan(el)."""
+    p, _, ring = _points_and_rings_000008()
+    rho = np.hypot(p[:, 0], p[:, 1])
+    out = []
+    for k in range(ring.max() + 1):
+        m = ring == k
+        a = np.stack([np.ones(m.sum()), rho[m]], axis=1)
+        (h, slope), *_ = np.linalg.lstsq(a, p[m, 2], rcond=None)
+        out.append((math.degrees(math.atan(slope)), h, np.abs(p[m, 2] - a @ (h, slope)).max()))
+    return np.array(out)
+
+
+def test_beam_table_is_the_one_measured_on_000008():
+    """The 46 rings of 000008 are straight lines from their emitters (residual < 2 mm), and the model's first 46
+    beams have their elevations (0.005 deg) and emitter heights (the block means, 8 mm)."""
+    rings = _rings_000008()
+    assert len(rings) == 46 and rings[:, 2].max() < 0.002
+    assert np.abs(rings[:, 0] - hdl64_elevations()[:46]).max() < 0.005
+    assert np.abs(rings[:, 1] - hdl64_emitter_heights()[:46]).max() < 0.008
+    el = hdl64_elevations()
+    assert len(el) == 64 and (np.diff(el) < 0).all() and el[-1] == pytest.approx(-24.8)
+
+
+def test_column_count_is_the_mean_ring_spacing_measured_on_000008():
+    """Along the 46 rings of 000008 the azimuth steps without a missed point (below 0.25 deg: a missed point
+    makes a step of at least 0.26 deg), half steps included, average 360 / NUM_COLUMNS to 0.002 deg (2048
+    columns would be 0.176 deg), and the model, generate_dataset and the tool default to NUM_COLUMNS."""
+    _, az, ring = _points_and_rings_000008()
+    steps = np.concatenate([np.diff(np.sort(np.degrees(az[ring == k]))) for k in range(ring.max() + 1)])
+    steps = steps[steps < 0.25]
+    assert len(steps) > 12000 and ((steps > 0.05) & (steps < 0.12)).mean() > 0.08     # the half steps are there
+    assert abs(steps.mean() - 360 / NUM_COLUMNS) < 0.002
+    assert LidarModel().num_columns == NUM_COLUMNS
+    assert inspect.signature(generate_dataset).parameters['num_columns'].default == NUM_COLUMNS
+    args = load_tool('make_synthetic_kitti').parse_args(['--out', 'x', '--num-train', '1', '--num-val', '0'])
+    assert args.azimuth_columns == NUM_COLUMNS
+
+
+def test_emitter_heights_bring_the_46_beams_of_000008_into_its_image():
+    """On a flat road seen through 000008's camera, the rays from the emitters reach image_2 on beams 0-45, as the
+    real frame's 46 rings do; from a single origin the same table would reach it on 44 beams only."""
+    calib = Calibration.from_file(os.path.join(REAL_8, 'calib', '000008.txt'))
+
+    def beams_in_image(lm):
+        dirs, depth, prim, *_ = lm.cast(Scene(ground=flat_ground(H)))
+        xyz = dirs * np.where(prim == -1, 40.0, depth)[..., None]      # a miss: a point 40 m along the ray
+        xyz[..., 2] += lm.emitter_z[:, None]
+        return np.flatnonzero(calib.fov_flag(xyz.reshape(-1, 3), (375, 1242)).reshape(depth.shape).any(axis=1))
+
+    lm = LidarModel()
+    assert beams_in_image(lm).tolist() == list(range(46))
+    lm.emitter_z = np.zeros(64)
+    assert beams_in_image(lm).tolist() == list(range(44))
+
+
+def test_ground_rings_start_at_their_emitter():
+    """A flat road: the lowest measured beam (-15.654 deg, emitted 0.124 m above the origin) draws its ring at
+    rho = (H + 0.124) / tan(15.654 deg) = 6.62 m on the road surface z = -H."""
+    pts = LidarModel().scan(Scene(ground=flat_ground(H)), np.random.default_rng(0), az_offset=0.0).points
+    rho = np.hypot(pts[:, 0], pts[:, 1])
+    ring = np.abs(rho - (H + 0.124) / math.tan(math.radians(15.654))) < 0.05
+    assert ring.sum() > 1500 and np.abs(pts[ring, 2] + H).max() < 0.02
 
 
 # ------------------------------------------------------------------------------------------------ ground
@@ -179,8 +307,8 @@ def test_generated_folder_is_stamped_and_accepted(tmp_path):
     out = tmp_path / 'synth'
     generate_dataset(str(out), 1, 0, seed=3)
     stamp = json.loads((out / STAMP_FILE).read_text())
-    assert stamp['generator_version'] == GENERATOR_VERSION == 2 and stamp['seed'] == 3
-    assert dataset_generator_version(str(out)) == 2 and stale_reason(str(out)) is None
+    assert stamp['generator_version'] == GENERATOR_VERSION == 3 and stamp['seed'] == 3
+    assert dataset_generator_version(str(out)) == 3 and stale_reason(str(out)) is None
     check_generator_version(str(out))
 
 
@@ -221,7 +349,7 @@ def _refuse_to_generate(*args, **kwargs):
 
 
 def test_quickstart_regenerates_an_old_generator_dataset(tmp_path, monkeypatch, capsys):
-    """quickstart's cache: the same frames and seed but no version-2 stamp -> it says why and regenerates."""
+    """quickstart's cache: the same frames and seed but no version stamp -> it says why and regenerates."""
     from pdmssd.datasets.synthetic import generate
     qs = load_tool('quickstart')
     args = qs.parse_args(['--smoke', '--train_frames', '2', '--val_frames', '1'])

@@ -69,7 +69,7 @@ def test_fov_points_and_reflectance_like_the_real_frame(real):
 
 def test_points_on_cars_like_the_real_frame(real):
     """The unoccluded real cars of 000008 at 21.9 m (173 points) and 34.3 m (55 points) against
-    the same car alone in a synthetic scan at the same position and heading (176 and 92): within a
+    the same car alone in a synthetic scan at the same position and heading (about 175 and 100): within a
     factor 2."""
     pts, calib, annos = real
     m = annos['name'] == 'Car'

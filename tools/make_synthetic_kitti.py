@@ -11,6 +11,7 @@ from pdmssd.utils import cli
 
 
 def parse_args(argv=None):
+    from pdmssd.datasets.synthetic.sensor import NUM_COLUMNS    # imports torch: after main's OMP_NUM_THREADS
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument('--out', required=True, help='output root (gets training/, testing/, ImageSets/)')
     p.add_argument('--num-train', type=int, required=True, help='frames listed in ImageSets/train.txt')
@@ -18,8 +19,9 @@ def parse_args(argv=None):
     p.add_argument('--num-test', type=int, default=0, help='frames in testing/ (no labels), ImageSets/test.txt')
     p.add_argument('--seed', type=int, default=0, help='dataset seed; frame i depends only on (seed, split, i)')
     p.add_argument('--workers', type=int, default=1, help='worker processes')
-    p.add_argument('--azimuth-columns', type=int, default=2048,
-                   help='LiDAR azimuth steps per revolution (2048 ~ KITTI 10 Hz; 4500 = 0.08 deg, 5 Hz mode)')
+    p.add_argument('--azimuth-columns', type=int, default=NUM_COLUMNS,
+                   help=f'LiDAR azimuth steps per revolution ({NUM_COLUMNS}: the mean 0.167 deg step measured on '
+                        'KITTI 000008, the HDL-64E at 10 Hz; 4500 = 0.08 deg, 5 Hz mode)')
     p.add_argument('--quiet', action='store_true', help='no per-frame progress lines')
     cli.add_debug_flag(p)
     args = p.parse_args(argv)
@@ -34,8 +36,8 @@ def parse_args(argv=None):
 
 
 def main(argv=None):
-    args = parse_args(argv)
     os.environ.setdefault('OMP_NUM_THREADS', '1')
+    args = parse_args(argv)
     from pdmssd.datasets.synthetic.generate import GENERATOR_VERSION, generate_dataset
 
     total = args.num_train + args.num_val + args.num_test

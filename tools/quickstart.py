@@ -138,6 +138,7 @@ def make_data(data_dir, args):
     stamp_file = os.path.join(data_dir, 'quickstart_stamp.json')
     stamp = {'train': args.train_frames, 'val': args.val_frames, 'seed': args.seed, 'smoke': args.smoke}
     from pdmssd.datasets.synthetic.generate import generate_dataset, stale_reason
+    from pdmssd.datasets.synthetic.sensor import NUM_COLUMNS
     if not args.regenerate and os.path.isfile(stamp_file):
         with open(stamp_file) as f:
             same = json.load(f) == stamp and os.path.isfile(os.path.join(data_dir, 'kitti_dbinfos_train.pkl'))
@@ -152,9 +153,9 @@ def make_data(data_dir, args):
     from tqdm import tqdm
     total = args.train_frames + args.val_frames
     with tqdm(total=total, desc='synthetic frames', unit='frame', dynamic_ncols=True) as bar:
-        # smoke: half the azimuth columns (half the rays) -- the frames only have to exercise the pipeline
+        # smoke: 1024 columns (about half the rays) -- the frames only have to exercise the pipeline
         stats = generate_dataset(data_dir, args.train_frames, args.val_frames, seed=args.seed, num_test=0,
-                                 workers=max(1, args.workers), num_columns=1024 if args.smoke else 2048,
+                                 workers=max(1, args.workers), num_columns=1024 if args.smoke else NUM_COLUMNS,
                                  log=lambda r: bar.update(1))
     print(f'{stats["frames"]} frames, {stats["mean_points"]:.0f} points/frame on average, '
           f'{stats["labels"]} label rows')

@@ -1,9 +1,12 @@
 """Generate a synthetic KITTI-format dataset (scene sampling -> ray casting -> labels -> files).
 
-Version: ``GENERATOR_VERSION`` names the generator's physics and scene rules (2: the reflectance model with
-weak-return zeros, curbs, KITTI per-frame class counts, street-long clutter; see docs/synthetic.md). Every
-dataset folder gets a stamp ``synthetic_generator.json`` with it; :func:`check_generator_version` refuses a
-folder made by another version (no stamp = version 1) and names the command that regenerates it.
+Version: ``GENERATOR_VERSION`` names the generator's physics and scene rules (3: the data sheet's ranges read as
+90 % detection points, so the detection floor lies below the intensity floor and weak echoes are kept as points
+that read 0, and the beam table, emitter heights and azimuth column count measured on KITTI's 000008; 2: the
+reflectance model with weak-return zeros, curbs, KITTI per-frame class counts, street-long clutter; 1: before
+issue 19; see docs/synthetic.md). Every dataset folder gets a stamp ``synthetic_generator.json`` with it;
+:func:`check_generator_version` refuses a folder made by another version (no stamp = version 1) and names the
+command that regenerates it.
 
 Determinism: frame ``i`` of split ``training`` / ``testing`` draws all its randomness from
 ``numpy.random.default_rng(SeedSequence([seed, split_code, i]))`` (split_code 0 / 1), so a frame
@@ -20,11 +23,11 @@ import numpy as np
 from .camera import rect_plane, render_image, sample_camera
 from .labels import compute_labels
 from .scene import sample_scene
-from .sensor import LidarModel
+from .sensor import NUM_COLUMNS, LidarModel
 from .writer import frame_id, write_frame, write_image_sets
 
 SPLIT_CODES = {'training': 0, 'testing': 1}
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3
 STAMP_FILE = 'synthetic_generator.json'
 
 
@@ -120,7 +123,7 @@ def _write_one(root, split, index, seed, num_columns):
     return split, index, len(fr.scan.points), n_fov, len(fr.annos['name']), time.perf_counter() - t0
 
 
-def generate_dataset(out, num_train, num_val, seed=0, num_test=0, workers=1, num_columns=2048, log=None):
+def generate_dataset(out, num_train, num_val, seed=0, num_test=0, workers=1, num_columns=NUM_COLUMNS, log=None):
     """Write a synthetic KITTI dataset to ``out``.
 
     training/ holds frames 0 .. num_train + num_val - 1 (ImageSets/train.txt = the first num_train,
