@@ -349,7 +349,9 @@ def test_overfit_single_scene():
     opt = torch.optim.Adam(net.parameters(), lr=3e-3)
     net.train()
     losses = []
-    for it in range(150):
+    # 250 steps: at 150 the lr-3e-3 trajectory was still settling, and whether a box was already tight then
+    # depended on float rounding (thread count, MLP layout); at 250 every GT box is, on both layouts
+    for it in range(250):
         opt.zero_grad()
         ret, tb, _ = net(copy.copy(batch))
         ret['loss'].backward()

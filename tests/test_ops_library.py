@@ -248,26 +248,31 @@ def ops_breaks(explained):
     return out
 
 
-EXPECTED = {'train': {'furthest_point_sample', 'topk_indices', 'ball_query', 'grouping_operation',
-                      'gather_operation', 'points_in_boxes'},
+# train: the default rows layout gathers neighbours with index_select; channels first groups with our op
+EXPECTED = {'train': {'furthest_point_sample', 'topk_indices', 'ball_query', 'gather_operation', 'points_in_boxes'},
+            'train_channels_first': {'furthest_point_sample', 'topk_indices', 'ball_query', 'grouping_operation',
+                                     'gather_operation', 'points_in_boxes'},
             'eval': {'furthest_point_sample', 'topk_indices', 'ball_query', 'gather_operation', 'nms_bev',
                      'boxes_iou3d'}}
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize('mode', ['train', 'eval'])
-@pytest.mark.parametrize('name', ['ia_ssd_cpu', 'pdm_ssd_cpu'])
+@pytest.mark.parametrize('name, mode', [('ia_ssd_cpu', 'train'), ('ia_ssd_cpu', 'train_channels_first'),
+                                        ('ia_ssd_cpu', 'eval'), ('pdm_ssd_cpu', 'train'), ('pdm_ssd_cpu', 'eval')])
 def test_model_forward_has_no_graph_break_at_our_ops(name, mode):
-    """The whole forward of the CPU-sized configs (train: with targets and losses; eval: with NMS and the recall
-    record) traced by dynamo: breaks remain in model code (``.item()``, boolean masks), none at our ops."""
+    """The whole forward of the CPU-sized configs (train: with targets and losses, on the default rows layout and
+    on channels first; eval: with NMS and the recall record) traced by dynamo: breaks remain in model code
+    (``.item()``, boolean masks), none at our ops."""
     sys.path.insert(0, os.path.join(REPO_ROOT, 'benchmarks'))
     import model_bench as mb
+    from pdmssd.models.model_utils import pointwise
     model, _, n_feat = mb.build(name)
-    model.train(mode == 'train')
+    model.train(mode != 'eval')
     batch = mb.make_batch(1024, 2, n_feat, with_boxes=True)
     # eval: NMS has a data-dependent output size, traced only with this flag (train: the flag would make dynamo
     # trace model code that guards on data, e.g. box_coder's class check, which raises instead of breaking)
-    with torch._dynamo.config.patch(capture_dynamic_output_shape_ops=mode == 'eval'):
+    with torch._dynamo.config.patch(capture_dynamic_output_shape_ops=mode == 'eval'), \
+            pointwise.use_layout('channels_first' if mode == 'train_channels_first' else 'auto'):
         explained = torch._dynamo.explain(model)(copy.copy(batch))
     assert ops_breaks(explained) == []
     seen = {str(node.target).split('.')[1] for gm in explained.graphs for node in gm.graph.nodes

@@ -100,10 +100,12 @@ class _SigintHandlerOfTheLoadingProcess(torch.utils.data.Dataset):
 
 def test_data_workers_ignore_ctrl_c_and_the_main_process_does_not():
     """A worker that died of Ctrl-C would leave a multi-batch step (GRAD_ACCUMULATION > 1) without its batches;
-    the main process must keep Python's handler (the trainer's stop handler replaces it while training)."""
+    the main process must keep its handler (the trainer's stop handler replaces it while training). Python's own
+    handler unless pytest was started with Ctrl-C ignored (a background job): then that is what must stay."""
+    before = signal.getsignal(signal.SIGINT)
     loader, _ = build_loader(_SigintHandlerOfTheLoadingProcess(), 1, shuffle=False, workers=1)
     assert [bool(b) for b in loader] == [True, True]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before
 
 
 IN_PROCESS = '''
