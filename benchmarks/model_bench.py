@@ -45,89 +45,14 @@ from pdmssd.config import load_config  # noqa: E402
 import pdmssd.models as M  # noqa: E402
 from pdmssd.models.model_utils import pointwise  # noqa: E402
 from pdmssd.models.model_utils.fuse import fuse_for_inference  # noqa: E402
+from model_bench_inputs import build, cfg_path, make_batch  # noqa: E402
 from model_bench_report import fmt_delta, machine_line, report  # noqa: E402
 
 SHIPPED = ['ia_ssd', 'pdm_ssd_aux', 'pdm_ssd']
 CPU_SIZED = ['ia_ssd_cpu', 'pdm_ssd_cpu']
 
 
-def cfg_path(name):
-    return name if name.endswith('.yaml') else os.path.join(ROOT, f'cfgs/kitti_models/{name}.yaml')
-
-
-# ------------------------------------------------------------------------------------------------ inputs
-def synthetic_scene(n_points, seed=0):
-    """(n, 5) points [0, x, y, z, intensity] and (n_obj, 8) GT boxes [x, y, z, dx, dy, dz, heading, class]."""
-    rng = np.random.default_rng(seed)
-    n_obj = 30
-    per = n_points // 3 // n_obj
-    parts, boxes = [], []
-    for _ in range(n_obj):
-        c = rng.uniform([3, -30, -1.0], [65, 30, -0.6])
-        size = rng.uniform([0.6, 0.5, 1.4], [4.5, 1.9, 1.8])
-        u = rng.uniform(-0.5, 0.5, (per, 3))
-        face = rng.integers(0, 5, per)
-        for f, (axis, v) in enumerate([(0, 0.5), (0, -0.5), (1, 0.5), (1, -0.5), (2, 0.5)]):
-            u[face == f, axis] = v
-        parts.append(c + u * size)
-        label = 1 if size[0] > 2.5 else (2 if size[0] < 1.2 else 3)
-        boxes.append([*c, *size, 0.0, label])
-    n_ground = n_points - per * n_obj
-    parts.append(rng.uniform([0, -40, -1.75], [70.4, 40, -1.6], (n_ground, 3)))
-    xyz = np.concatenate(parts)[rng.permutation(n_points)]
-    inten = rng.uniform(0, 1, (n_points, 1))
-    points = np.concatenate([np.zeros((n_points, 1)), xyz, inten], 1).astype(np.float32)
-    return points, np.array(boxes, dtype=np.float32)
-
-
-def synthetic_frame(n_points, seed=0):
-    """Points of :func:`synthetic_scene`."""
-    return synthetic_scene(n_points, seed)[0]
-
-
-def num_point_features(cfg):
-    enc = cfg.get('DATA_CONFIG', {}).get('POINT_FEATURE_ENCODING', {})
-    used = enc.get('used_feature_list', None) if isinstance(enc, dict) else None
-    return len(used) if used else 4
-
-
-def make_batch(n_points, batch_size, n_feat, with_boxes=False):
-    """batch_dict of ``batch_size`` synthetic frames (seeds 0..B-1)."""
-    pts, gts = [], []
-    for b in range(batch_size):
-        p, g = synthetic_scene(n_points, seed=b)
-        p[:, 0] = b
-        pts.append(p[:, :1 + n_feat])
-        gts.append(g)
-    batch = {'points': torch.from_numpy(np.concatenate(pts)), 'batch_size': batch_size,
-             'frame_id': np.array([f'bench{b}' for b in range(batch_size)])}
-    if with_boxes:
-        batch['gt_boxes'] = torch.from_numpy(np.stack(gts))
-    return batch
-
-
-def build(name, seed=0):
-    """Model of config ``name`` with random weights and non-trivial BatchNorm statistics (so that folding them
-    is exercised), in eval mode. Returns (model, cfg, n_feat)."""
-    cfg = load_config(cfg_path(name))
-    n_feat = num_point_features(cfg)
-    torch.manual_seed(seed)
-    model = M.build_detector(cfg.MODEL, len(cfg.CLASS_NAMES), num_point_features=n_feat,
-                             class_names=list(cfg.CLASS_NAMES),
-                             point_cloud_range=cfg.DATA_CONFIG.get('POINT_CLOUD_RANGE', None))
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for m in model.modules():
-            if isinstance(m, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
-                m.running_mean.copy_(torch.rand(m.num_features, generator=g) * 0.2 - 0.1)
-                m.running_var.copy_(torch.rand(m.num_features, generator=g) + 0.5)
-        # At the default init the class logits sit within +-0.1, where sigmoid scores are packed a float32 ulp
-        # apart: any change of summation order then reorders the ctr-aware top-k and the NMS. Spread them over a
-        # few units, as a trained model's are.
-        for name, m in model.named_modules():
-            if isinstance(m, torch.nn.Sequential) and name.endswith(('confidence_layers', 'cls_center_layers')):
-                m[-1].weight.mul_(100.0)
-    return model.eval(), cfg, n_feat
+# (inputs: model_bench_inputs.py)
 
 
 # ------------------------------------------------------------------------------------------------ measuring
