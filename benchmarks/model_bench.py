@@ -52,9 +52,6 @@ SHIPPED = ['ia_ssd', 'pdm_ssd_aux', 'pdm_ssd']
 CPU_SIZED = ['ia_ssd_cpu', 'pdm_ssd_cpu']
 
 
-# (inputs: model_bench_inputs.py)
-
-
 # ------------------------------------------------------------------------------------------------ measuring
 MATMUL_N = 2048
 
@@ -235,7 +232,7 @@ def train_stepper(name, n_points, batch_size, variant, data=None):
     if variant == 'reference':
         for group in opt.param_groups:
             group['foreach'] = False
-    layout = 'channels_first' if variant in ('reference', 'channels_first') else 'rows'
+    layout = 'channels_first' if variant in ('reference', 'channels_first') else 'auto'   # auto: the default's
     step_model = torch.compile(model) if variant == 'compiled' else model
     batches = training_batches(cfg, batch_size, *(data or ())) if variant == 'with_data' else None
 
