@@ -19,8 +19,9 @@ import sys
 import time
 
 from accuracy_eval import evaluate_run, update_cost, update_sim_to_real
-from accuracy_plan import (HEADLINE, MAIN, REPO, Ctx, all_specs, check_same_recipe, make_ctx, progress, quiet,
-                           read_json, recipe_sets, steps_reached, train_record, write_json)
+from accuracy_plan import (CONVERGENCE, HEADLINE, MAIN, REPO, Ctx, all_progress, all_specs, check_same_recipe,
+                           convergence_ctx, make_ctx, quiet, read_json, recipe_sets, steps_reached, train_record,
+                           with_convergence, write_json)
 from accuracy_report import metric, per_seed, stat, write_report
 from overfit_ap import git_commit, load_tool
 
@@ -110,8 +111,10 @@ def train_run(ctx, spec, seed):
         with quiet(os.path.join(ctx.train_dir(spec, seed), 'console.txt')):
             ret = train_tool.stop_if_signalled(train_tool.main(argv + ['--set', *sets]))
         it = int(ret['state'].it)
+        import torch
         rec['segments'].append({'it': it, 'minutes': (time.time() - t0) / 60, 'reason': ret['reason'],
-                                'checkpoint': os.path.basename(ret['last_ckpt'] or '')})
+                                'checkpoint': os.path.basename(ret['last_ckpt'] or ''),
+                                'jobs': max(1, ctx.args.jobs), 'threads': torch.get_num_threads()})
         rec['done'] = it >= ctx.total_steps
         write_json(path, rec)
         print(f'    {ctx.run_id(spec, seed)}: step {it}/{ctx.total_steps} '
@@ -123,11 +126,12 @@ def train_run(ctx, spec, seed):
 
 # ------------------------------------------------------------------------------------------------ main
 def work_order(ctx, specs):
-    """Seed-major: every main model of seed 0, then of seed 1, ..., then the ablations the same way; so that a
-    budget-stopped run has the main comparison first."""
-    main = [(s, seed) for seed in ctx.scale.seeds for s in specs if s.group == 'main']
-    abl = [(s, seed) for seed in ctx.scale.seeds for s in specs if s.group != 'main' and seed in ctx.seeds(s)]
-    return main + abl
+    """[(ctx, spec, seed)], seed-major: every main model of seed 0, then of seed 1, ..., then the convergence run,
+    then the ablations seed-major; so that a budget-stopped benchmark has the main comparison first."""
+    main = [(ctx, s, seed) for seed in ctx.scale.seeds for s in specs if s.group == 'main']
+    conv = [(convergence_ctx(ctx), CONVERGENCE, ctx.scale.seeds[0])] if with_convergence(ctx) else []
+    abl = [(ctx, s, seed) for seed in ctx.scale.seeds for s in specs if s.group != 'main' and seed in ctx.seeds(s)]
+    return main + conv + abl
 
 
 def do_run(ctx, spec, seed):
@@ -140,7 +144,7 @@ def do_run(ctx, spec, seed):
 
 
 def _pool_item(payload):
-    ctx, spec, seed, threads = payload
+    ctx, spec, seed, threads = payload     # ctx without its caches (they stay in the parent)
     import torch
     torch.set_num_threads(threads)
     return do_run(ctx, spec, seed)
@@ -151,19 +155,20 @@ def do_runs(ctx, order):
     of the CPU threads). Returns True when every run finished."""
     jobs = max(1, ctx.args.jobs)
     if jobs == 1:
-        for spec, seed in order:
-            if not do_run(ctx, spec, seed):
+        for run_ctx, spec, seed in order:
+            if not do_run(run_ctx, spec, seed):
                 return False                                            # stops at the first budget stop
             record_invocation(ctx)
         return True
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
     threads = max(1, (os.cpu_count() or 1) // jobs)
-    bare = Ctx(ctx.args, ctx.scale, ctx.out, ctx.data_dir, ctx.work, ctx.report, ctx.curves_png, ctx.deadline,
-               ctx.batch)
+
+    def bare(c):
+        return Ctx(c.args, c.scale, c.out, c.data_dir, c.work, c.report, c.curves_png, c.deadline, c.batch)
     results = []
     with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context('spawn')) as pool:
-        for ok in pool.map(_pool_item, [(bare, spec, seed, threads) for spec, seed in order]):
+        for ok in pool.map(_pool_item, [(bare(c), spec, seed, threads) for c, spec, seed in order]):
             results.append(ok)
             record_invocation(ctx)
     return all(results)
@@ -226,10 +231,13 @@ def main(argv=None):
     check_same_recipe(specs)
     if not args.report_only:
         retire_old_generator_runs(ctx)
+        if with_convergence(ctx):
+            retire_old_generator_runs(convergence_ctx(ctx))
     order = work_order(ctx, specs)
-    done, total, lines, left = progress(ctx, specs)
+    done, total, lines, left = all_progress(ctx, specs)
     print(f'accuracy benchmark ({ctx.scale.name}): {len(specs)} variants, {len(order)} runs, '
-          f'{ctx.total_steps} steps each; {done}/{total} runs done, ~{left:.0f} min of training left; work in '
+          f'{ctx.total_steps} steps each' + (f' (the convergence run {2 * ctx.total_steps})' if with_convergence(ctx)
+                                             else '') + f'; {done}/{total} runs done, ~{left:.0f} min of training left; work in '
           f'{ctx.work}', flush=True)
     for ln in lines:
         print('  ' + ln)
@@ -246,7 +254,7 @@ def main(argv=None):
         if not args.report_only:
             record_invocation(ctx)
         path = write_report(ctx, specs)
-    done, total, _, left = progress(ctx, specs)
+    done, total, _, left = all_progress(ctx, specs)
     print(f'\n{done}/{total} runs done' + ('' if done == total else f', ~{left:.0f} min of training left') +
           f'; this invocation {(time.time() - t0) / 60:.1f} min; report: {path}')
     for spec in MAIN:

@@ -6,6 +6,7 @@ Nothing here trains or evaluates a model. Imports go one way: accuracy_plan <- a
 <- accuracy."""
 import argparse
 import contextlib
+import datetime
 import json
 import math
 import os
@@ -53,8 +54,11 @@ class Scale:
     data_seed: int = 0
 
 
-FULL = Scale('full', train_frames=1200, val_frames=300, curve_val_frames=100, steps=1200, seeds=(0, 1),
-             ablation_seeds=1, curve_points=6, lidar_columns=NUM_COLUMNS, ablation_values=None, latency_frames=5,
+# The converged benchmark's budget (docs/benchmark.md, "Budget"): 9600 steps = 16 epochs, chosen before its runs as
+# the largest budget at which 3 seeds of the main models, 2 of the ablations and the 2x convergence run fit in about
+# 15 hours of the 2-core machine.
+FULL = Scale('full', train_frames=1200, val_frames=300, curve_val_frames=100, steps=9600, seeds=(0, 1, 2),
+             ablation_seeds=2, curve_points=6, lidar_columns=NUM_COLUMNS, ablation_values=None, latency_frames=5,
              latency_repeats=5)
 QUICK = Scale('quick', train_frames=6, val_frames=3, curve_val_frames=3, steps=4, seeds=(0,), ablation_seeds=1,
               curve_points=2, lidar_columns=1024, ablation_values=1, latency_frames=1, latency_repeats=2)
@@ -79,6 +83,7 @@ MAIN = (Spec('ia_ssd', 'IA-SSD', 'ia_ssd_cpu'),
         Spec('pdm_a', 'PDM-SSD(A)', 'pdm_ssd_cpu', ('MODEL.NECK.MODE', 'auxiliary')),
         Spec('pdm_j', 'PDM-SSD(J)', 'pdm_ssd_cpu'))
 ABLATION_BASE = MAIN[2]
+CONVERGENCE = MAIN[2]    # trained once more (first seed) for twice the steps: the proof of convergence
 _RES, _ANCHOR = 'MODEL.POINT_HEAD.LOSS_CONFIG.REFERENCE_RES_LOSS', 'MODEL.POINT_HEAD.LOSS_CONFIG.CORNER_LOSS_ANCHOR'
 # table -> [(row label, {config key: value})]; the row matching the base config is the main PDM-SSD(J) run
 ABLATIONS = {
@@ -181,8 +186,9 @@ class Ctx:
     def result_dir(self, spec, seed):
         return os.path.join(self.work, 'results', self.run_id(spec, seed))
 
-    def train_dir(self, spec, seed):
-        return os.path.join(self.work, 'train', spec.cfg, self.run_id(spec, seed))
+    def train_dir(self, spec, seed, work=None):
+        """The tools/train.py run folder (in ``work`` instead of this context's work folder when given)."""
+        return os.path.join(work or self.work, 'train', spec.cfg, self.run_id(spec, seed))
 
 
 def make_ctx(args):
@@ -193,7 +199,7 @@ def make_ctx(args):
         scale = Scale(**{**scale.__dict__, **override})
     out = os.path.abspath(args.out)
     data_tag = f'synthetic_{scale.train_frames}t_{scale.val_frames}v_seed{scale.data_seed}_{scale.lidar_columns}col'
-    work = os.path.join(out, f'{scale.name}_{scale.train_frames}f_{scale.steps}steps')
+    work = work_folder(out, scale)
     to_docs = args.write_docs or not args.quick
     report = args.report or os.path.join(os.path.join(REPO, 'docs') if to_docs else work, 'results.md')
     budget = args.budget_minutes if args.budget_minutes is not None else float('inf')
@@ -201,6 +207,19 @@ def make_ctx(args):
     stem = os.path.splitext(os.path.abspath(report))[0]
     return Ctx(args, scale, out, os.path.join(out, 'data', data_tag), work, stem + '.md', stem + '_curves.png',
                time.time() + budget * 60.0, batch)
+
+
+def work_folder(out, scale):
+    """The run folders and cached results of one scale and step budget."""
+    return os.path.join(out, f'{scale.name}_{scale.train_frames}f_{scale.steps}steps')
+
+
+def convergence_ctx(ctx):
+    """The convergence run's context: :data:`CONVERGENCE` with the first seed for twice ``ctx``'s steps, on the
+    same data and deadline, in the work folder that ``--steps 2N`` uses (the budget table finds it there)."""
+    scale = Scale(**{**ctx.scale.__dict__, 'steps': 2 * ctx.total_steps, 'seeds': ctx.scale.seeds[:1]})
+    return Ctx(ctx.args, scale, ctx.out, ctx.data_dir, work_folder(ctx.out, scale), ctx.report, ctx.curves_png,
+               ctx.deadline, ctx.batch)
 
 
 # ------------------------------------------------------------------------------------------------ json cache
@@ -297,6 +316,35 @@ def steps_reached(rec):
     return max([s['it'] for s in rec['segments']], default=0)
 
 
+def run_invocations(work, train_dir):
+    """The ``invocations.json`` entries of ``work`` during which the run of ``train_dir`` trained (by the start
+    times of its ``log_train_<stamp>.txt`` files); all of them when none lines up."""
+    inv = read_json(os.path.join(work, 'invocations.json'), [])
+    stamps = [re.match(r'log_train_(\d{8}-\d{6})', name) for name in
+              (os.listdir(train_dir) if os.path.isdir(train_dir) else [])]
+    logs = [datetime.datetime.strptime(m.group(1), '%Y%m%d-%H%M%S') for m in stamps if m]
+    slack = datetime.timedelta(minutes=1)
+
+    def spans(r):
+        if 'started' not in r:
+            return False
+        t0 = datetime.datetime.fromisoformat(r['started'])
+        return any(t0 - slack <= t <= t0 + datetime.timedelta(minutes=r['minutes']) + slack for t in logs)
+    used = [r for r in inv if spans(r)] or inv
+    return [{k: r.get(k) for k in ('started', 'minutes', 'commit', 'jobs', 'omp_threads', 'argv')} for r in used]
+
+
+def thread_layouts(rec, invocations):
+    """['<jobs>×<threads>', ...] of a run's training segments (jobs: trainings at once; threads: torch threads of
+    each). Segments written by older versions of the script do not record it: for those, the jobs and
+    OMP_NUM_THREADS of ``invocations`` (:func:`run_invocations`)."""
+    segs = rec['segments']
+    found = {f"{s['jobs']}×{s['threads']}" for s in segs if 'threads' in s}
+    if not segs or any('threads' not in s for s in segs):
+        found |= {f"{r.get('jobs') or 1}×{r.get('omp_threads') or 'unset'}" for r in invocations}
+    return sorted(found)
+
+
 def minutes_at(rec):
     """{step: cumulative wall minutes of the training calls} at the end of each segment."""
     out, total = {}, 0.0
@@ -343,3 +391,19 @@ def progress(ctx, specs):
             rate = float(np.mean(rates[spec.name])) if spec.name in rates else fallback
             left_min += (ctx.total_steps - min(it, ctx.total_steps)) * rate
     return done, n_runs, lines, left_min
+
+
+def with_convergence(ctx):
+    """The full benchmark (no ``--models``) also trains the convergence run (:func:`convergence_ctx`)."""
+    return not ctx.args.models
+
+
+def all_progress(ctx, specs):
+    """:func:`progress` of the benchmark's runs and of the convergence run, summed (lines of both)."""
+    done, total, lines, left = progress(ctx, specs)
+    if with_convergence(ctx):
+        cctx = convergence_ctx(ctx)
+        d, t, more, m = progress(cctx, [CONVERGENCE])
+        done, total, left = done + d, total + t, left + m
+        lines += [f'{ln}  ({cctx.total_steps} steps: the convergence run)' for ln in more]
+    return done, total, lines, left

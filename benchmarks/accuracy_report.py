@@ -8,9 +8,11 @@ import os
 import numpy as np
 
 from accuracy_eval import BOX_GROUPS, ceiling, match_iou
-from accuracy_plan import (ABLATION_TITLES, CLASSES, DIFFS, DISTANCE_CUTS, HEADLINE, MAIN, NMS_KEY, NMS_VALUES,
-                           POINT_CUTS, REACH_RADIUS, ablation_rows, cfg_get, minutes_at, progress, read_json,
-                           recipe_sets, spec_cfg, train_record)
+from accuracy_plan import (ABLATION_TITLES, CLASSES, CONVERGENCE, DIFFS, DISTANCE_CUTS, HEADLINE, MAIN, NMS_KEY,
+                           NMS_VALUES, POINT_CUTS, REACH_RADIUS, ablation_rows, all_progress, cfg_get, minutes_at,
+                           read_json, recipe_sets, run_invocations, spec_cfg, steps_reached, thread_layouts,
+                           train_record,
+                           with_convergence)
 from model_bench_report import machine_line
 from overfit_ap import git_commit
 
@@ -211,29 +213,55 @@ def table_budget(ctx):
                 if d is None:
                     continue
                 rec = read_json(os.path.join(results, f'{spec.name}_seed{seed}', 'train.json'), {'segments': []})
-                found.append((spec, seed, int(m.group(1)), d['metrics'], sum(s['minutes'] for s in rec['segments'])))
+                found.append((spec, seed, steps_reached(rec) or int(m.group(1)), d['metrics'], sum(s['minutes'] for s in rec['segments']),
+                              layout_text(os.path.join(ctx.out, folder),
+                                          ctx.train_dir(spec, seed, os.path.join(ctx.out, folder)), rec)))
     if len({f[2] for f in found}) < 2:
         return []
     order = {s.name: i for i, s in enumerate(MAIN)}
     found.sort(key=lambda f: (order[f[0].name], f[1], f[2]))
-    rows = [[spec.label, seed, steps, fmt1(mins), fmt1(m.get(HEADLINE)), fmt1(m.get(HEADLINE + '_loose')),
-             fmt1(m.get('Pedestrian_3d/moderate_R40')), fmt1(m.get('Cyclist_3d/moderate_R40')),
-             fmt1(m.get('recall/rcnn_0.7'), 100), fmt1(m.get('recall/rcnn_0.5'), 100)]
-            for spec, seed, steps, m, mins in found]
+    car = {(spec.name, seed, steps): m.get(HEADLINE) for spec, seed, steps, m, _, _ in found}
+
+    def gain(spec, seed, steps):
+        now, half = car[spec.name, seed, steps], car.get((spec.name, seed, steps // 2)) if steps % 2 == 0 else None
+        return None if now is None or half is None else now - half
+    rows = [[spec.label, seed, steps, fmt1(mins), layout, fmt1(m.get(HEADLINE)), fmt1(gain(spec, seed, steps)),
+             fmt1(m.get(HEADLINE + '_loose')), fmt1(m.get('Pedestrian_3d/moderate_R40')),
+             fmt1(m.get('Cyclist_3d/moderate_R40')), fmt1(m.get('recall/rcnn_0.7'), 100),
+             fmt1(m.get('recall/rcnn_0.5'), 100)]
+            for spec, seed, steps, m, mins, layout in found]
     return ['## Training budget', '', 'The same models, data and recipe trained for different numbers of optimizer '
             'steps (`--steps`; each run\'s one-cycle schedule ends at its last step), from every work folder of '
             'this data scale in the `--out` folder. Final val results, '
             'AP_R40 moderate, one row per run; minutes: wall time of its training calls (shared machine when runs '
-            'were trained side by side).', ''] + md_table(
-        ['model', 'seed', 'steps', 'minutes', 'Car 3D @0.7', 'Car 3D @0.5', 'Ped 3D @0.5', 'Cyc 3D @0.5',
-         'recall @0.7', 'recall @0.5'], rows) + ['']
+            'were trained side by side); *gain*: Car 3D @0.7 minus that of the same model and seed at half the '
+            'steps.', ''] + md_table(
+        ['model', 'seed', 'steps', 'minutes', 'jobs×threads', 'Car 3D @0.7', 'gain', 'Car 3D @0.5', 'Ped 3D @0.5', 'Cyc 3D @0.5',
+         'recall @0.7', 'recall @0.5'], rows) + [''] + convergence_verdict(ctx, car) + ['']
+
+
+def convergence_verdict(ctx, car):
+    """The convergence rule on the convergence run: twice the steps must gain less than 2 points."""
+    if not with_convergence(ctx):
+        return []
+    seed, b = ctx.scale.seeds[0], ctx.total_steps
+    now, half = car.get((CONVERGENCE.name, seed, 2 * b)), car.get((CONVERGENCE.name, seed, b))
+    if now is None or half is None:
+        return [f'Convergence: {CONVERGENCE.label} seed {seed} at {2 * b} steps is not trained and evaluated yet.']
+    d = now - half
+    return [f'**Convergence** (the rule: twice the budget gains less than 2 points of {HEADLINE} @0.7): '
+            f'{CONVERGENCE.label} seed {seed} reaches {now:.1f} at {2 * b} steps against {half:.1f} at {b}, '
+            f'{d:+.1f} points: ' + (f'converged at {b} steps by the rule.' if d < 2.0 else
+                                    f'not converged at {b} steps.') +
+            ' One seed: a difference smaller than ~10 points is within what the seed and the thread layout alone '
+            'move (docs/benchmark.md).']
 
 
 def header_lines(ctx, specs):
     s = ctx.scale
     inv = read_json(os.path.join(ctx.work, 'invocations.json'), [])
     wall = sum(r['minutes'] for r in inv)
-    done, total, _, left = progress(ctx, specs)
+    done, total, _, left = all_progress(ctx, specs)
     commits = sorted({r['commit'] for r in inv}) or [git_commit()]
     gen = read_json(os.path.join(ctx.data_dir, 'benchmark_stamp.json'), {})
     runs = [f'  - {r["started"]}: {r["minutes"]:.1f} min, ' +
@@ -302,6 +330,9 @@ def write_report(ctx, specs):
     L += ['## The real validation split', ''] + real_split_lines(ctx) + ['']
     L += ['## Sim-to-real: the real KITTI frame 000008', ''] + sim_to_real_lines(ctx) + ['']
     L += table_budget(ctx)
+    L += ['## Runs', '', 'Every run of this report: steps trained, wall minutes of its training calls (a shared machine '
+          'when runs trained side by side), training segments, and the layout it trained in, jobs (trainings at once) '
+          '× torch threads each.', ''] + run_rows(ctx, specs) + ['']
     plotted = plot_curves(ctx)
     L += ['## Learning curves', '']
     if plotted:
@@ -374,6 +405,25 @@ def plot_curves(ctx):
     fig.tight_layout()
     save_png(fig, ctx.curves_png)
     return True
+
+
+def layout_text(work, train_dir, rec):
+    return ', '.join(thread_layouts(rec, run_invocations(work, train_dir))) or '–'
+
+
+def run_rows(ctx, specs):
+    """Every run of the work folder: steps trained, training minutes and the jobs × threads layout it ran in (the
+    layout changes the float rounding, hence the trajectory, about as much as the seed)."""
+    rows = []
+    for spec in specs:
+        for seed in ctx.seeds(spec):
+            rec = train_record(ctx, spec, seed)
+            if rec['segments']:
+                rows.append([ctx.run_id(spec, seed), f'{steps_reached(rec)}/{ctx.total_steps}',
+                             fmt1(sum(s['minutes'] for s in rec['segments'])), len(rec['segments']),
+                             layout_text(ctx.work, ctx.train_dir(spec, seed), rec)])
+    return md_table(['run', 'steps', 'training minutes', 'segments', 'jobs×threads'], rows) if rows else \
+        ['No run has started yet.']
 
 
 def curve_rows(ctx):

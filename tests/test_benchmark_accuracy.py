@@ -24,7 +24,8 @@ SCRIPT = os.path.join(REPO_ROOT, 'benchmarks', 'accuracy.py')
 SECTIONS = ('## Table 2', '## Table 4', '## Box errors', '## SH degree (Table 5',
             '## Fusion (Table 6', '## Loss switches',
             '## 3D NMS threshold', '## Table 8', '## Sparse objects', '## AP and recall by distance',
-            '## Neck diagnostic', '## The real validation split', '## Sim-to-real', '## Learning curves')
+            '## Neck diagnostic', '## The real validation split', '## Sim-to-real', '## Training budget', '## Runs',
+            '## Learning curves')
 
 
 def test_full_plan_has_every_variant():
@@ -56,11 +57,16 @@ def test_every_variant_has_the_same_recipe():
 def test_step_plan_and_curve_steps():
     args = acc.parse_args(['--out', '/tmp/unused'])
     ctx = plan.make_ctx(args)
-    assert ctx.steps_per_epoch == 600 and ctx.total_steps == 1200 and ctx.report.endswith('docs/results.md')
-    assert ctx.curve_steps(plan.MAIN[0]) == [200, 400, 600, 800, 1000, 1200]
-    assert ctx.curve_steps(plan.all_specs(plan.FULL)[-1]) == [1200]          # ablations: final checkpoint only
+    assert ctx.steps_per_epoch == 600 and ctx.total_steps == 9600 and ctx.report.endswith('docs/results.md')
+    assert ctx.curve_steps(plan.MAIN[0]) == [1600, 3200, 4800, 6400, 8000, 9600]
+    assert ctx.curve_steps(plan.all_specs(plan.FULL)[-1]) == [9600]          # ablations: final checkpoint only
     quick = plan.make_ctx(acc.parse_args(['--quick', '--out', '/tmp/unused']))
     assert quick.total_steps == 6 and not quick.report.startswith(os.path.join(REPO_ROOT, 'docs'))
+    # the convergence run: twice the steps, first seed, in the folder a --steps 2N run uses, same data
+    conv = plan.convergence_ctx(ctx)
+    assert conv.total_steps == 19200 and conv.scale.seeds == (0,) and conv.data_dir == ctx.data_dir
+    assert conv.work == plan.make_ctx(acc.parse_args(['--out', '/tmp/unused', '--steps', '19200'])).work
+    assert plan.convergence_ctx(quick).total_steps == 12
 
 
 def benchmark_imports():
@@ -83,12 +89,14 @@ def benchmark_imports():
 
 def test_benchmark_scripts_import_each_other_without_a_circle():
     """The run plan is its own module: the evaluations and the report import it, nothing imports the orchestrator
-    (accuracy.py) back, and the imports between all benchmark scripts form no circle."""
+    (accuracy.py) back but the zoo builder, which reads the benchmark's finished runs (same flags), and the
+    imports between all benchmark scripts form no circle."""
     graph = benchmark_imports()
     assert graph['accuracy_plan'] == set()
     assert 'accuracy_plan' in graph['accuracy_eval'] and 'accuracy_eval' in graph['accuracy_report']
     assert 'accuracy_report' in graph['accuracy']
-    assert sorted(m for m, deps in graph.items() if 'accuracy' in deps) == []
+    assert sorted(m for m, deps in graph.items() if 'accuracy' in deps) == ['model_zoo']
+    assert not any('model_zoo' in deps for deps in graph.values())
     list(graphlib.TopologicalSorter(graph).static_order())          # raises graphlib.CycleError on a circle
 
 
@@ -100,13 +108,14 @@ def test_statistics_format():
 
 def test_work_order_main_models_first_and_ablation_seeds():
     ctx = plan.make_ctx(acc.parse_args(['--out', '/tmp/unused']))
-    order = [ctx.run_id(s, k) for s, k in acc.work_order(ctx, plan.all_specs(ctx.scale))]
-    assert order == ['ia_ssd_seed0', 'pdm_a_seed0', 'pdm_j_seed0', 'ia_ssd_seed1', 'pdm_a_seed1', 'pdm_j_seed1',
-                     'pdm_j_sh_degree_2_seed0', 'pdm_j_sh_degree_4_seed0', 'pdm_j_fusion_straight_seed0',
-                     'pdm_j_loss_fixed_seed0']
-    two = plan.make_ctx(acc.parse_args(['--out', '/tmp/unused', '--ablation-seeds', '2']))
-    assert len(acc.work_order(two, plan.all_specs(two.scale))) == 14
-    assert two.work == ctx.work          # more ablation seeds add runs to the same folder
+    order = [(c.total_steps, c.run_id(s, k)) for c, s, k in acc.work_order(ctx, plan.all_specs(ctx.scale))]
+    main = [(9600, f'{m}_seed{k}') for k in (0, 1, 2) for m in ('ia_ssd', 'pdm_a', 'pdm_j')]
+    abl = [(9600, f'pdm_j_{a}_seed{k}') for k in (0, 1) for a in ('sh_degree_2', 'sh_degree_4', 'fusion_straight',
+                                                                 'loss_fixed')]
+    assert order == main + [(19200, 'pdm_j_seed0')] + abl        # the convergence run after the main runs
+    one = plan.make_ctx(acc.parse_args(['--out', '/tmp/unused', '--ablation-seeds', '1']))
+    assert len(acc.work_order(one, plan.all_specs(one.scale))) == 9 + 1 + 4
+    assert one.work == ctx.work          # the number of ablation seeds does not change the folder
 
 
 def test_models_and_report_for_a_longer_run(tmp_path):
@@ -114,7 +123,7 @@ def test_models_and_report_for_a_longer_run(tmp_path):
                            '--report', str(tmp_path / 'long.md')])
     ctx = plan.make_ctx(args)
     specs = plan.all_specs(ctx.scale, args.models)
-    assert [ctx.run_id(s, k) for s, k in acc.work_order(ctx, specs)] == ['ia_ssd_seed0', 'pdm_a_seed0']
+    assert [ctx.run_id(s, k) for _, s, k in acc.work_order(ctx, specs)] == ['ia_ssd_seed0', 'pdm_a_seed0']
     assert ctx.total_steps == 3000 and ctx.work.endswith('full_1200f_3000steps')
     assert ctx.report == str(tmp_path / 'long.md') and ctx.curves_png == str(tmp_path / 'long_curves.png')
 
@@ -127,6 +136,8 @@ def test_budget_table_collects_every_step_budget(tmp_path):
         d = tmp_path / f'full_1200f_{steps}steps' / 'results' / run
         d.mkdir(parents=True)
         (d / 'final.json').write_text(json.dumps({'metrics': {plan.HEADLINE: car, 'recall/rcnn_0.7': 0.1}}))
+        if steps == 2400:    # a layout recorded by the invocation, none by the segments
+            (d.parent.parent / 'invocations.json').write_text(json.dumps([{'jobs': 2, 'omp_threads': '1'}]))
         (d / 'train.json').write_text(json.dumps({'segments': [{'it': steps, 'minutes': minutes}]}))
     put(1200, 'pdm_a_seed0', 10.5, 13.0)
     assert report.table_budget(ctx) == []
@@ -134,11 +145,21 @@ def test_budget_table_collects_every_step_budget(tmp_path):
     put(2400, 'ia_ssd_seed0', 7.6, 19.0)
     put(1200, 'ia_ssd_seed0', 3.9, 9.4)
     (tmp_path / 'quick_6f_4steps' / 'results' / 'ia_ssd_seed0').mkdir(parents=True)   # another scale: ignored
-    rows = [line for line in report.table_budget(ctx) if line.startswith('| IA') or line.startswith('| PDM')]
-    assert [r.split(' | ')[:5] for r in rows] == [
-        ['| IA-SSD', '0', '1200', '9.4', '3.9'], ['| IA-SSD', '0', '2400', '19.0', '7.6'],
-        ['| PDM-SSD(A)', '0', '1200', '13.0', '10.5'], ['| PDM-SSD(A)', '0', '4800', '50.0', '30.0']]
-    assert rows[0].split(' | ')[8] == '10.0'          # recall in %
+    lines = report.table_budget(ctx)
+    rows = [line for line in lines if line.startswith('| IA') or line.startswith('| PDM')]
+    assert [r.split(' | ')[:4] + r.split(' | ')[5:7] for r in rows] == [
+        ['| IA-SSD', '0', '1200', '9.4', '3.9', '–'], ['| IA-SSD', '0', '2400', '19.0', '7.6', '3.7'],
+        ['| PDM-SSD(A)', '0', '1200', '13.0', '10.5', '–'], ['| PDM-SSD(A)', '0', '4800', '50.0', '30.0', '–']]
+    assert rows[0].split(' | ')[10] == '10.0'          # recall in %
+    assert [r.split(' | ')[4] for r in rows[:2]] == ['–', '2×1']    # 1200: no record of a layout
+    assert 'PDM-SSD(J) seed 0 at 19200 steps is not trained and evaluated yet' in '\n'.join(lines)
+    put(9600, 'pdm_j_seed0', 50.0, 80.0)
+    put(19200, 'pdm_j_seed0', 51.5, 160.0)
+    verdict = [line for line in report.table_budget(ctx) if line.startswith('**Convergence**')]
+    assert 'reaches 51.5 at 19200 steps against 50.0 at 9600, +1.5 points: converged at 9600' in verdict[0]
+    (tmp_path / 'full_1200f_19200steps' / 'results' / 'pdm_j_seed0' / 'final.json').write_text(
+        json.dumps({'metrics': {plan.HEADLINE: 58.0}}))
+    assert 'not converged at 9600 steps' in '\n'.join(report.table_budget(ctx))
 
 
 def test_box_errors_pairs_each_gt_with_its_best_detection():
@@ -184,15 +205,16 @@ def test_quick_run_stops_resumes_and_skips_finished_work(tmp_path):
     assert 'time budget reached' in text
     (work,) = [p for p in out.iterdir() if p.name.startswith('quick_')]
     report = work / 'results.md'
-    assert re.search(r'progress: [0-5]/6 runs', report.read_text())
+    assert re.search(r'progress: [0-6]/7 runs', report.read_text())
 
     # 2) no budget: continues and finishes every run
     text, _ = _run(out)
-    assert '6/6 runs done' in text
+    assert '7/7 runs done' in text
     md = report.read_text()
     for heading in SECTIONS:
         assert heading in md, heading
-    assert 'progress: 6/6 runs trained and evaluated' in md
+    assert 'progress: 7/7 runs trained and evaluated' in md
+    assert re.search(r'\*\*Convergence\*\* .* PDM-SSD\(J\) seed 0 reaches -?\d+\.\d at 12 steps against', md)
     assert (work / 'results_curves.png').stat().st_size > 10_000
     assert not (out.parent / 'docs').exists()
     # every table has numbers (a value cell), none is empty
@@ -206,6 +228,6 @@ def test_quick_run_stops_resumes_and_skips_finished_work(tmp_path):
     # 3) again: nothing to train or evaluate, done quickly
     stamps = {p: p.stat().st_mtime for p in (work / 'results').rglob('*.json')}
     text, seconds = _run(out, timeout=300)
-    assert '6/6 runs done' in text and ' step ' not in text and 'evaluated' not in text
+    assert '7/7 runs done' in text and ' step ' not in text and 'evaluated' not in text
     assert seconds < 90
     assert stamps == {p: p.stat().st_mtime for p in stamps}

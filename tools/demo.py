@@ -46,7 +46,7 @@ def parse_args(argv=None):
     p.add_argument('--allow_unsafe_checkpoint', action='store_true', default=None,
                    help='load checkpoints that only a full unpickle can read: this runs code the file may hold, '
                         'so only for files you trust (same as PDMSSD_ALLOW_UNSAFE_CKPT=1; default: refuse)')
-    p.add_argument('--quiet', action='store_true', help='do not print every box')
+    p.add_argument('--quiet', action='store_true', help='one line per frame instead of every box')
     cli.add_debug_flag(p)
     return p.parse_args(argv)
 
@@ -180,8 +180,8 @@ def main(argv=None):
         for (pred, batch, pts), e in zip(preds, extras):
             outputs = {}
             fid = pred['frame_id']
-            if not args.quiet:
-                print('\n'.join(format_prediction(pred)))
+            lines = format_prediction(pred)
+            print('\n'.join(lines[:1] if args.quiet else lines))
             if args.save_json:
                 path = os.path.join(args.out_dir, 'json', f'{fid}.json')
                 os.makedirs(os.path.dirname(path), exist_ok=True)
