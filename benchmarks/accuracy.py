@@ -235,9 +235,9 @@ def main(argv=None):
             retire_old_generator_runs(convergence_ctx(ctx))
     order = work_order(ctx, specs)
     done, total, lines, left = all_progress(ctx, specs)
+    conv = f' (the convergence run {2 * ctx.total_steps})' if with_convergence(ctx) else ''
     print(f'accuracy benchmark ({ctx.scale.name}): {len(specs)} variants, {len(order)} runs, '
-          f'{ctx.total_steps} steps each' + (f' (the convergence run {2 * ctx.total_steps})' if with_convergence(ctx)
-                                             else '') + f'; {done}/{total} runs done, ~{left:.0f} min of training left; work in '
+          f'{ctx.total_steps} steps each{conv}; {done}/{total} runs done, ~{left:.0f} min of training left; work in '
           f'{ctx.work}', flush=True)
     for ln in lines:
         print('  ' + ln)

@@ -213,9 +213,10 @@ def table_budget(ctx):
                 if d is None:
                     continue
                 rec = read_json(os.path.join(results, f'{spec.name}_seed{seed}', 'train.json'), {'segments': []})
-                found.append((spec, seed, steps_reached(rec) or int(m.group(1)), d['metrics'], sum(s['minutes'] for s in rec['segments']),
-                              layout_text(os.path.join(ctx.out, folder),
-                                          ctx.train_dir(spec, seed, os.path.join(ctx.out, folder)), rec)))
+                work = os.path.join(ctx.out, folder)
+                found.append((spec, seed, steps_reached(rec) or int(m.group(1)), d['metrics'],
+                              sum(s['minutes'] for s in rec['segments']),
+                              layout_text(work, ctx.train_dir(spec, seed, work), rec)))
     if len({f[2] for f in found}) < 2:
         return []
     order = {s.name: i for i, s in enumerate(MAIN)}
@@ -236,8 +237,8 @@ def table_budget(ctx):
             'AP_R40 moderate, one row per run; minutes: wall time of its training calls (shared machine when runs '
             'were trained side by side); *gain*: Car 3D @0.7 minus that of the same model and seed at half the '
             'steps.', ''] + md_table(
-        ['model', 'seed', 'steps', 'minutes', 'jobs×threads', 'Car 3D @0.7', 'gain', 'Car 3D @0.5', 'Ped 3D @0.5', 'Cyc 3D @0.5',
-         'recall @0.7', 'recall @0.5'], rows) + [''] + convergence_verdict(ctx, car) + ['']
+        ['model', 'seed', 'steps', 'minutes', 'jobs×threads', 'Car 3D @0.7', 'gain', 'Car 3D @0.5', 'Ped 3D @0.5',
+         'Cyc 3D @0.5', 'recall @0.7', 'recall @0.5'], rows) + [''] + convergence_verdict(ctx, car) + ['']
 
 
 def convergence_verdict(ctx, car):
@@ -330,9 +331,9 @@ def write_report(ctx, specs):
     L += ['## The real validation split', ''] + real_split_lines(ctx) + ['']
     L += ['## Sim-to-real: the real KITTI frame 000008', ''] + sim_to_real_lines(ctx) + ['']
     L += table_budget(ctx)
-    L += ['## Runs', '', 'Every run of this report: steps trained, wall minutes of its training calls (a shared machine '
-          'when runs trained side by side), training segments, and the layout it trained in, jobs (trainings at once) '
-          '× torch threads each.', ''] + run_rows(ctx, specs) + ['']
+    L += ['## Runs', '', 'Every run of this report: steps trained, wall minutes of its training calls (a shared '
+          'machine when runs trained side by side), training segments, and the layout it trained in, jobs '
+          '(trainings at once) × torch threads each.', ''] + run_rows(ctx, specs) + ['']
     plotted = plot_curves(ctx)
     L += ['## Learning curves', '']
     if plotted:
