@@ -176,12 +176,14 @@ def do_runs(ctx, order):
 
 def record_invocation(ctx):
     """Write this invocation's entry of ``invocations.json`` (start, minutes so far, commit, command, threads).
-    Called at the start and after every run, so that a killed invocation still counts in the wall time."""
+    Called at the start and after every run, so that a killed invocation still counts in the wall time. The commit
+    is the one the invocation started on (the code it runs), not the checkout's later state."""
     t0 = ctx.cache.setdefault('t0', time.time())
     path = os.path.join(ctx.work, 'invocations.json')
     inv = read_json(path, [])
     entry = {'started': datetime.datetime.fromtimestamp(t0).isoformat(timespec='seconds'),
-             'minutes': (time.time() - t0) / 60, 'commit': git_commit(), 'argv': ctx.args.argv,
+             'minutes': (time.time() - t0) / 60, 'commit': ctx.cache.setdefault('commit', git_commit()),
+             'argv': ctx.args.argv,
              'omp_threads': os.environ.get('OMP_NUM_THREADS'), 'jobs': ctx.args.jobs}
     if 'invocation' not in ctx.cache:
         ctx.cache['invocation'] = len(inv)

@@ -335,9 +335,9 @@ def doc_lines(exp, zoo_dir):
           '(by about as much as a seed does), so a re-run matches these numbers only on the same layout.', '']
     for n, m in models.items():
         p = m['provenance']
-        L += [f'- `{n}` ({m["label"]}, run `{p["run"]}`): code {p["code_version"]}, torch {p["torch_version"]}, '
-              f'benchmark commit(s) {", ".join(p["commits"]) or "not recorded"}, layout {"; ".join(p["layout"])}. '
-              f'Reproduce: `{p["reproduce"]}`']
+        L += [f'- `{n}` ({m["label"]}, run `{p["run"]}`): trained by code {p["code_version"]} (the checkpoint\'s '
+              f'record of the commit its training process started on), torch {p["torch_version"]}, layout '
+              f'{"; ".join(p["layout"])}. Reproduce: `{p["reproduce"]}`']
     return L + ['']
 
 
