@@ -239,8 +239,8 @@ def main(argv=None):
     done, total, lines, left = all_progress(ctx, specs)
     conv = f' (the convergence run {2 * ctx.total_steps})' if with_convergence(ctx) else ''
     print(f'accuracy benchmark ({ctx.scale.name}): {len(specs)} variants, {len(order)} runs, '
-          f'{ctx.total_steps} steps each{conv}; {done}/{total} runs done, ~{left:.0f} min of training left; work in '
-          f'{ctx.work}', flush=True)
+          f'{ctx.total_steps} steps each{conv}; {done}/{total} runs done, ~{left:.0f} min of training left (summed '
+          f'over runs); work in {ctx.work}', flush=True)
     for ln in lines:
         print('  ' + ln)
     finished = True

@@ -366,9 +366,8 @@ def checkpoints(ctx, spec, seed):
     return found
 
 
-def progress(ctx, specs):
-    """(finished runs, all runs, lines describing what is done / left, estimated minutes left)."""
-    done, lines, left_min = 0, [], 0.0
+def step_rates(ctx, specs):
+    """{spec name: [training minutes per step of each started run]}."""
     rates = {}
     for spec in specs:
         for seed in ctx.seeds(spec):
@@ -376,6 +375,14 @@ def progress(ctx, specs):
             if rec['segments']:
                 rates.setdefault(spec.name, []).append(sum(s['minutes'] for s in rec['segments']) /
                                                        max(1, steps_reached(rec)))
+    return rates
+
+
+def progress(ctx, specs, rates=None):
+    """(finished runs, all runs, lines describing what is done / left, estimated minutes left). ``rates``: the
+    :func:`step_rates` to estimate with (default: those of ``specs`` in ``ctx``)."""
+    done, lines, left_min = 0, [], 0.0
+    rates = step_rates(ctx, specs) if rates is None else rates
     fallback = float(np.median([r for v in rates.values() for r in v])) if rates else 1.0 / 60
     n_runs = 0
     for spec in specs:
@@ -403,7 +410,8 @@ def all_progress(ctx, specs):
     done, total, lines, left = progress(ctx, specs)
     if with_convergence(ctx):
         cctx = convergence_ctx(ctx)
-        d, t, more, m = progress(cctx, [CONVERGENCE])
+        own = step_rates(cctx, [CONVERGENCE])       # until it has started: the rate of the same model at B
+        d, t, more, m = progress(cctx, [CONVERGENCE], own or step_rates(ctx, [CONVERGENCE]))
         done, total, left = done + d, total + t, left + m
         lines += [f'{ln}  ({cctx.total_steps} steps: the convergence run)' for ln in more]
     return done, total, lines, left

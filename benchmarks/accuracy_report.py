@@ -278,7 +278,8 @@ def header_lines(ctx, specs):
         f'- wall time: {wall:.1f} min over {len(inv)} invocation(s); report written '
         f'{datetime.datetime.now().strftime("%Y-%m-%d %H:%M")}', *runs,
         f'- progress: {done}/{total} runs trained and evaluated' +
-        ('' if done == total else f'; about {left:.0f} min of training left (run the command again to continue)'),
+        ('' if done == total else f'; about {left:.0f} min of training left, summed over the runs (run the command '
+                                  f'again to continue)'),
         f'- data: synthetic KITTI-format scans (`generate_dataset`, seed {s.data_seed}, {s.lidar_columns} LiDAR '
         f'columns): {s.train_frames} train / {s.val_frames} val frames' +
         (f' ({gen["stats"]["mean_points"]:.0f} points, {gen["stats"]["labels"] / max(1, gen["stats"]["frames"]):.1f}'
