@@ -10,9 +10,8 @@ import numpy as np
 from accuracy_eval import BOX_GROUPS, ceiling, match_iou
 from accuracy_plan import (ABLATION_TITLES, CLASSES, CONVERGENCE, DIFFS, DISTANCE_CUTS, HEADLINE, MAIN, NMS_KEY,
                            NMS_VALUES, POINT_CUTS, REACH_RADIUS, ablation_rows, all_progress, cfg_get, minutes_at,
-                           read_json, recipe_sets, run_invocations, spec_cfg, steps_reached, thread_layouts,
-                           train_record,
-                           with_convergence)
+                           convergence_ctx, read_json, recipe_sets, run_invocations, spec_cfg, steps_reached,
+                           thread_layouts, train_record, with_convergence)
 from model_bench_report import machine_line
 from overfit_ap import git_commit
 
@@ -341,8 +340,10 @@ def write_report(ctx, specs):
         L += [f'![learning curves]({os.path.basename(ctx.curves_png)})', '',
               f'Car 3D AP_R40 moderate at IoU 0.7 and 0.5, and the 3-class mean (3D AP_R40 moderate, strict IoU), on '
               f'the first {ctx.scale.curve_val_frames} val frames against optimizer steps and training minutes (wall '
-              f'time of the training calls), one line per main run. The one-cycle schedule of each run ends at its '
-              f'last step, so a curve point is a checkpoint of that schedule, not the end of a shorter one.', '']
+              f'time of the training calls), one line per main run (seeds: solid, dashed, dotted) and for the convergence '
+              f'run (dash-dot; *step / run*: the step of the point and the run\'s budget). The one-cycle schedule of '
+              f'each run ends at its last step, so a curve point is a checkpoint of that schedule, not the end of a '
+              f'shorter one.', '']
         L += curve_rows(ctx) + ['']
     else:
         L += ['No checkpoints evaluated yet.', '']
@@ -378,19 +379,30 @@ CURVES = [   # (axis label, metric of a curve point)
 ]
 
 
+def curve_runs(ctx):
+    """[(run ctx, spec, seed, label, line style)]: every main run, then the convergence run."""
+    styles = ('-', '--', ':')
+    runs = [(ctx, s, seed, f'{s.label} seed {seed}', styles[i % len(styles)])
+            for s in MAIN for i, seed in enumerate(ctx.scale.seeds)]
+    if with_convergence(ctx):
+        c = convergence_ctx(ctx)
+        runs.append((c, CONVERGENCE, c.scale.seeds[0], f'{CONVERGENCE.label} seed {c.scale.seeds[0]}, '
+                     f'{c.total_steps}-step run', '-.'))
+    return runs
+
+
 def plot_curves(ctx):
     """Learning-curve PNG (AP vs steps and vs minutes); False when there is nothing to plot."""
     from pdmssd.vis.common import new_figure, save_png
-    series = [(s, seed, curve(ctx, s, seed)) for s in MAIN for seed in ctx.scale.seeds]
-    series = [x for x in series if x[2]]
+    series = [(spec, label, style, curve(c, spec, seed)) for c, spec, seed, label, style in curve_runs(ctx)]
+    series = [x for x in series if x[3]]
     if not series:
         return False
     fig = new_figure(1200, 1150)
     axes = fig.subplots(len(CURVES), 2)
     colours = {'ia_ssd': '#1f77b4', 'pdm_a': '#ff7f0e', 'pdm_j': '#2ca02c'}
-    for spec, seed, pts in series:
-        style = dict(color=colours.get(spec.name), marker='o', linestyle='-' if seed == ctx.scale.seeds[0] else '--',
-                     label=f'{spec.label} seed {seed}')
+    for spec, label, linestyle, pts in series:
+        style = dict(color=colours.get(spec.name), marker='o', linestyle=linestyle, label=label)
         for row, (_, get) in enumerate(CURVES):
             xs = [(p[0], p[1], get(p[2])) for p in pts]
             axes[row][0].plot([x[0] for x in xs], [x[2] for x in xs], **style)
@@ -414,16 +426,17 @@ def layout_text(work, train_dir, rec):
 
 
 def run_rows(ctx, specs):
-    """Every run of the work folder: steps trained, training minutes and the jobs × threads layout it ran in (the
-    layout changes the float rounding, hence the trajectory, about as much as the seed)."""
+    """Every run of the report (the convergence run last): steps trained, training minutes and the jobs × threads
+    layout it ran in (the layout changes the float rounding, hence the trajectory, about as much as the seed)."""
+    runs = [(ctx, spec) for spec in specs] + ([(convergence_ctx(ctx), CONVERGENCE)] if with_convergence(ctx) else [])
     rows = []
-    for spec in specs:
-        for seed in ctx.seeds(spec):
-            rec = train_record(ctx, spec, seed)
+    for c, spec in runs:
+        for seed in c.seeds(spec):
+            rec = train_record(c, spec, seed)
             if rec['segments']:
-                rows.append([ctx.run_id(spec, seed), f'{steps_reached(rec)}/{ctx.total_steps}',
+                rows.append([c.run_id(spec, seed), f'{steps_reached(rec)}/{c.total_steps}',
                              fmt1(sum(s['minutes'] for s in rec['segments'])), len(rec['segments']),
-                             layout_text(ctx.work, ctx.train_dir(spec, seed), rec)])
+                             layout_text(c.work, c.train_dir(spec, seed), rec)])
     return md_table(['run', 'steps', 'training minutes', 'segments', 'jobs×threads'], rows) if rows else \
         ['No run has started yet.']
 
@@ -431,11 +444,11 @@ def run_rows(ctx, specs):
 def curve_rows(ctx):
     """The plotted points as a table (so that the numbers are in the text, too)."""
     rows = []
-    for spec in MAIN:
-        for seed in ctx.scale.seeds:
-            for it, minutes, m in curve(ctx, spec, seed):
-                rows.append([spec.label, seed, it, fmt1(minutes)] + [fmt1(get(m)) for _, get in CURVES])
-    return md_table(['model', 'seed', 'step', 'minutes'] + [name for name, _ in CURVES], rows)
+    for c, spec, seed, _, _ in curve_runs(ctx):
+        for it, minutes, m in curve(c, spec, seed):
+            rows.append([spec.label, seed, f'{it}/{c.total_steps}', fmt1(minutes)] +
+                        [fmt1(get(m)) for _, get in CURVES])
+    return md_table(['model', 'seed', 'step / run', 'minutes'] + [name for name, _ in CURVES], rows)
 
 
 
