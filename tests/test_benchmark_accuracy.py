@@ -203,7 +203,7 @@ def test_quick_run_stops_resumes_and_skips_finished_work(tmp_path):
     # 1) a budget far too small: it stops cleanly with an unfinished run and still writes its report
     text, _ = _run(out, '--budget-minutes', '0.25')
     assert 'time budget reached' in text
-    (work,) = [p for p in out.iterdir() if p.name.startswith('quick_')]
+    work = type(out)(plan.make_ctx(acc.parse_args(['--quick', '--out', str(out)])).work)   # not the 2x run's
     report = work / 'results.md'
     assert re.search(r'progress: [0-6]/7 runs', report.read_text())
 
