@@ -7,8 +7,8 @@
 Every training is a ``tools/train.py`` run folder (resumed from its newest checkpoint); every evaluation is
 cached as JSON next to it, so running the command again skips finished work and continues unfinished runs.
 The run plan (scale, model variants, recipe, run folders, cached records) is in ``accuracy_plan.py``;
-evaluation, cost and sim-to-real are in ``accuracy_eval.py``; the report (tables, learning curves;
-``accuracy_report.py``) is always rewritten from the cached results.
+evaluation, cost and sim-to-real are in ``accuracy_eval.py``; the report (tables: ``accuracy_report.py``; learning
+curves: ``accuracy_curves.py``) is always rewritten from the cached results.
 See docs/benchmark.md.
 """
 import argparse

@@ -94,6 +94,7 @@ def test_benchmark_scripts_import_each_other_without_a_circle():
     graph = benchmark_imports()
     assert graph['accuracy_plan'] == set()
     assert 'accuracy_plan' in graph['accuracy_eval'] and 'accuracy_eval' in graph['accuracy_report']
+    assert graph['accuracy_curves'] == {'accuracy_plan'} and 'accuracy_curves' in graph['accuracy_report']
     assert 'accuracy_report' in graph['accuracy']
     assert sorted(m for m, deps in graph.items() if 'accuracy' in deps) == ['model_zoo']
     assert not any('model_zoo' in deps for deps in graph.values())
