@@ -15,7 +15,6 @@
   checking against the resolved values, and validates again; :func:`save_config` writes the result.
 """
 import copy
-import difflib
 import logging
 import os
 import sys
@@ -24,11 +23,11 @@ import tempfile
 import yaml
 from easydict import EasyDict
 
+from pdmssd import config_compat
+from pdmssd.errors import ConfigError, did_you_mean
+from pdmssd.registry import REGISTRIES, import_custom_modules, log_overridden_defaults
+
 BASE_KEY = '_BASE_CONFIG_'
-
-
-class ConfigError(ValueError):
-    """A config file, key or value is wrong; the message names it."""
 
 
 class _Required:
@@ -67,11 +66,6 @@ class Key:
 
     def __repr__(self):
         return f'Key({self.default!r}, {self.doc!r})'
-
-
-def _did_you_mean(name, options):
-    close = difflib.get_close_matches(str(name), [str(o) for o in options], n=2, cutoff=0.5)
-    return f" (did you mean {' or '.join(repr(c) for c in close)}?)" if close else ''
 
 
 def _type_name(v):
@@ -121,7 +115,7 @@ def _check_value(value, key, where):
             raise ConfigError(f'{where}: expected {"/".join(t.__name__ for t in types)}, got '
                               f'{_type_name(value)} {value!r} ({key.doc})')
     if key.choices is not None and value not in key.choices:
-        raise ConfigError(f'{where}: {value!r} is not one of {key.choices}{_did_you_mean(value, key.choices)}')
+        raise ConfigError(f'{where}: {value!r} is not one of {key.choices}{did_you_mean(value, key.choices)}')
     return value
 
 
@@ -139,7 +133,6 @@ def resolve_keys(cfg, keys, where='config', allow=('NAME',)):
         ConfigError: unknown key (with a close match and the allowed keys), missing required key,
             wrong type or value outside ``choices``.
     """
-    from pdmssd import config_compat
     cfg = {} if cfg is None else cfg
     if not isinstance(cfg, dict):
         raise ConfigError(f'{where}: expected a mapping, got {_type_name(cfg)} {cfg!r}')
@@ -147,7 +140,7 @@ def resolve_keys(cfg, keys, where='config', allow=('NAME',)):
     for k in cfg:
         if k not in keys and k not in allow:
             known = list(keys) + [e.key for e in config_compat.entries_at(where)]
-            raise ConfigError(f'{where}: unknown key {k!r}{_did_you_mean(k, known)}; '
+            raise ConfigError(f'{where}: unknown key {k!r}{did_you_mean(k, known)}; '
                               f'allowed keys: {sorted(keys)}')
     out = EasyDict()
     for k in allow:
@@ -166,7 +159,6 @@ def resolve_keys(cfg, keys, where='config', allow=('NAME',)):
 
 def resolve_module(cfg, registry, where):
     """Resolve a sub-module config against the ``CONFIG_KEYS`` of the class its name key selects."""
-    from pdmssd.registry import REGISTRIES, log_overridden_defaults
     reg = REGISTRIES[registry] if isinstance(registry, str) else registry
     if not isinstance(cfg, dict) or reg.name_key not in cfg:
         raise ConfigError(f'{where}: expected a mapping with a {reg.name_key!r} key selecting one of '
@@ -222,7 +214,6 @@ def resolve_config(cfg, source='config'):
     """Resolve a whole config tree: import its ``CUSTOM_IMPORTS``, then fill every section, module and default.
     ``source`` (file or checkpoint it came from) is named in import errors. Returns an EasyDict."""
     if isinstance(cfg, dict):
-        from pdmssd.registry import import_custom_modules
         import_custom_modules(cfg.get('CUSTOM_IMPORTS'), source)
     return resolve_keys(cfg, root_sections(), where='cfg', allow=())
 
@@ -326,7 +317,7 @@ def _safe_load(stream, source):
                     known = set(root_sections()) | {'_BASE_CONFIG_'}
                     if k.value not in known:     # a misspelled / foreign key is the first thing to report
                         raise ConfigError(f'{source}: unknown key {k.value!r} at line {k.start_mark.line + 1}'
-                                          f'{_did_you_mean(k.value, known)}; root keys: {sorted(known)} (its '
+                                          f'{did_you_mean(k.value, known)}; root keys: {sorted(known)} (its '
                                           f'aliases also expand to {sizes[id(v)]} values)')
                     where = f' (most under {k.value!r}, line {v.start_mark.line + 1})'
                 raise ConfigError(f'{source}: the YAML expands to {sizes[id(root)]} values with its aliases followed'
@@ -438,7 +429,7 @@ def apply_set_list(cfg, set_list):
                 where = '.'.join(seen) or 'the root'
                 options = list(node) if isinstance(node, dict) else []
                 raise ConfigError(f'--set {path}: unknown key {k!r} under {where}'
-                                  f'{_did_you_mean(k, options)}; keys there: {sorted(map(str, options))}')
+                                  f'{did_you_mean(k, options)}; keys there: {sorted(map(str, options))}')
             parent, last = node, k
             node = node[k]
             seen.append(str(k))

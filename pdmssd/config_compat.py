@@ -14,7 +14,7 @@ The table is rendered into ``docs/config_reference.md`` by :func:`reference_line
 import re
 import warnings
 
-from pdmssd.config import ConfigError, _did_you_mean
+from pdmssd.errors import ConfigError, did_you_mean
 
 
 class OpenPCDetKeyWarning(UserWarning):
@@ -102,7 +102,7 @@ def _assign_method(tc, where):
             continue
         if k not in expect:
             known = sorted(list(expect) + ['EXTRA_WIDTH'])
-            raise ConfigError(f'{where}.ASSIGN_METHOD: unknown key {k!r}{_did_you_mean(k, known)}; known: {known}')
+            raise ConfigError(f'{where}.ASSIGN_METHOD: unknown key {k!r}{did_you_mean(k, known)}; known: {known}')
         if v != expect[k]:
             raise ConfigError(f'{where}.ASSIGN_METHOD.{k} = {v!r} is not supported: pdmssd assigns vote targets '
                               f'as {expect}')

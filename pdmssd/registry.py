@@ -17,7 +17,7 @@ import os
 import pkgutil
 import sys
 
-from pdmssd.config import ConfigError
+from pdmssd.errors import ConfigError
 
 
 class Registry:

@@ -391,8 +391,7 @@ def restore_training_state(ckpt, model, optimizer, scheduler, *, sampler=None, b
     right before training starts, so nothing consumes the restored RNG streams first.
     """
     from pdmssd.train.optimization import schedule_differences
-    from pdmssd.train.train_loop import pick_rng_state
-    from pdmssd.utils.common_utils import set_rng_state
+    from pdmssd.utils.common_utils import pick_rng_state, set_rng_state
 
     needed = [k for k in ('model_state', 'optimizer_state', 'epoch', 'it') if ckpt.get(k) is None]
     if needed:

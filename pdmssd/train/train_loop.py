@@ -87,15 +87,6 @@ def gather_rng_state():
     return state
 
 
-def pick_rng_state(saved, rank):
-    if saved is None:
-        return None
-    if 'per_rank' in saved:
-        states = saved['per_rank']
-        return states[rank] if rank < len(states) else states[0]
-    return saved
-
-
 class Trainer:
     """Runs epochs over a :func:`pdmssd.datasets.dataloader.build_loader` loader.
 

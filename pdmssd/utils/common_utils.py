@@ -107,6 +107,17 @@ def set_rng_state(state):
                 torch.cuda.set_rng_state(cuda_states[min(i, len(cuda_states) - 1)], i)
 
 
+def pick_rng_state(saved, rank):
+    """The state of ``rank`` in what a checkpoint stored: :func:`get_rng_state`'s dict, or ``{'per_rank': [...]}``
+    under DDP (a rank beyond the saved ones takes rank 0's). None stays None."""
+    if saved is None:
+        return None
+    if 'per_rank' in saved:
+        states = saved['per_rank']
+        return states[rank] if rank < len(states) else states[0]
+    return saved
+
+
 # ----------------------------------------------------------------------------------------- logging
 def create_logger(log_file=None, rank=0, level=logging.INFO, name='pdmssd'):
     """Logger writing to stdout and, on rank 0, to ``log_file``; other ranks only log errors.

@@ -17,8 +17,7 @@ import numpy as np
 
 from pdmssd.utils import box_utils
 from ..kitti.gt_database import write_object_points
-from ..kitti.kitti_infos import save_pickle
-from ..kitti.kitti_readers import read_split
+from ..kitti.kitti_readers import read_split, save_pickle
 from .custom_io import find_point_file, read_custom_label, read_custom_points
 
 __all__ = ['get_custom_frame_info', 'create_custom_infos', 'create_custom_gt_database']

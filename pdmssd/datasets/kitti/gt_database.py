@@ -13,8 +13,7 @@ import os
 import numpy as np
 
 from pdmssd.utils import box_utils
-from .kitti_readers import read_points_bin
-from .kitti_infos import save_pickle
+from .kitti_readers import read_points_bin, save_pickle
 
 __all__ = ['create_groundtruth_database', 'write_object_points']
 

@@ -21,10 +21,11 @@ import numpy as np
 from pdmssd.utils import box_utils
 from .calibration import Calibration
 from .kitti_label import read_label
-from .kitti_readers import read_image_shape, read_points_bin, read_split
+from .gt_database import create_groundtruth_database
+from .kitti_readers import read_image_shape, read_points_bin, read_split, save_pickle
 
 __all__ = ['get_kitti_obj_level', 'frame_paths', 'get_frame_info', 'get_infos', 'annos_to_lidar_boxes',
-           'create_kitti_infos', 'load_infos', 'save_pickle']
+           'create_kitti_infos', 'load_infos']
 
 logger = logging.getLogger('pdmssd.datasets')
 
@@ -135,14 +136,6 @@ def get_infos(root, split_dir, ids, has_label=True, count_points=True, workers=4
     return [info for info, _ in done]
 
 
-def save_pickle(obj, path):
-    """Write ``obj`` to ``path`` atomically (a crash leaves no half-written pkl)."""
-    tmp = path + '.tmp'
-    with open(tmp, 'wb') as f:
-        pickle.dump(obj, f)
-    os.replace(tmp, path)
-
-
 def load_infos(path):
     """Load an infos pkl (ours or OpenPCDet's): a list of frame dicts. Errors name the file."""
     if not os.path.isfile(path):
@@ -164,7 +157,6 @@ def create_kitti_infos(data_path, save_path=None, workers=4, splits=('train', 'v
     Splits whose ImageSets file is missing are skipped (logged); ``test`` is skipped when
     ``testing/`` does not exist. Returns ``{split: path}`` of the files written.
     """
-    from .gt_database import create_groundtruth_database
     save_path = save_path or data_path
     os.makedirs(save_path, exist_ok=True)
     written, infos = {}, {}

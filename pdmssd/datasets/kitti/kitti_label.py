@@ -26,9 +26,11 @@ import os
 
 import numpy as np
 
-__all__ = ['LABEL_KEYS', 'empty_annos', 'annos_from_lines', 'read_label', 'write_label',
+__all__ = ['KITTI_TYPES', 'LABEL_KEYS', 'empty_annos', 'annos_from_lines', 'read_label', 'write_label',
            'annos_to_lines', 'check_annos']
 
+# the object types of the KITTI label files (case-sensitive, as the devkit writes them)
+KITTI_TYPES = ('Car', 'Pedestrian', 'Cyclist', 'Van', 'Person_sitting', 'Truck', 'Tram', 'Misc', 'DontCare')
 LABEL_KEYS = ('name', 'truncated', 'occluded', 'alpha', 'bbox', 'dimensions', 'location',
               'rotation_y', 'score')
 _VEC_WIDTH = {'bbox': 4, 'dimensions': 3, 'location': 3}

@@ -1,15 +1,26 @@
-"""Readers for the KITTI on-disk files that are not label text (labels: :mod:`.kitti_label`).
+"""Readers for the KITTI on-disk files that are not label text (labels: :mod:`.kitti_label`), and the atomic pkl
+writer that the infos and the GT database share.
 
 Every reader raises an error naming the file and the problem; none needs an image library.
 """
 import os
+import pickle
 import struct
 
 import numpy as np
 
 from pdmssd.utils.point_io import filter_nonfinite_points, read_points_bin  # noqa: F401 (re-export)
 
-__all__ = ['read_points_bin', 'filter_nonfinite_points', 'read_image_shape', 'read_road_plane', 'read_split']
+__all__ = ['read_points_bin', 'filter_nonfinite_points', 'read_image_shape', 'read_road_plane', 'read_split',
+           'save_pickle']
+
+
+def save_pickle(obj, path):
+    """Write ``obj`` to ``path`` atomically (a crash leaves no half-written pkl)."""
+    tmp = path + '.tmp'
+    with open(tmp, 'wb') as f:
+        pickle.dump(obj, f)
+    os.replace(tmp, path)
 
 
 def read_image_shape(path):

@@ -21,8 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .kitti_eval import CLASS_NAMES, IOU_SETS, MIN_OVERLAPS
-from .matching import DIFFICULTIES, ap_r40
+from .matching import CLASS_NAMES, DIFFICULTIES, IOU_SETS, MIN_OVERLAPS, ap_r40
 
 
 @dataclass

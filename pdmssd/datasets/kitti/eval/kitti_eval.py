@@ -16,22 +16,12 @@ from collections import Counter
 
 import numpy as np
 
-from ..kitti_label import check_annos
-from .matching import DIFFICULTIES, METRICS, EvalData, ap_r11, ap_r40
+from ..kitti_label import KITTI_TYPES, check_annos
+from .breakdown import BreakdownConfig, compute_breakdown, format_breakdown
+from .matching import CLASS_NAMES, DIFFICULTIES, IOU_SETS, METRICS, MIN_OVERLAPS, EvalData, ap_r11, ap_r40
 
-CLASS_NAMES = ('Car', 'Pedestrian', 'Cyclist', 'Van', 'Person_sitting', 'Truck')
 # every class name of the KITTI object labels; the metric matches names case-insensitively, DontCare exactly
-LABEL_CLASS_NAMES = CLASS_NAMES + ('Tram', 'Misc', 'DontCare')
-# [iou set][metric bbox, bev, 3d][class in CLASS_NAMES order]
-MIN_OVERLAPS = np.array([
-    [[0.7, 0.5, 0.5, 0.7, 0.5, 0.7],
-     [0.7, 0.5, 0.5, 0.7, 0.5, 0.7],
-     [0.7, 0.5, 0.5, 0.7, 0.5, 0.7]],
-    [[0.7, 0.5, 0.5, 0.7, 0.5, 0.5],
-     [0.5, 0.25, 0.25, 0.5, 0.25, 0.5],
-     [0.5, 0.25, 0.25, 0.5, 0.25, 0.5]],
-])
-IOU_SETS = ('strict', 'loose')
+LABEL_CLASS_NAMES = KITTI_TYPES
 KEY_METRIC = {'bbox': 'image', 'bev': 'bev', '3d': '3d', 'aos': 'aos'}
 HEADLINE_KEY = 'Car_3d/moderate_R40'
 
@@ -291,7 +281,6 @@ def evaluate(gt_annos, dt_annos, classes=('Car', 'Pedestrian', 'Cyclist'), frame
             metrics[f'{name}_num_gt/{d}'] = n
     tables = []
     if breakdown:
-        from .breakdown import BreakdownConfig, compute_breakdown, format_breakdown
         cfg = breakdown if isinstance(breakdown, BreakdownConfig) else BreakdownConfig()
         tables = compute_breakdown(data, gt_annos, dt_annos, class_idx, cfg, names)
         for t in tables:

@@ -21,6 +21,17 @@ MAX_OCCLUSION = (0, 1, 2)
 MAX_TRUNCATION = (0.15, 0.30, 0.50)
 DIFFICULTIES = ('easy', 'moderate', 'hard')
 METRICS = ('bbox', 'bev', '3d')
+CLASS_NAMES = ('Car', 'Pedestrian', 'Cyclist', 'Van', 'Person_sitting', 'Truck')   # the classes with thresholds
+# [iou set][metric bbox, bev, 3d][class in CLASS_NAMES order]
+MIN_OVERLAPS = np.array([
+    [[0.7, 0.5, 0.5, 0.7, 0.5, 0.7],
+     [0.7, 0.5, 0.5, 0.7, 0.5, 0.7],
+     [0.7, 0.5, 0.5, 0.7, 0.5, 0.7]],
+    [[0.7, 0.5, 0.5, 0.7, 0.5, 0.5],
+     [0.5, 0.25, 0.25, 0.5, 0.25, 0.5],
+     [0.5, 0.25, 0.25, 0.5, 0.25, 0.5]],
+])
+IOU_SETS = ('strict', 'loose')
 # neighbour classes are neutral (not FN, and a detection on them is not a FP)
 NEIGHBOURS = {'car': 'van', 'pedestrian': 'person_sitting'}
 _NO_DET = -10000000.0
