@@ -37,6 +37,17 @@ RANSAC_SCORE_POINTS = 5000   # random subset that scores each RANSAC plane (the 
 FAR_RANGE = 30.0             # metres (BEV range of a point)
 CAR_BAND = (10.0, 25.0)      # metres (BEV distance of a Car box centre) of the points-per-car statistic
 QUICK = {'synthetic_frames': 6, 'real_frames': 3}
+# The z conventions (sensor height above the road, where a Car label's bottom lies above the ground) are measured
+# on these real frames only: the two frames of the real split with the most labelled Cars within 30 m (5 and 7 of
+# the split's 16), named before any AP or offset was looked at. They are left out of the real-split AP that the
+# sim-to-real report gives (docs/synthetic.md, "Z conventions").
+CALIBRATION_FRAMES = ('000008', '000010')
+RING = (0.3, 1.5)            # metres around a box footprint (BEV) whose ground points give the local ground
+LOCAL_BAND = 0.08            # metres from a local ground plane that a point may lie to count as ground
+SENSOR_CORRIDOR = ((4.0, 15.0), 4.0)   # (x range, |y| limit) in metres of the road patch that gives the sensor height
+BOTTOM_RANGE = 30.0          # metres: Cars farther away have too few ground points around them
+CALIBRATION_BEGIN = '<!-- z conventions: written by benchmarks/realism.py --calibrate, do not edit by hand -->'
+CALIBRATION_END = '<!-- end of z conventions -->'
 
 STATS = [   # (key, meaning, per: 'frame' = one value per frame, 'box' = one value per Car box, pooled)
     ('fov_points', 'points in the FOV', 'frame'),
@@ -52,6 +63,10 @@ STATS = [   # (key, meaning, per: 'frame' = one value per frame, 'box' = one val
     ('pedestrians', 'Pedestrians per frame', 'frame'),
     ('cyclists', 'Cyclists per frame', 'frame'),
     ('range_median', 'median BEV range of the points (m)', 'frame'),
+    ('ground_at_sensor', 'road height under the sensor (m, LiDAR z; road 4–15 m ahead)', 'frame'),
+    ('road_slope', 'road slope along x (the same fit; rising ahead > 0)', 'frame'),
+    ('car_bottom_above_ground', f'Car label bottom above the local ground (m, Cars within {BOTTOM_RANGE:g} m, '
+                                f'per box)', 'box'),
 ]
 
 
@@ -95,6 +110,52 @@ def plane_distance(points, plane):
     return np.abs(p[:, 2] - a * p[:, 0] - b * p[:, 1] - c) / np.sqrt(a * a + b * b + 1.0)
 
 
+def local_ground(points, xy, min_points=10):
+    """Ground height at ``xy`` from the points (M, 3) around it: a least-squares plane through the points within
+    0.3 m of their 5th percentile in z (the lowest surface: road or sidewalk, not a car or a wall), refitted twice
+    on the points within ``LOCAL_BAND`` of it; a plane through points on both sides of the surface is not biased
+    by the range noise, as the lowest points alone would be. NaN with fewer than ``min_points`` points."""
+    p = np.asarray(points, np.float64)
+    if len(p) < min_points:
+        return float('nan')
+    sel = p[:, 2] < np.percentile(p[:, 2], 5) + 0.3
+    A = np.c_[p[:, :2] - xy, np.ones(len(p))]
+    for _ in range(3):
+        if sel.sum() < min_points:
+            return float('nan')
+        coef = np.linalg.lstsq(A[sel], p[sel, 2], rcond=None)[0]
+        sel = np.abs(A @ coef - p[:, 2]) < LOCAL_BAND
+    return float(coef[2])
+
+
+def ring_points(points, box, ring=RING):
+    """(N,) bool: points that lie ``ring`` = (inner, outer) metres (BEV) outside the footprint of ``box`` (7,)."""
+    c, s = np.cos(box[6]), np.sin(box[6])
+    dx, dy = points[:, 0] - box[0], points[:, 1] - box[1]
+    ox = np.maximum(np.abs(dx * c + dy * s) - box[3] / 2, 0.0)
+    oy = np.maximum(np.abs(-dx * s + dy * c) - box[4] / 2, 0.0)
+    d = np.hypot(ox, oy)
+    return (d >= ring[0]) & (d <= ring[1])
+
+
+def bottom_above_ground(points, boxes):
+    """(K,) height of each LiDAR box's (K, 7) bottom (z - dz / 2) above the :func:`local_ground` under its centre,
+    fitted to the points (N, 3+) of its ``RING``; NaN where too few points surround it."""
+    p = np.asarray(points, np.float64)[:, :3]
+    return np.array([(b[2] - b[5] / 2) - local_ground(p[ring_points(p, b)], b[:2])
+                     for b in np.asarray(boxes, np.float64)])
+
+
+def ground_at_sensor(points):
+    """(height under the sensor (m, LiDAR z), slope along x) of the road in ``SENSOR_CORRIDOR`` ahead of the
+    sensor (the ego lane: road, seldom anything else), from :func:`local_ground`-style robust plane fits."""
+    p = np.asarray(points, np.float64)[:, :3]
+    (x0, x1), half = SENSOR_CORRIDOR
+    m = (p[:, 0] > x0) & (p[:, 0] < x1) & (np.abs(p[:, 1]) < half)
+    plane = fit_ground_plane(p[m], band=LOCAL_BAND) if m.sum() >= 3 else (np.nan, np.nan, np.nan)
+    return float(plane[2]), float(plane[0])
+
+
 def frame_stats(points, annos):
     """Statistics of one frame (see ``STATS``) from its FOV points (N, 4) and annos (``name``,
     ``gt_boxes_lidar`` of the non-DontCare rows, ``num_points_in_gt``). Per-box values are lists."""
@@ -105,9 +166,13 @@ def frame_stats(points, annos):
     names, boxes, _ = sim_to_real._objects(annos)
     inside = points_in_boxes_mask(points[:, :3], boxes) if len(boxes) else np.zeros((0, len(points)), bool)
     in_box = inside.any(axis=0)
-    ground = plane_distance(points, fit_ground_plane(points)) < GROUND_BAND
+    plane = fit_ground_plane(points)
+    ground = plane_distance(points, plane) < GROUND_BAND
     dist = np.linalg.norm(boxes[:, :2], axis=1) if len(boxes) else np.zeros(0)
     car = (names == 'Car') & (dist >= CAR_BAND[0]) & (dist < CAR_BAND[1])
+    near_car = (names == 'Car') & (dist < BOTTOM_RANGE)
+    bottoms = bottom_above_ground(points, boxes[near_car]) if near_car.any() else np.zeros(0)
+    sensor_z, slope = ground_at_sensor(points)
     return {
         'fov_points': base['fov_points'],
         'reflectance_zero': float((points[:, 3] == 0).mean()),
@@ -120,13 +185,18 @@ def frame_stats(points, annos):
         'label_rows': int(len(names)),
         'cars': base['cars'], 'pedestrians': base['pedestrians'], 'cyclists': base['cyclists'],
         'range_median': base['range_median'],
+        'ground_at_sensor': sensor_z,
+        'road_slope': slope,
+        'car_bottom_above_ground': [round(float(v), 4) for v in bottoms if np.isfinite(v)],
     }
 
 
-def split_stats(root, split='val', frames=None):
-    """``[frame_stats]`` of the first ``frames`` (None: all) frames of ``root``'s ``ImageSets/<split>.txt``."""
+def split_stats(root, split='val', frames=None, ids=None):
+    """``[frame_stats]`` of the first ``frames`` (None: all) frames of ``root``'s ``ImageSets/<split>.txt``, or of
+    the frame ``ids`` given."""
     from pdmssd.datasets.kitti.kitti_readers import read_split
-    ids = read_split(os.path.join(root, 'ImageSets', f'{split}.txt'))[:frames]
+    if ids is None:
+        ids = read_split(os.path.join(root, 'ImageSets', f'{split}.txt'))[:frames]
     out = []
     for idx in ids:
         pts, info, _, _ = sim_to_real.load_frame(root, idx)
@@ -183,18 +253,47 @@ def table_lines(rows, meta):
     return L
 
 
-def write_table(doc, lines):
-    """Replace the text between ``TABLE_BEGIN`` and ``TABLE_END`` in ``doc`` by ``lines``; ValueError naming the
-    file when a marker is missing or out of order."""
+def write_table(doc, lines, begin=TABLE_BEGIN, end=TABLE_END):
+    """Replace the text between the marker lines ``begin`` and ``end`` in ``doc`` by ``lines``; ValueError naming
+    the file when a marker is missing or out of order."""
     with open(doc) as f:
         text = f.read()
-    i, j = text.find(TABLE_BEGIN), text.find(TABLE_END)
-    if i < 0 or j < 0 or j < i or text.count(TABLE_BEGIN) != 1 or text.count(TABLE_END) != 1:
-        raise ValueError(f'{doc}: needs exactly one line {TABLE_BEGIN!r} followed by one line {TABLE_END!r} '
-                         f'to write the realism table between them')
-    new = text[:i + len(TABLE_BEGIN)] + '\n' + '\n'.join(lines) + '\n' + text[j:]
+    i, j = text.find(begin), text.find(end)
+    if i < 0 or j < 0 or j < i or text.count(begin) != 1 or text.count(end) != 1:
+        raise ValueError(f'{doc}: needs exactly one line {begin!r} followed by one line {end!r} '
+                         f'to write the table between them')
+    new = text[:i + len(begin)] + '\n' + '\n'.join(lines) + '\n' + text[j:]
     with open(doc, 'w') as f:
         f.write(new)
+
+
+def calibrate(real_root=REAL_SPLIT, frames=CALIBRATION_FRAMES):
+    """The z conventions measured on the calibration frames: ``{'frames', 'ground_at_sensor' (per frame),
+    'bottoms' (per Car within BOTTOM_RANGE), 'mount_height' (minus the median ground height under the sensor),
+    'bottom_median', 'bottom_spread' (1.4826 x the median absolute deviation: the standard deviation of a normal
+    law with the same spread)}``, metres, rounded to the millimetre."""
+    stats = split_stats(real_root, ids=list(frames))
+    ground = [s['ground_at_sensor'] for s in stats]
+    bottoms = np.array([v for s in stats for v in s['car_bottom_above_ground']])
+    med = float(np.median(bottoms))
+    return {'frames': list(frames), 'ground_at_sensor': [round(g, 4) for g in ground],
+            'bottoms': [round(float(v), 4) for v in bottoms],
+            'mount_height': round(-float(np.median(ground)), 3), 'bottom_median': round(med, 3),
+            'bottom_spread': round(1.4826 * float(np.median(np.abs(bottoms - med))), 3)}
+
+
+def calibration_lines(cal):
+    """Markdown lines of :func:`calibrate`'s result."""
+    per = ', '.join(f'{f}: {g:+.3f} m' for f, g in zip(cal['frames'], cal['ground_at_sensor']))
+    return [f"Measured on the calibration frames {', '.join(cal['frames'])} of `tests/data/kitti_real` "
+            f"(camera-FOV points; `python benchmarks/realism.py --calibrate`):", '',
+            '| quantity | measured | used by the generator |', '|---|---|---|',
+            f"| ground plane height under the sensor (RANSAC + least squares, {GROUND_BAND:g} m band) | {per} | "
+            f"LiDAR origin {cal['mount_height']:.3f} m above the road |",
+            f"| Car label bottom above the local ground ({len(cal['bottoms'])} Cars within {BOTTOM_RANGE:g} m; "
+            f"median z of the ground points {RING[0]:g}–{RING[1]:g} m around the box) | "
+            f"{' '.join(f'{v:+.3f}' for v in sorted(cal['bottoms']))} | median {cal['bottom_median']:+.3f} m, "
+            f"spread (1.4826 MAD) {cal['bottom_spread']:.3f} m |"]
 
 
 def generator_version():
@@ -241,6 +340,9 @@ def main(argv=None):
     p.add_argument('--seed', type=int, default=0, help='generator seed')
     p.add_argument('--data', default=None, help='existing synthetic KITTI folder to read (its val split)')
     p.add_argument('--quick', action='store_true', help='6 synthetic and 3 real frames; no doc unless --doc')
+    p.add_argument('--calibrate', action='store_true', help='measure the z conventions on the calibration frames '
+                                                           f'{", ".join(CALIBRATION_FRAMES)} and write them into '
+                                                           'the doc')
     p.add_argument('--doc', default=None, help=f'markdown file with the table markers (default: {DOC}; none '
                                                f'with --quick)')
     p.add_argument('--out', default=os.path.join(REPO, 'output', 'realism'), help='folder for realism.json')
@@ -248,6 +350,12 @@ def main(argv=None):
     if args.synthetic_frames < 1:
         p.error('--synthetic-frames must be >= 1')
     os.environ.setdefault('OMP_NUM_THREADS', '1')
+    if args.calibrate:
+        cal = calibrate()
+        lines = calibration_lines(cal)
+        write_table(args.doc or DOC, lines, CALIBRATION_BEGIN, CALIBRATION_END)
+        print('\n'.join(lines))
+        return cal
     if args.quick:
         return run(QUICK['synthetic_frames'], args.seed, args.data, real_frames=QUICK['real_frames'],
                    doc=args.doc, out=args.out)

@@ -260,11 +260,12 @@ def test_class_counts_follow_kitti_per_frame_rates():
 
 
 def test_scenes_put_kitti_like_counts_in_the_camera_view():
-    """40 scenes: road users inside the camera's horizontal view average close to KITTI's rates (a few fail to
-    fit and are dropped), all three detector classes occur, and there are unlabelled road users out of view."""
+    """80 scenes: road users inside the camera's horizontal view average close to KITTI's rates (a few fail to
+    fit and are dropped), all three detector classes occur, and there are unlabelled road users out of view. (People
+    come in groups, so most frames have no cyclist: 80 frames draw about 17, 40 frames can draw one.)"""
     view = {'Car': 0, 'Pedestrian': 0, 'Cyclist': 0}
     out_of_view = 0
-    for i in range(40):
+    for i in range(80):
         scene = sample_scene(np.random.default_rng([5, i]))
         for o in scene.objects:
             if o.name is None:
@@ -274,9 +275,9 @@ def test_scenes_put_kitti_like_counts_in_the_camera_view():
             if inside and o.name in view:
                 view[o.name] += 1
             out_of_view += not inside
-    assert 2.8 < view['Car'] / 40 < 4.4
-    assert view['Pedestrian'] > 5 and view['Cyclist'] > 1
-    assert out_of_view / 40 > 2
+    assert 2.8 < view['Car'] / 80 < 4.4
+    assert view['Pedestrian'] > 10 and view['Cyclist'] > 3
+    assert out_of_view / 80 > 2
 
 
 def test_scenes_carry_street_long_clutter():
@@ -307,8 +308,8 @@ def test_generated_folder_is_stamped_and_accepted(tmp_path):
     out = tmp_path / 'synth'
     generate_dataset(str(out), 1, 0, seed=3)
     stamp = json.loads((out / STAMP_FILE).read_text())
-    assert stamp['generator_version'] == GENERATOR_VERSION == 3 and stamp['seed'] == 3
-    assert dataset_generator_version(str(out)) == 3 and stale_reason(str(out)) is None
+    assert stamp['generator_version'] == GENERATOR_VERSION == 4 and stamp['seed'] == 3
+    assert dataset_generator_version(str(out)) == 4 and stale_reason(str(out)) is None
     check_generator_version(str(out))
 
 
@@ -390,9 +391,9 @@ def test_accuracy_benchmark_moves_runs_of_an_old_generator_aside(tmp_path, capsy
 
 def test_overfit_frames_of_an_old_generator_are_regenerated(tmp_path, monkeypatch, capsys):
     from pdmssd.datasets.synthetic import generate
-    ov = _bench('overfit_ap')
+    frames = _bench('synthetic_frames')
     (tmp_path / 'overfit_stamp.json').write_text(json.dumps({'frames': 2, 'seed': 0}))
     monkeypatch.setattr(generate, 'generate_dataset', _refuse_to_generate)
     with pytest.raises(Regenerated):
-        ov.make_frames(str(tmp_path), 2, 0)
+        frames.make_frames(str(tmp_path), 2, 0)
     assert 'generator version 1' in capsys.readouterr().out

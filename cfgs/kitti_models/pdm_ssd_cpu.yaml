@@ -6,6 +6,9 @@
 _BASE_CONFIG_: pdm_ssd.yaml
 
 DATA_CONFIG:
+    # trained on synthetic scans to detect on real ones: the domain-robustness augmentors
+    _BASE_CONFIG_: ../dataset_configs/kitti_synthetic_dataset.yaml
+
     DATA_PROCESSOR:
         - NAME: mask_points_and_boxes_outside_range
           REMOVE_OUTSIDE_BOXES: True

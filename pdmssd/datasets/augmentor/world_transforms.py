@@ -1,4 +1,5 @@
-"""Whole-scene augmentations: ``random_world_flip``, ``random_world_rotation``, ``random_world_scaling``.
+"""Whole-scene augmentations: ``random_world_flip``, ``random_world_rotation``, ``random_world_scaling``,
+``random_world_translation``.
 
 Each augmentor is called as ``aug(data_dict, rng)`` with ``rng`` a ``np.random.Generator`` (never the
 global RNG) and transforms ``points`` (N, 3+C) and ``gt_boxes`` (M, 7[+2 velocity]) in place of the
@@ -9,8 +10,8 @@ import numpy as np
 from pdmssd.config import Key
 from pdmssd.registry import AUGMENTORS
 
-__all__ = ['RandomWorldFlip', 'RandomWorldRotation', 'RandomWorldScaling', 'flip_along_x', 'flip_along_y',
-           'rotate_scene', 'scale_scene']
+__all__ = ['RandomWorldFlip', 'RandomWorldRotation', 'RandomWorldScaling', 'RandomWorldTranslation',
+           'flip_along_x', 'flip_along_y', 'rotate_scene', 'scale_scene', 'translate_scene']
 
 
 def flip_along_x(points, boxes):
@@ -58,6 +59,14 @@ def scale_scene(points, boxes, scale):
     boxes[:, :6] *= scale
     if boxes.shape[1] > 7:
         boxes[:, 7:] *= scale
+    return points, boxes
+
+
+def translate_scene(points, boxes, offset):
+    """Shift point xyz and box centres by ``offset`` (3,); sizes, headings and features unchanged."""
+    points, boxes = points.copy(), boxes.copy()
+    points[:, :3] += np.asarray(offset, points.dtype)
+    boxes[:, :3] += np.asarray(offset, boxes.dtype)
     return points, boxes
 
 
@@ -124,3 +133,27 @@ class RandomWorldScaling:
             return data_dict
         scale = rng.uniform(self.range[0], self.range[1])
         return _apply(data_dict, scale_scene, scale)
+
+
+@AUGMENTORS.register('random_world_translation')
+class RandomWorldTranslation:
+    """Shift the whole scene by one offset per frame, each axis ~ N(0, NOISE_TRANSLATE_STD[axis]). With noise in z
+    only, the detector sees the road at other heights below the sensor (another mounting, a loaded car, a road
+    that bends up or down) and cannot tie a box's height to one absolute z."""
+    CONFIG_KEYS = {
+        'NOISE_TRANSLATE_STD': Key([0.0, 0.0, 0.05], 'standard deviation (m) of the x, y, z shift; a number: '
+                                                     'the same for the three axes', types=(list, tuple, int, float)),
+    }
+
+    def __init__(self, cfg, **kwargs):
+        std = cfg['NOISE_TRANSLATE_STD']
+        std = [std] * 3 if isinstance(std, (int, float)) else list(std)
+        if len(std) != 3 or not all(isinstance(v, (int, float)) and v >= 0 for v in std):
+            raise ValueError(f'random_world_translation.NOISE_TRANSLATE_STD: expected three numbers >= 0 (or one), '
+                             f'got {cfg["NOISE_TRANSLATE_STD"]!r}')
+        self.std = np.asarray(std, np.float64)
+
+    def __call__(self, data_dict, rng):
+        if not self.std.any():
+            return data_dict
+        return _apply(data_dict, translate_scene, rng.normal(0.0, 1.0, 3) * self.std)

@@ -43,6 +43,40 @@ FURNITURE_PER_SIDE = 4.0    # bins, benches, bollards, cabinets, bicycle stands 
 P_STREET_END = 0.5          # chance of buildings / trees across the far end of the street
 END_SPAN = (60.0, 110.0)    # m along the road of that far end
 P_CURB = 0.85               # the rest: roads without a raised kerb (rural roads, KITTI's "Road" drives)
+# The road as seen from the sensor rises ahead: measured on the calibration frames 000008 and 000010
+# (``python benchmarks/realism.py --calibrate``: a robust plane through the ego lane 4-15 m ahead has slope
+# +0.0172 and +0.0068 along x, mean 0.012 = 0.69 deg). Whether it is the LiDAR's mounting pitch or the grade of
+# Karlsruhe's streets the yaw-only KITTI labels cannot tell; objects here stand upright on the sloped road.
+ROAD_PITCH_MEAN = math.atan(0.012)
+ROAD_PITCH_STD = math.radians(0.3)
+
+
+@dataclass(frozen=True)
+class StreetType:
+    """How one kind of KITTI street is built (``STREETS``)."""
+    share: float              # of the frames
+    road_half: tuple          # m: half the carriageway width, kerb to kerb
+    sidewalk: tuple           # m: sidewalk width behind the kerb
+    p_buildings: float        # chance that a side is lined with buildings
+    setback: tuple            # m: from the back of the sidewalk to the facades
+    p_boundary: float         # chance that a side has front-garden boundaries (hedges, garden walls, fences)
+    parked: float             # share of the vehicles that are parked at the kerb, in rows
+    p_trees: float            # chance that a side has a row of street trees
+
+
+# KITTI's drives are filed as City, Residential, Road, Campus and Person (Geiger et al., IJRR 2013); the object
+# benchmark's frames come mostly from the first three. The shares are a judgement, not fitted. Residential:
+# German access streets are 4.5-6.5 m between the kerbs with cars parked along one or both (German street design
+# guideline RASt 06), front gardens behind a hedge, garden wall or fence at the back of the sidewalk, houses a few
+# metres behind; city: wider streets, facades at the back of the sidewalk; road: a wide road between fields or
+# verges, few buildings, vegetation. Parallel parking stalls are 5.7 m long (German parking guideline EAR 05), so
+# parked cars stand in rows about 5.2-6.5 m apart.
+STREETS = {
+    'residential': StreetType(0.45, (2.5, 4.0), (1.5, 3.0), 0.8, (2.0, 8.0), 0.85, 0.65, 0.6),
+    'city': StreetType(0.35, (3.5, 7.0), (2.0, 4.5), 0.95, (0.0, 0.5), 0.2, 0.45, 0.4),
+    'road': StreetType(0.20, (3.5, 8.0), (0.5, 2.0), 0.3, (4.0, 20.0), 0.3, 0.15, 0.5),
+}
+STALL_PITCH = (5.2, 6.5)    # m between the centres of neighbouring parking stalls along a kerb
 
 
 @dataclass
@@ -62,6 +96,7 @@ class Ground:
     concrete: float = 0.35
     terrain: float = 0.25
     curb_h: float = 0.0                # kerb height: everything beyond the road edge is raised by it
+    street: str = 'city'               # the ``STREETS`` type the scene was built as
 
     def height(self, xy):
         """(N,) ground z at (N, 2) points (plane + bumps, + the kerb height off the road)."""
@@ -193,14 +228,15 @@ class _Placer:
         return True
 
 
-def _sample_ground(rng, mount_height):
-    pitch = float(np.clip(rng.normal(0, math.radians(0.3)), -math.radians(1.0), math.radians(1.0)))
+def _sample_ground(rng, mount_height, street):
+    st = STREETS[street]
+    pitch = ROAD_PITCH_MEAN + float(np.clip(rng.normal(0, ROAD_PITCH_STD), -math.radians(1.0), math.radians(1.0)))
     roll = float(np.clip(rng.normal(0, math.radians(0.3)), -math.radians(1.0), math.radians(1.0)))
     nk = 4
     lam = rng.uniform(6.0, 40.0, size=nk)
     ang = rng.uniform(0, 2 * np.pi, size=nk)
     k = (2 * np.pi / lam)[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1)
-    road_half = float(rng.uniform(3.5, 8.0))
+    road_half = float(rng.uniform(*st.road_half))
     n_lanes = max(2, int(round(2 * road_half / 3.3)))
     lane_w = 2 * road_half / n_lanes
     ego_lane = int(rng.integers(0, n_lanes // 2)) if rng.random() < 0.8 else int(rng.integers(0, n_lanes))
@@ -209,9 +245,16 @@ def _sample_ground(rng, mount_height):
     return Ground(plane=np.array([math.tan(pitch), math.tan(roll), -mount_height]), bump_k=k,
                   bump_phase=rng.uniform(0, 2 * np.pi, size=nk), bump_amp=rng.uniform(0.003, 0.015, size=nk),
                   road_yaw=float(rng.uniform(-0.15, 0.15)), ego_u=ego_u, road_half=road_half, lane_width=lane_w,
-                  sidewalk=float(rng.uniform(1.5, 4.0)), asphalt=float(rng.uniform(0.3, 0.5)),
+                  sidewalk=float(rng.uniform(*st.sidewalk)), asphalt=float(rng.uniform(0.3, 0.5)),
                   concrete=float(rng.uniform(0.3, 0.5)), terrain=float(rng.uniform(0.15, 0.35)),
-                  curb_h=float(rng.uniform(*CURB_HEIGHT)) if rng.random() < P_CURB else 0.0)
+                  curb_h=float(rng.uniform(*CURB_HEIGHT)) if rng.random() < P_CURB else 0.0, street=street)
+
+
+def sample_street(rng):
+    """A ``STREETS`` name drawn with the types' shares."""
+    names = list(STREETS)
+    p = np.array([STREETS[n].share for n in names])
+    return names[int(rng.choice(len(names), p=p / p.sum()))]
 
 
 def sample_counts(rng):
@@ -255,19 +298,46 @@ def _add_labelled(scene, placer, rng, name, sampler, margin, span, view):
     return scene.add(name, local, pose[0], pose[1], size)
 
 
-def sample_scene(rng, mount_height=1.73):
-    """Draw a random street scene (see module docstring) from numpy Generator ``rng``."""
-    g = _sample_ground(rng, mount_height)
+def _front_gardens(scene, placer, rng, side):
+    """Front-garden boundaries along one side, at the back of the sidewalk from 45 m behind to 90 m ahead:
+    hedges, low garden walls (``shapes.make_hedge``) and fences 0.6-1.8 m high, 6-25 m long, with gaps of 1-4 m
+    (gates, driveways)."""
+    g = scene.ground
+    s_c = float(rng.uniform(-45.0, -35.0))
+    while s_c < 90.0:
+        length = float(rng.uniform(6.0, 25.0))
+        height = float(rng.uniform(0.6, 1.8))
+        if rng.random() < 0.25:
+            depth, local = 0.06, shapes.make_fence(length, height, rng)
+        else:
+            depth = float(rng.uniform(0.3, 1.0))
+            local = shapes.make_hedge(length, depth, height, rng)
+        xy = g.to_xy(s_c + length / 2, side * (g.road_half + g.sidewalk + depth / 2 + 0.05))
+        if placer.try_add((xy[0], xy[1], length, depth, g.road_yaw), 0.05):
+            scene.add(None, local, xy, g.road_yaw, (length, depth, height))
+        s_c += length + float(rng.uniform(1.0, 4.0))
+
+
+def sample_scene(rng, mount_height=1.73, street=None):
+    """Draw a random street scene (see module docstring) from numpy Generator ``rng``; ``street``: a
+    ``STREETS`` name (None: drawn with their shares)."""
+    street = sample_street(rng) if street is None else street
+    if street not in STREETS:
+        raise ValueError(f'street type {street!r} is not one of {sorted(STREETS)}')
+    st = STREETS[street]
+    g = _sample_ground(rng, mount_height, street)
     scene = Scene(ground=g)
     placer = _Placer((-0.4, 0.0, 5.0, 2.0, 0.0))
     rh, sw = g.road_half, g.sidewalk
     rel = lambda: float(rng.normal(0, 0.03))  # noqa: E731
 
-    # 1. building facades / fences along both sides
+    # 1. along both sides: buildings (behind front gardens in residential streets), front-garden boundaries at the
+    # back of the sidewalk (hedges, garden walls, fences: car-sized hard negatives right behind the parked cars),
+    # or an optional fence
     for side in (-1, 1):
-        if rng.random() < 0.7:
+        if rng.random() < st.p_buildings:
             s_c = -60.0
-            setback = float(rng.uniform(0.0, 4.0))
+            setback = float(rng.uniform(*st.setback))
             while s_c < STREET_END:
                 seg = float(rng.uniform(6.0, 30.0))
                 if rng.random() > 0.25:
@@ -288,7 +358,8 @@ def sample_scene(rng, mount_height=1.73):
             if placer.try_add((xy[0], xy[1], length, 0.1, g.road_yaw), 0.0):
                 scene.add(None, shapes.make_fence(length, float(rng.uniform(0.8, 2.0)), rng), xy, g.road_yaw,
                           (length, 0.06, 1.0))
-
+        if rng.random() < st.p_boundary:
+            _front_gardens(scene, placer, rng, side)
     # the street's far end: a junction or a bend within the sensor's range puts buildings or trees across the
     # view (a modelling assumption: city streets seldom run straight for 120 m)
     if rng.random() < P_STREET_END:
@@ -312,12 +383,18 @@ def sample_scene(rng, mount_height=1.73):
         yaw = (0.0 if u < 0 else math.pi) + rel()
         return float(r.uniform(s_lo, s_hi)), u, yaw
 
+    # parallel parking stalls along each kerb, one pitch per side: parked cars stand in rows
+    stalls = {side: np.arange(float(rng.uniform(-50.0, -44.0)), STREET_END, float(rng.uniform(*STALL_PITCH)))
+              for side in (-1, 1)}
+
     def parked_sampler(r, l, w, s_lo, s_hi):
         side = -1 if r.random() < 0.6 else 1
-        s_c = float(r.uniform(s_lo, s_hi))
-        if r.random() < 0.15:  # perpendicular parking just off the road
-            return s_c, side * (rh + sw * 0.2 + l / 2), math.pi / 2 + rel() + (math.pi if r.random() < .5 else 0)
-        u = side * (rh - w / 2 - float(r.uniform(0.05, 0.5)))
+        if r.random() < 0.1:  # perpendicular parking just off the road
+            return (float(r.uniform(s_lo, s_hi)), side * (rh + sw * 0.2 + l / 2),
+                    math.pi / 2 + rel() + (math.pi if r.random() < .5 else 0))
+        free = stalls[side][(stalls[side] >= s_lo) & (stalls[side] <= s_hi)]
+        s_c = float(r.choice(free)) + float(r.normal(0, 0.2)) if len(free) else float(r.uniform(s_lo, s_hi))
+        u = side * (rh - w / 2 - float(r.uniform(0.05, 0.3)))
         return s_c, u, (math.pi if r.random() < 0.3 else 0.0) + rel()
 
     def free_sampler(r, l, w, s_lo, s_hi):
@@ -325,7 +402,8 @@ def sample_scene(rng, mount_height=1.73):
 
     def vehicle_sampler(r, l, w, s_lo, s_hi):
         m = r.random()
-        return (lane_sampler if m < 0.5 else parked_sampler if m < 0.9 else free_sampler)(r, l, w, s_lo, s_hi)
+        sampler = parked_sampler if m < st.parked else free_sampler if m > 0.95 else lane_sampler
+        return sampler(r, l, w, s_lo, s_hi)
 
     def ped_sampler(r, l, w, s_lo, s_hi):
         if r.random() < 0.75:
@@ -334,9 +412,12 @@ def sample_scene(rng, mount_height=1.73):
             u = float(r.uniform(-rh, rh))
         return float(r.uniform(s_lo, min(s_hi, PERSON_RANGE))), u, float(r.uniform(-math.pi, math.pi))
 
+    park = 2.0 if st.parked >= 0.4 else 0.0    # cyclists ride beside the row of parked cars, not through it
+
     def cyc_sampler(r, l, w, s_lo, s_hi):
         side = -1 if r.random() < 0.6 else 1
-        u = side * float(r.uniform(rh - 1.6, rh - 0.4)) if r.random() < 0.8 else float(r.uniform(-rh, rh))
+        edge = max(rh - park, 0.8)
+        u = side * float(r.uniform(edge - 1.2, edge - 0.4)) if r.random() < 0.8 else float(r.uniform(-rh, rh))
         return (float(r.uniform(s_lo, min(s_hi, PERSON_RANGE))), u,
                 (math.pi if side > 0 else 0.0) + float(r.normal(0, 0.1)))
 
@@ -362,7 +443,7 @@ def sample_scene(rng, mount_height=1.73):
             if placer.try_add((xy[0], xy[1], 2 * rad, 2 * rad, 0.0), 0.1):
                 scene.add(None, shapes.make_pole(float(rng.uniform(3, 8)), rad, rng, sign=rng.random() < 0.35),
                           xy, 0.0, (2 * rad, 2 * rad, 5.0))
-        if rng.random() < 0.5:
+        if rng.random() < st.p_trees:
             s_c = float(rng.uniform(-50, -30))
             while s_c < 80:
                 s_c += float(rng.uniform(7, 22))
