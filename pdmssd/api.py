@@ -17,7 +17,7 @@ import warnings
 import numpy as np
 import torch
 
-from pdmssd.config import ConfigError, load_config, resolve_config
+from pdmssd.config import ConfigError, apply_set_list, load_config, resolve_config
 from pdmssd.utils.point_io import check_input_cloud, read_points
 
 __all__ = ['Detector', 'empty_prediction', 'prediction_to_kitti_annos', 'lidar_only_calibration']
@@ -84,6 +84,9 @@ class Detector:
             to float rounding, faster); False = run the model as trained.
         allow_unsafe_checkpoint: True = read a trusted checkpoint that needs a full unpickle (None: refuse unless
             ``PDMSSD_ALLOW_UNSAFE_CKPT=1``; see ``load_checkpoint_file``).
+        allow_imports: with ``cfg_file=None``, True = import the ``CUSTOM_IMPORTS`` modules the checkpoint's config
+            names (this runs their code: only for a checkpoint you trust). False: a module not imported yet is a
+            ``ConfigError`` naming the modules. A ``cfg_file`` of yours is always imported from.
 
     Attributes: ``cfg``, ``model`` (eval mode, as trained), ``inference_model`` (what predicts: the fused copy, or
     ``model`` itself with ``fuse=False``), ``class_names``, ``point_cloud_range`` (6,) float32,
@@ -91,7 +94,7 @@ class Detector:
     """
 
     def __init__(self, cfg_file=None, ckpt=None, device='cpu', set_list=None, score_thresh=None, fuse=True,
-                 allow_unsafe_checkpoint=None):
+                 allow_unsafe_checkpoint=None, allow_imports=False):
         from pdmssd.models import build_detector
         from pdmssd.models.model_utils.fuse import fuse_for_inference
         from pdmssd.train.checkpoint import load_checkpoint_file, load_model_state, model_state_of
@@ -108,10 +111,10 @@ class Detector:
         if cfg_file is not None:
             self.cfg = load_config(os.fspath(cfg_file), set_list)
         elif ckpt_cfg is not None:
-            self.cfg = resolve_config(ckpt_cfg, source=os.fspath(ckpt))   # imports its CUSTOM_IMPORTS too
+            self.cfg = resolve_config(ckpt_cfg, source=os.fspath(ckpt), allow_imports=allow_imports)
             if set_list:
-                from pdmssd.config import apply_set_list
-                self.cfg = resolve_config(apply_set_list(self.cfg, set_list), source=os.fspath(ckpt))
+                self.cfg = resolve_config(apply_set_list(self.cfg, set_list), source=os.fspath(ckpt),
+                                          allow_imports=allow_imports)
         else:
             raise ConfigError('Detector: give cfg_file, or a checkpoint that stores its config (cfg; an OpenPCDet '
                               'checkpoint does not: pass its model config file as cfg_file)')

@@ -2,15 +2,18 @@
 
 * ``_BASE_CONFIG_`` may appear in any mapping. A relative path is tried relative to the file that contains it,
   then to the working directory (OpenPCDet's rule), then to that file's ancestor folders; the resolved path is
-  logged. The including mapping overrides the base: mappings merge recursively, lists replace.
+  logged. The including mapping overrides the base: mappings merge recursively, lists replace, except the root
+  ``CUSTOM_IMPORTS``, which keeps the modules of every level (the union, bases' first).
 * OpenPCDet / IA-SSD keys that pdmssd does not use as written are ignored or mapped, with one warning each, from
   the table in :mod:`pdmssd.config_compat`.
 * Every configurable class declares the keys it accepts once, with default and meaning, in ``CONFIG_KEYS``
   (a dict of :class:`Key`). :func:`resolve_keys` fills defaults and rejects unknown or misspelled keys,
   naming the key, a close match and the allowed keys.
-* The root key ``CUSTOM_IMPORTS`` lists modules (from the working directory or ``PYTHONPATH``) imported before
-  the tree is resolved, so classes they register (a new neck, head, ...) and their ``CONFIG_KEYS`` are known;
-  it is saved with the resolved config, so ``cfg.yaml`` and checkpoints rebuild the same model (docs/extending.md).
+* The root key ``CUSTOM_IMPORTS`` lists module names (from the working directory or ``PYTHONPATH``) imported
+  before the tree is resolved, so classes they register (a new neck, head, ...) and their ``CONFIG_KEYS`` are
+  known; it is saved with the resolved config, so ``cfg.yaml`` and checkpoints rebuild the same model. A YAML file
+  the user names is imported from; a config read from a checkpoint imports nothing unless asked
+  (``allow_imports``), as importing runs code (docs/extending.md).
 * :func:`load_config` resolves the whole tree through the registries, applies ``--set`` pairs with type
   checking against the resolved values, and validates again; :func:`save_config` writes the result.
 """
@@ -25,9 +28,10 @@ from easydict import EasyDict
 
 from pdmssd import config_compat
 from pdmssd.errors import ConfigError, did_you_mean
-from pdmssd.registry import REGISTRIES, import_custom_modules, log_overridden_defaults
+from pdmssd.registry import REGISTRIES, check_module_names, import_custom_modules, log_overridden_defaults
 
 BASE_KEY = '_BASE_CONFIG_'
+IMPORTS_KEY = 'CUSTOM_IMPORTS'
 
 
 class _Required:
@@ -177,8 +181,9 @@ def resolve_module(cfg, registry, where):
 
 # ----------------------------------------------------------------------------------------- root sections
 _SECTIONS = {
-    'CUSTOM_IMPORTS': Key([], 'modules imported before the config is resolved (from the working directory or '
-                          'PYTHONPATH), e.g. [my_neck]: the classes they register can be named in the config '
+    IMPORTS_KEY: Key([], 'module names (as after `import`, not file names) imported before the config is '
+                          'resolved, from the working directory or PYTHONPATH, e.g. [my_neck]: the classes they '
+                          'register can be named in the config; a _BASE_CONFIG_ chain keeps those of every level '
                           '(docs/extending.md)', types=(list,)),
     'CLASS_NAMES': Key(REQUIRED, 'names of the detected classes; class id = position in this list + 1',
                        types=(list,)),
@@ -210,11 +215,13 @@ def _import_declaring_packages():
         importlib.import_module(mod)
 
 
-def resolve_config(cfg, source='config'):
+def resolve_config(cfg, source='config', allow_imports=False):
     """Resolve a whole config tree: import its ``CUSTOM_IMPORTS``, then fill every section, module and default.
-    ``source`` (file or checkpoint it came from) is named in import errors. Returns an EasyDict."""
+    ``source`` (file or checkpoint it came from) is named in import errors. ``allow_imports=False`` (a config that
+    is not the user's own file, e.g. stored in a checkpoint): a module not imported yet is refused, naming it
+    (:func:`pdmssd.registry.import_custom_modules`). Returns an EasyDict."""
     if isinstance(cfg, dict):
-        import_custom_modules(cfg.get('CUSTOM_IMPORTS'), source)
+        import_custom_modules(cfg.get(IMPORTS_KEY), source, allow=allow_imports)
     return resolve_keys(cfg, root_sections(), where='cfg', allow=())
 
 
@@ -226,6 +233,15 @@ def _deep_merge(base, over):
             out[k] = _deep_merge(base[k], v) if k in base else v
         return out
     return over
+
+
+def _merge_level(base, over):
+    """``over`` merged onto the ``_BASE_CONFIG_`` content ``base``; ``CUSTOM_IMPORTS`` of both are kept (union, in
+    order): a variant built on a YAML that imports modules still needs them."""
+    out = _deep_merge(base, over)
+    if isinstance(base.get(IMPORTS_KEY), list) and isinstance(over.get(IMPORTS_KEY), list):
+        out[IMPORTS_KEY] = list(dict.fromkeys(base[IMPORTS_KEY] + over[IMPORTS_KEY]))
+    return out
 
 
 def _base_candidates(rel, base_dir):
@@ -276,8 +292,8 @@ def _expand_bases(node, path, chain):
         if found in chain:
             raise ConfigError(f'{path}: {BASE_KEY} cycle: {" -> ".join(chain + (found,))}')
         logging.getLogger(__name__).info(f'{path}: {BASE_KEY} {rel!r} -> {found}')
-        merged = _deep_merge(merged, load_yaml(found, chain + (found,)))
-    return _deep_merge(merged, node)
+        merged = _merge_level(merged, load_yaml(found, chain + (found,)))
+    return _merge_level(merged, node)
 
 
 # YAML aliases (``*name``) share one parsed node, but every copy made later (bases merged, defaults filled, the
@@ -345,6 +361,8 @@ def load_yaml(path, _chain=None):
     data = {} if data is None else data
     if not isinstance(data, dict):
         raise ConfigError(f'{path}: the top level must be a mapping, got {_type_name(data)}')
+    if IMPORTS_KEY in data:          # checked here, so that the error names the file of the chain that lists it
+        check_module_names(data[IMPORTS_KEY], path)
     return _expand_bases(data, path, _chain or (path,))
 
 
@@ -438,14 +456,15 @@ def apply_set_list(cfg, set_list):
 
 
 def load_config(path, set_list=None):
-    """Load ``path`` (bases merged), fill every declared default, apply ``--set`` pairs, validate.
+    """Load ``path`` (bases merged), import its ``CUSTOM_IMPORTS`` (the user named the file), fill every declared
+    default, apply ``--set`` pairs, validate.
 
     Returns an EasyDict. ``--set`` is applied to the resolved tree (so declared defaults can be overridden),
     then the result is validated again.
     """
-    cfg = resolve_config(load_yaml(path), source=path)
+    cfg = resolve_config(load_yaml(path), source=path, allow_imports=True)
     if set_list:
-        cfg = resolve_config(apply_set_list(cfg, set_list), source=path)
+        cfg = resolve_config(apply_set_list(cfg, set_list), source=path, allow_imports=True)
     return cfg
 
 

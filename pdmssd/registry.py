@@ -12,6 +12,7 @@ where ``cls = REG.get(cfg[REG.name_key])``; the class validates ``cfg`` against 
 """
 import difflib
 import importlib
+import keyword
 import logging
 import os
 import pkgutil
@@ -37,7 +38,7 @@ class Registry:
         """Decorator registering a class under ``name`` (default: its ``__name__``)."""
         def deco(obj):
             key = name or obj.__name__
-            if key in self._entries and self._entries[key] is not obj:
+            if key in self._entries and self._entries[key] is not obj and not _same_definition(self._entries[key], obj):
                 raise KeyError(f"{key!r} is already registered in {self.name} "
                                f"(by {self._entries[key].__module__})")
             self._entries[key] = obj
@@ -68,6 +69,13 @@ class Registry:
         return f"Registry({self.name}: {self.keys()})"
 
 
+def _same_definition(old, new):
+    """True when ``new`` is the same class statement run again: its module was executed once more (a retry after an
+    import that failed half-way, or ``importlib.reload``), so the new class replaces the old one."""
+    where = [(getattr(old, a, None), getattr(new, a, None)) for a in ('__module__', '__qualname__')]
+    return all(o is not None and o == n for o, n in where)
+
+
 def import_submodules(package_name, package_path):
     """Import every module of a package (not its subpackages), in name order, so their decorators register.
 
@@ -79,29 +87,68 @@ def import_submodules(package_name, package_path):
     return names
 
 
-def import_custom_modules(names, source='config'):
+# a file name given where a module name is wanted (``my_neck.py`` would import ``my_neck``, then look for ``py`` in it)
+_FILE_SUFFIXES = ('.py', '.pyc', '.pyw', '.pyd', '.so', '.yaml', '.yml')
+
+
+def check_module_names(names, source='config'):
+    """The ``CUSTOM_IMPORTS`` value, checked before anything is imported: a list of absolute module names as written
+    after ``import`` (``my_neck``, ``my_pkg.my_neck``). A file name, a path, a relative name (``.x``) or anything
+    that is not dotted identifiers is a ConfigError naming ``source`` (the YAML file or checkpoint) and the key.
+    Returns the names as a list (None -> [])."""
+    where = f'{source}: CUSTOM_IMPORTS'
+    if names is None:
+        return []
+    if not isinstance(names, (list, tuple)):
+        raise ConfigError(f'{where} must be a list of module names such as [my_neck], got {names!r}')
+    for name in names:
+        if isinstance(name, str) and (name.endswith(_FILE_SUFFIXES) or '/' in name or '\\' in name):
+            stem = os.path.splitext(os.path.basename(name.replace('\\', '/')))[0]
+            raise ConfigError(f'{where}: {name!r} is a file name; the key takes module names as written after '
+                              f'`import` (for my_neck.py in the working directory or on PYTHONPATH: {stem!r})')
+        parts = name.split('.') if isinstance(name, str) else [None]
+        if not all(isinstance(p, str) and p.isidentifier() and not keyword.iskeyword(p) for p in parts):
+            raise ConfigError(f'{where}: {name!r} is not a module name; the key takes absolute module names as '
+                              f'written after `import` (my_neck, my_pkg.my_neck): dotted identifiers, no leading '
+                              f'dot')
+    return list(names)
+
+
+def import_custom_modules(names, source='config', allow=True):
     """Import the ``CUSTOM_IMPORTS`` modules, so the classes they register are known. Returns their names.
 
     They are looked for on ``sys.path`` (``PYTHONPATH`` included) with the working directory added: a tool run
     as a script has its own folder there, not the working directory. ``source`` (the YAML file or checkpoint)
-    is named in errors.
+    and the key are named in every error. ``allow=False`` (a config stored in a checkpoint): importing runs the
+    module's code, so a module not imported yet is a ConfigError naming the modules and how to opt in, and nothing
+    is imported. A module that fails to import leaves the registries as they were (so it can be fixed and imported
+    again in the same process).
     """
-    if names is None:
-        return []
-    if not isinstance(names, (list, tuple)) or not all(isinstance(n, str) and n for n in names):
-        raise ConfigError(f'{source}: CUSTOM_IMPORTS must be a list of module names, got {names!r}')
+    names = check_module_names(names, source)
+    pending = [n for n in names if n not in sys.modules]
+    if pending and not allow:
+        raise ConfigError(f'{source}: its stored config names CUSTOM_IMPORTS {pending}; importing a module runs its '
+                          f'code, and reading a checkpoint runs none unless you ask. If you trust {source}, pass '
+                          f'--allow_ckpt_imports (tools/demo.py, tools/export.py) or Detector(..., allow_imports=True); '
+                          f'or import the modules yourself first, or give your own config file (--cfg_file)')
     cwd = os.getcwd()
-    if '' not in sys.path and cwd not in sys.path:
+    if pending and '' not in sys.path and cwd not in sys.path:
         sys.path.append(cwd)      # last: the working directory must not shadow installed packages
-    for name in names:
+    importlib.invalidate_caches()     # a module written since the process started is found
+    for name in pending:
+        entries = {reg: dict(reg._entries) for reg in REGISTRIES.values()}
         try:
             importlib.import_module(name)
-        except ModuleNotFoundError as err:
-            if err.name is not None and (name == err.name or name.startswith(err.name + '.')):
+        except (Exception, SystemExit) as err:
+            for reg, before in entries.items():
+                reg._entries = before
+            if (isinstance(err, ModuleNotFoundError) and err.name is not None
+                    and (name == err.name or name.startswith(err.name + '.'))):
                 raise ConfigError(f'{source}: CUSTOM_IMPORTS module {name!r} not found (looked in the working '
                                   f'directory {cwd} and on PYTHONPATH / sys.path)') from None
-            raise ConfigError(f'{source}: CUSTOM_IMPORTS module {name!r} failed to import: {err}') from err
-    return list(names)
+            raise ConfigError(f'{source}: CUSTOM_IMPORTS module {name!r} failed to import: '
+                              f'{type(err).__name__}: {err}') from err
+    return names
 
 
 _LOGGED_DEFAULTS = set()

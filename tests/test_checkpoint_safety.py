@@ -2,6 +2,8 @@
 files with numpy scalars / EasyDicts load without a full unpickle, and junk files give one error naming the file."""
 import os
 import pickle
+import subprocess
+import sys
 import zipfile
 
 import numpy as np
@@ -125,3 +127,84 @@ def test_junk_files_give_one_clear_error_naming_the_file(tmp_path):
             C.load_checkpoint_file(path)
         assert str(err.value).startswith(path + ': '), name
         assert 'not a readable checkpoint' in str(err.value), name
+
+
+# ----------------------------------------------------------------------------------------- CUSTOM_IMPORTS of a stored config
+MARKER_MODULE = 'ckpt_marker_22'
+
+
+@pytest.fixture
+def importing_ckpt(tmp_path, monkeypatch):
+    """A zoo checkpoint whose stored config was edited to import ``ckpt_marker_22``, a module in the working
+    directory that writes a marker file when it is imported (the stand-in for code a checkpoint would run)."""
+    blob = torch.load(os.path.join(REPO, 'model_zoo', 'ia_ssd_cpu.pth'), weights_only=True)
+    blob['cfg']['CUSTOM_IMPORTS'] = [MARKER_MODULE]
+    path = tmp_path / 'edited.pth'
+    torch.save(blob, path)
+    marker = tmp_path / 'module_ran'
+    (tmp_path / f'{MARKER_MODULE}.py').write_text(f'open({str(marker)!r}, "w").close()\n')
+    monkeypatch.chdir(tmp_path)
+    yield str(path), marker
+    sys.modules.pop(MARKER_MODULE, None)
+
+
+def test_stored_config_imports_nothing_unless_asked(importing_ckpt):
+    """Detector(None, ckpt): a module the checkpoint's config names is refused, by name, and never runs; the
+    explicit opt-in imports it; the user's own config file needs no opt-in."""
+    from pdmssd.api import Detector
+    from pdmssd.config import ConfigError
+    path, marker = importing_ckpt
+    with pytest.raises(ConfigError) as err:
+        Detector(None, path)
+    msg = str(err.value)
+    assert path in msg and f"CUSTOM_IMPORTS ['{MARKER_MODULE}']" in msg and 'allow_imports=True' in msg
+    assert '--allow_ckpt_imports' in msg and not marker.exists()
+    with pytest.raises(ConfigError, match=MARKER_MODULE):                    # also with --set overrides
+        Detector(None, path, set_list=['MODEL.POST_PROCESSING.SCORE_THRESH', '0.2'])
+    assert not marker.exists()
+    det = Detector(None, path, allow_imports=True)
+    assert marker.exists() and det.cfg.CUSTOM_IMPORTS == [MARKER_MODULE]
+    marker.unlink()
+    Detector(None, path)        # already imported by the process: nothing more runs, no opt-in needed
+    assert not marker.exists()
+
+
+def _python(*args, cwd):
+    """``python args`` in ``cwd`` with this repository's package first on the path."""
+    env = {k: v for k, v in os.environ.items() if k != 'PYTHONPATH'}
+    env.update(OMP_NUM_THREADS='1', PYTHONPATH=REPO)
+    return subprocess.run([sys.executable, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+
+
+def _tool(name, *args, cwd):
+    return _python(os.path.join(REPO, 'tools', f'{name}.py'), *args, cwd=cwd)
+
+
+@pytest.mark.subprocess
+def test_demo_and_export_import_nothing_from_a_checkpoint_unless_asked(importing_ckpt, tmp_path):
+    path, marker = importing_ckpt
+    frame = os.path.join(REPO, 'tests', 'data', 'kitti', 'training', 'velodyne', '000008.bin')
+    demo = ['--ckpt', path, '--data_path', frame, '--out_dir', str(tmp_path / 'demo'), '--quiet']
+    for r in (_tool('demo', *demo, cwd=tmp_path),
+              _tool('export', '--ckpt', path, '--out', str(tmp_path / 'x.pt2'), '--format', 'ep', cwd=tmp_path)):
+        assert r.returncode == 1 and f"CUSTOM_IMPORTS ['{MARKER_MODULE}']" in r.stderr, r.stderr[-2000:]
+        assert '--allow_ckpt_imports' in r.stderr and not marker.exists()
+    r = _tool('demo', *demo, '--allow_ckpt_imports', cwd=tmp_path)
+    assert r.returncode == 0 and marker.exists(), r.stderr[-2000:]
+
+
+@pytest.mark.subprocess
+def test_an_installed_module_with_import_time_effects_is_not_run(tmp_path):
+    """``unittest.__main__`` runs a test program and exits the process when imported: a stored config naming it
+    must not reach it."""
+    blob = torch.load(os.path.join(REPO, 'model_zoo', 'ia_ssd_cpu.pth'), weights_only=True)
+    blob['cfg']['CUSTOM_IMPORTS'] = ['unittest.__main__']
+    path = tmp_path / 'edited.pth'
+    torch.save(blob, path)
+    code = ('import sys\nfrom pdmssd.api import Detector\nfrom pdmssd.config import ConfigError\n'
+            'try:\n    Detector(None, sys.argv[1])\nexcept ConfigError as err:\n    print("refused:", err)\n'
+            'print("caller still running", "unittest.__main__" in sys.modules)\n')
+    r = _python('-c', code, str(path), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "refused:" in r.stdout and "['unittest.__main__']" in r.stdout
+    assert 'caller still running False' in r.stdout

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 import yaml
 
-from pdmssd.config import ConfigError, load_config, resolve_module
+from pdmssd.config import ConfigError, load_config, load_yaml, resolve_module
 from pdmssd.registry import NECKS, REGISTRIES, import_submodules
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -35,7 +35,7 @@ def write_example(folder):
     return str(folder / 'my_neck.yaml')
 
 
-EXT_MODULES = ('my_neck', 'broken_ext', 'ext_pkg_22', 'ext_pkg_22.new_neck')
+EXT_MODULES = ('my_neck', 'broken_ext', 'ext_pkg_22', 'ext_pkg_22.new_neck', 'neck_a_22', 'neck_b_22', 'half_ext_22')
 
 
 @pytest.fixture
@@ -98,6 +98,92 @@ def test_missing_custom_import_is_a_clear_error(tmp_path, monkeypatch, clean_imp
     bad.write_text(f'CUSTOM_IMPORTS: broken_ext\n_BASE_CONFIG_: {base}\n')
     with pytest.raises(ConfigError, match='CUSTOM_IMPORTS must be a list of module names'):
         load_config(str(bad))
+
+
+def _neck_module(folder, module, cls, fail=False):
+    """``<folder>/<module>.py`` registering ``cls`` (a PDMNeck) in NECKS, then raising when ``fail``."""
+    (folder / f'{module}.py').write_text(
+        'from pdmssd.models.necks import PDMNeck\nfrom pdmssd.registry import NECKS\n\n\n'
+        f'@NECKS.register()\nclass {cls}(PDMNeck):\n    pass\n'
+        + ('\n\nraise RuntimeError("half_ext_22 broke after registering")\n' if fail else ''))
+
+
+def test_custom_imports_take_module_names_and_every_error_names_the_yaml_and_the_key(tmp_path, monkeypatch,
+                                                                                      clean_imports):
+    monkeypatch.chdir(tmp_path)
+    base = os.path.join(REPO, 'cfgs', 'kitti_models', 'pdm_ssd_cpu.yaml')
+    marker = tmp_path / 'ran'
+    (tmp_path / 'my_neck.py').write_text(f'open({str(marker)!r}, "w").close()\n')
+    for value, expect in [("['my_neck.py']", "'my_neck.py' is a file name.*'my_neck'"),
+                          ("['./my_neck']", "'./my_neck' is a file name"),
+                          ("['.x']", "'.x' is not a module name.*no leading dot"),
+                          ("['a..b']", "'a..b' is not a module name"),
+                          ("['my-neck']", "'my-neck' is not a module name"),
+                          ("['import']", "'import' is not a module name"),
+                          ("['']", "'' is not a module name"),
+                          ('[3]', '3 is not a module name'),
+                          ('my_neck', 'must be a list of module names')]:
+        cfg = tmp_path / 'bad.yaml'
+        cfg.write_text(f'CUSTOM_IMPORTS: {value}\n_BASE_CONFIG_: {base}\n')
+        with pytest.raises(ConfigError, match=rf'^{re.escape(str(cfg))}: CUSTOM_IMPORTS.*{expect}'):
+            load_config(str(cfg))
+        assert not marker.exists(), value              # rejected before anything is imported
+    # a module that raises at import: the YAML, the key, the module and the exception
+    (tmp_path / 'broken_ext.py').write_text('raise RuntimeError("broken_ext cannot start")\n')
+    cfg.write_text(f'CUSTOM_IMPORTS: [broken_ext]\n_BASE_CONFIG_: {base}\n')
+    with pytest.raises(ConfigError, match=rf"^{re.escape(str(cfg))}: CUSTOM_IMPORTS module 'broken_ext' failed to "
+                                          r"import: RuntimeError: broken_ext cannot start"):
+        load_config(str(cfg))
+    (tmp_path / 'broken_ext.py').write_text('import sys\nsys.exit(3)\n')     # and one that exits
+    with pytest.raises(ConfigError, match=r"'broken_ext' failed to import: SystemExit: 3"):
+        load_config(str(cfg))
+    # a bad name in a base file is reported with that file
+    child = tmp_path / 'child.yaml'
+    child.write_text(f'_BASE_CONFIG_: {cfg}\n')
+    cfg.write_text(f'CUSTOM_IMPORTS: [my_neck.py]\n_BASE_CONFIG_: {base}\n')
+    with pytest.raises(ConfigError, match=rf'^{re.escape(str(cfg))}: CUSTOM_IMPORTS'):
+        load_config(str(child))
+
+
+def test_base_config_chain_keeps_the_custom_imports_of_every_level(tmp_path, monkeypatch, clean_imports):
+    monkeypatch.chdir(tmp_path)
+    _neck_module(tmp_path, 'neck_a_22', 'NeckA22')
+    _neck_module(tmp_path, 'neck_b_22', 'NeckB22')
+    base = os.path.join(REPO, 'cfgs', 'kitti_models', 'pdm_ssd_cpu.yaml')
+    (tmp_path / 'a.yaml').write_text(f'CUSTOM_IMPORTS: [neck_a_22]\n_BASE_CONFIG_: {base}\n'
+                                     'MODEL:\n    NECK:\n        NAME: NeckA22\n')
+    (tmp_path / 'b.yaml').write_text('CUSTOM_IMPORTS: [neck_b_22]\n_BASE_CONFIG_: a.yaml\n')
+    (tmp_path / 'c.yaml').write_text('_BASE_CONFIG_: b.yaml\nCUSTOM_IMPORTS: [neck_a_22, my_extra_22]\n')
+    cfg = load_config(str(tmp_path / 'b.yaml'))       # the base's NeckA22 is still known
+    assert cfg.CUSTOM_IMPORTS == ['neck_a_22', 'neck_b_22'] and cfg.MODEL.NECK.NAME == 'NeckA22'
+    assert load_config(str(tmp_path / 'b.yaml'), ['MODEL.NECK.NAME', 'NeckB22']).MODEL.NECK.NAME == 'NeckB22'
+    # three levels: every list, in order, each module once
+    assert load_yaml(str(tmp_path / 'c.yaml'))['CUSTOM_IMPORTS'] == ['neck_a_22', 'neck_b_22', 'my_extra_22']
+    with pytest.raises(ConfigError, match="c.yaml: CUSTOM_IMPORTS module 'my_extra_22' not found"):
+        load_config(str(tmp_path / 'c.yaml'))
+
+
+def test_a_module_that_failed_half_way_can_be_fixed_and_imported_again(tmp_path, monkeypatch, clean_imports):
+    monkeypatch.chdir(tmp_path)
+    base = os.path.join(REPO, 'cfgs', 'kitti_models', 'pdm_ssd_cpu.yaml')
+    cfg = tmp_path / 'half.yaml'
+    cfg.write_text(f'CUSTOM_IMPORTS: [half_ext_22]\n_BASE_CONFIG_: {base}\nMODEL:\n    NECK:\n'
+                   '        NAME: HalfNeck22\n')
+    _neck_module(tmp_path, 'half_ext_22', 'HalfNeck22', fail=True)
+    with pytest.raises(ConfigError, match="'half_ext_22' failed to import: RuntimeError"):
+        load_config(str(cfg))
+    assert 'HalfNeck22' not in NECKS           # what the failed import registered is gone
+    _neck_module(tmp_path, 'half_ext_22', 'HalfNeck22')          # fixed
+    assert load_config(str(cfg)).MODEL.NECK.NAME == 'HalfNeck22'
+    # the same through a plain import: a re-run of the module replaces its own class
+    sys.modules.pop('half_ext_22')
+    _neck_module(tmp_path, 'half_ext_22', 'HalfNeck22', fail=True)
+    sys.path.insert(0, str(tmp_path))
+    with pytest.raises(RuntimeError):
+        import half_ext_22  # noqa: F401
+    _neck_module(tmp_path, 'half_ext_22', 'HalfNeck22')
+    import half_ext_22  # noqa: F401,F811
+    assert NECKS.get('HalfNeck22') is half_ext_22.HalfNeck22
 
 
 def test_subclass_default_overridden_by_the_config_is_logged(clean_imports, caplog):
@@ -173,7 +259,7 @@ DETECT = '''
 import sys
 import torch.nn.functional as F
 from pdmssd.api import Detector
-det = Detector(None, sys.argv[1])
+det = Detector(None, sys.argv[1], allow_imports=True)      # a checkpoint of ours: its imports may run
 neck = det.model.neck
 assert type(neck).__name__ == 'MaxPoolNeck' and neck.model_cfg.POOL_SIZE == 3, type(neck)
 pred, batch = det.predict(det.load_points(sys.argv[2]), return_batch_dict=True)
@@ -219,8 +305,11 @@ def test_neck_in_one_file_trains_and_reloads_with_the_tools(kitti_frame_root, tm
     frame = os.path.join(kitti_frame_root, 'training', 'velodyne', '000008.bin')
     r = _run([sys.executable, '-c', DETECT, ckpt, frame], cwd=elsewhere, pythonpath=str(work))
     assert r.returncode == 0 and 'detections' in r.stdout, r.stderr[-3000:]
-    r = _run([sys.executable, os.path.join(tools, 'demo.py'), '--ckpt', ckpt, '--data_path', frame, '--out_dir',
-              str(elsewhere / 'demo'), '--save_json', '--quiet'], cwd=elsewhere, pythonpath=str(work))
+    demo = [sys.executable, os.path.join(tools, 'demo.py'), '--ckpt', ckpt, '--data_path', frame, '--out_dir',
+            str(elsewhere / 'demo'), '--save_json', '--quiet']
+    r = _run(demo, cwd=elsewhere, pythonpath=str(work))       # the checkpoint's imports need the opt-in
+    assert r.returncode == 1 and "CUSTOM_IMPORTS ['my_neck']" in r.stderr and '--allow_ckpt_imports' in r.stderr
+    r = _run(demo + ['--allow_ckpt_imports'], cwd=elsewhere, pythonpath=str(work))
     assert r.returncode == 0 and os.path.isfile(elsewhere / 'demo' / 'json' / '000008.json'), r.stderr[-3000:]
     # without the module: the checkpoint's CUSTOM_IMPORTS give a clear error naming the module and the checkpoint
     r = _run([sys.executable, '-c', DETECT, ckpt, frame], cwd=elsewhere)

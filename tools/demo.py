@@ -47,6 +47,7 @@ def parse_args(argv=None):
                    help='load checkpoints that only a full unpickle can read: this runs code the file may hold, '
                         'so only for files you trust (same as PDMSSD_ALLOW_UNSAFE_CKPT=1; default: refuse)')
     p.add_argument('--quiet', action='store_true', help='one line per frame instead of every box')
+    cli.add_ckpt_imports_flag(p)
     cli.add_debug_flag(p)
     return p.parse_args(argv)
 
@@ -144,7 +145,7 @@ def main(argv=None):
     files = list_point_files(args.data_path, args.ext)
     det = Detector(args.cfg_file, ckpt=args.ckpt, device=args.device, set_list=args.set_cfgs,
                    score_thresh=args.score_thresh, fuse=not args.no_fuse,
-                   allow_unsafe_checkpoint=args.allow_unsafe_checkpoint)
+                   allow_unsafe_checkpoint=args.allow_unsafe_checkpoint, allow_imports=args.allow_ckpt_imports)
     cfg_name = args.cfg_file or '(stored in checkpoint)'
     print(f'pdmssd demo: {len(files)} file(s), model {det.cfg.MODEL.NAME} from {cfg_name}, '
           f'checkpoint {args.ckpt or "none (random weights)"}, device {args.device}')

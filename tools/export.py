@@ -124,6 +124,7 @@ def parse_args(argv=None):
     p.add_argument('--allow_unsafe_checkpoint', action='store_true', default=None,
                    help='read a trusted checkpoint that needs a full unpickle (see tools/test.py)')
     p.add_argument('--set', dest='set_cfgs', default=None, nargs=argparse.REMAINDER, help='config overrides')
+    cli.add_ckpt_imports_flag(p)
     cli.add_debug_flag(p)
     return p.parse_args(argv)
 
@@ -138,7 +139,7 @@ def main(argv=None):
         if args.ckpt is None:
             warnings.simplefilter('ignore', UserWarning)    # random weights are what was asked for
         det = Detector(args.cfg_file, ckpt=args.ckpt, device='cpu', set_list=args.set_cfgs,
-                       allow_unsafe_checkpoint=args.allow_unsafe_checkpoint)
+                       allow_unsafe_checkpoint=args.allow_unsafe_checkpoint, allow_imports=args.allow_ckpt_imports)
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     example = args.example or os.path.join(repo, 'tests', 'data', 'kitti', 'training', 'velodyne', '000008.bin')
     program = export_program(det, sampled_points(det, example))

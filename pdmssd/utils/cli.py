@@ -72,6 +72,13 @@ def run_tag(text):
         raise argparse.ArgumentTypeError(str(err).split(': ', 1)[1]) from None
 
 
+def add_ckpt_imports_flag(parser):
+    parser.add_argument('--allow_ckpt_imports', action='store_true',
+                        help="without --cfg_file: import the CUSTOM_IMPORTS modules the checkpoint's config names; "
+                             'this runs their code, so only for a checkpoint you trust (default: refuse, naming them)')
+    return parser
+
+
 def add_debug_flag(parser):
     parser.add_argument('--debug', action='store_true',
                         help='on an error, show the full traceback instead of one "error:" line')
