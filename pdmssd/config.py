@@ -19,7 +19,9 @@
 """
 import copy
 import logging
+import math
 import os
+import re
 import sys
 import tempfile
 
@@ -55,10 +57,13 @@ class Key:
             ``CONFIG_KEYS`` of the class it names (``None`` allowed when the default is ``None``).
         each_module: registry name for a list of sub-module configs.
         types: explicit allowed Python types; otherwise inferred from ``default``.
+        bounds: interval a number (or every number of a list) must lie in, written as in mathematics: ``'[0, 1]'``,
+            ``'(0, inf)'``, ``'[1, inf)'``. NaN is refused for every key, with or without bounds.
+        length: number of entries a list value must have.
     """
 
     def __init__(self, default=None, doc='', choices=None, schema=None, each=None, module=None,
-                 each_module=None, types=None):
+                 each_module=None, types=None, bounds=None, length=None):
         self.default = default
         self.doc = doc
         self.choices = list(choices) if choices is not None else None
@@ -67,6 +72,9 @@ class Key:
         self.module = module
         self.each_module = each_module
         self.types = types
+        self.bounds = bounds
+        self.interval = _parse_bounds(bounds)
+        self.length = length
 
     def __repr__(self):
         return f'Key({self.default!r}, {self.doc!r})'
@@ -74,6 +82,46 @@ class Key:
 
 def _type_name(v):
     return type(v).__name__
+
+
+_BOUNDS = re.compile(r'([\[(])\s*([^,\s]+)\s*,\s*([^,\s]+)\s*([\])])')
+
+
+def _parse_bounds(text):
+    """``'[0, 1)'`` -> ``(0.0, 1.0, False, True)``: low, high, low excluded, high excluded. None -> None."""
+    if text is None:
+        return None
+    m = _BOUNDS.fullmatch(text)
+    try:
+        lo, hi = float(m[2]), float(m[3])
+    except (TypeError, ValueError):
+        raise ValueError(f"Key bounds {text!r}: write an interval such as '[0, 1]' or '(0, inf)'") from None
+    return lo, hi, m[1] == '(', m[4] == ')'
+
+
+def _is_number(v):
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _check_numbers(value, key, where):
+    """NaN anywhere in a number or a (nested) list of them, a number outside ``key.bounds``, a non-number where
+    bounds are declared, a list of another length than ``key.length``: ConfigError naming ``where``."""
+    if isinstance(value, (list, tuple)):
+        if key.length is not None and len(value) != key.length:
+            raise ConfigError(f'{where}: expected {key.length} values, got {len(value)}: {value!r} ({key.doc})')
+        for i, v in enumerate(value):
+            _check_numbers(v, Key(bounds=key.bounds), f'{where}[{i}]')
+        return
+    if not _is_number(value):
+        if key.interval is not None and value is not None:
+            raise ConfigError(f'{where}: expected a number in {key.bounds}, got {_type_name(value)} {value!r}')
+        return
+    if math.isnan(value):
+        raise ConfigError(f'{where}: nan is not a valid value ({key.doc})')
+    if key.interval is not None:
+        lo, hi, lo_open, hi_open = key.interval
+        if value < lo or value > hi or (lo_open and value == lo) or (hi_open and value == hi):
+            raise ConfigError(f'{where}: {value!r} is outside {key.bounds} ({key.doc})')
 
 
 def _allowed_types(key):
@@ -120,6 +168,7 @@ def _check_value(value, key, where):
                               f'{_type_name(value)} {value!r} ({key.doc})')
     if key.choices is not None and value not in key.choices:
         raise ConfigError(f'{where}: {value!r} is not one of {key.choices}{did_you_mean(value, key.choices)}')
+    _check_numbers(value, key, where)
     return value
 
 
@@ -499,6 +548,8 @@ def keys_reference(keys, prefix=''):
         if key.module or key.each_module:
             default = f'config of a {key.module or key.each_module} entry'
         extra = f' Choices: {key.choices}.' if key.choices else ''
+        extra += f' Range: {key.bounds}.' if key.bounds else ''
+        extra += f' Length: {key.length}.' if key.length else ''
         lines.append(f'| `{full}` | `{default}` | {key.doc}{extra} |')
         for sub in (key.schema, key.each):
             if sub:

@@ -69,6 +69,20 @@ def test_predict_api_refuses_a_nan_score_threshold():
         Detector(IA_CPU, score_thresh=float('nan'))
 
 
+@pytest.mark.parametrize('value', ['nan', '1.5'])
+def test_the_score_threshold_config_key_is_refused_like_the_flag(value, tmp_path):
+    """``--set MODEL.POST_PROCESSING.SCORE_THRESH nan`` (or 1.5) gave 0 detections without a word."""
+    from pdmssd.api import Detector
+    from pdmssd.config import ConfigError
+    pair = ['MODEL.POST_PROCESSING.SCORE_THRESH', value]
+    with pytest.raises(ConfigError, match=r'cfg\.MODEL\.POST_PROCESSING\.SCORE_THRESH: .*(nan|outside \[0, 1\])'):
+        Detector(IA_CPU, set_list=pair)
+    frame = os.path.join(REPO_ROOT, 'tests', 'data', 'kitti', 'training', 'velodyne', '000008.bin')
+    with pytest.raises(ConfigError, match='SCORE_THRESH'):
+        load_tool('demo').main(['--cfg_file', IA_CPU, '--data_path', frame, '--out_dir', str(tmp_path), '--set', *pair])
+    assert not os.listdir(tmp_path)
+
+
 # ------------------------------------------------------------------------------------------------ convert_checkpoint
 def test_convert_checkpoint_refuses_to_write_over_its_input(tmp_path):
     src = C.atomic_torch_save({'model_state': {'w': torch.ones(2)}}, str(tmp_path / 'a.pth'))

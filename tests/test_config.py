@@ -204,3 +204,63 @@ def test_save_config_roundtrip(tmp_path):
 def test_keys_reference_lists_nested_keys():
     lines = '\n'.join(C.keys_reference(KEYS))
     assert '`SUB.A`' in lines and '`LAYERS[].NPOINT`' in lines and 'REQUIRED' in lines
+
+
+# ------------------------------------------------------------------------------------------ declared bounds
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CPU_CFG = os.path.join(REPO, 'cfgs', 'kitti_models', 'ia_ssd_cpu.yaml')
+
+
+@pytest.mark.parametrize('pair, match', [
+    (['MODEL.POST_PROCESSING.SCORE_THRESH', 'nan'], r'cfg\.MODEL\.POST_PROCESSING\.SCORE_THRESH: nan is not a valid'),
+    (['MODEL.POST_PROCESSING.SCORE_THRESH', '1.5'], r'SCORE_THRESH: 1\.5 is outside \[0, 1\]'),
+    (['MODEL.POST_PROCESSING.SCORE_THRESH', '-0.1'], r'SCORE_THRESH: -0\.1 is outside \[0, 1\]'),
+    (['MODEL.POST_PROCESSING.NMS_CONFIG.NMS_THRESH', '2'], r'NMS_CONFIG\.NMS_THRESH: 2\.0 is outside \[0, 1\]'),
+    (['MODEL.POST_PROCESSING.RECALL_THRESH_LIST', '[0.3, 7]'], r'RECALL_THRESH_LIST\[1\]: 7 is outside \[0, 1\]'),
+    (['OPTIMIZATION.GRAD_ACCUMULATION', '-3'], r'cfg\.OPTIMIZATION\.GRAD_ACCUMULATION: -3 is outside \[1, inf\)'),
+    (['OPTIMIZATION.MOMS', '[0.95]'], r'cfg\.OPTIMIZATION\.MOMS: expected 2 values, got 1: \[0\.95\]'),
+    (['OPTIMIZATION.MOMS', '[0.95, 1.0]'], r'OPTIMIZATION\.MOMS\[1\]: 1\.0 is outside \[0, 1\)'),
+    (['OPTIMIZATION.PCT_START', '1.5'], r'OPTIMIZATION\.PCT_START: 1\.5 is outside \[0, 1\]'),
+    (['OPTIMIZATION.WEIGHT_DECAY', '-0.5'], r'OPTIMIZATION\.WEIGHT_DECAY: -0\.5 is outside \[0, inf\)'),
+    (['OPTIMIZATION.LR', 'nan'], r'OPTIMIZATION\.LR: nan is not a valid'),
+    (['OPTIMIZATION.BATCH_SIZE_PER_GPU', '0'], r'BATCH_SIZE_PER_GPU: 0 is outside \[1, inf\)'),
+    (['OPTIMIZATION.DIV_FACTOR', '0'], r'DIV_FACTOR: 0 is outside \(0, inf\)'),
+])
+def test_declared_bounds_refuse_nan_and_out_of_range_values(pair, match):
+    with pytest.raises(ConfigError, match=match):
+        C.load_config(CPU_CFG, pair)
+
+
+def test_bounds_edges_and_nan_everywhere():
+    keys = {'P': Key(0.5, 'a probability', bounds='[0, 1)'), 'L': Key([1.0, 2.0], 'sizes', bounds='(0, inf)'),
+            'FREE': Key(0.1, 'no bounds'), 'NESTED': Key([[1.0]], 'no bounds either'),
+            'CLIP': Key(10, 'null = off', types=(int, float), bounds='[0, inf)')}
+    assert C.resolve_keys({'P': 0, 'L': [1e-9, 1e9], 'CLIP': None}, keys).P == 0
+    for cfg, match in [({'P': 1.0}, r'P: 1\.0 is outside \[0, 1\)'), ({'L': [0.0]}, r'L\[0\]: 0\.0 is outside'),
+                       ({'L': ['a']}, r"L\[0\]: expected a number in \(0, inf\), got str 'a'"),
+                       ({'FREE': float('nan')}, 'FREE: nan is not a valid value'),
+                       ({'NESTED': [[1.0, float('nan')]]}, r'NESTED\[0\]\[1\]: nan')]:
+        with pytest.raises(ConfigError, match=match):
+            C.resolve_keys(cfg, keys)
+    with pytest.raises(ValueError, match="write an interval such as"):
+        Key(0.5, 'x', bounds='0..1')
+    assert "Range: [0, 1)." in '\n'.join(C.keys_reference(keys))
+
+
+def test_every_threshold_probability_and_fraction_key_declares_its_bounds():
+    """A key whose name says it is a threshold, probability, overlap, fraction or momentum is checked against an
+    interval (a NaN or out-of-range value would give 0 detections / a broken schedule without a word)."""
+    import re
+    from pdmssd.registry import REGISTRIES
+    tables = [('cfg', C.root_sections(shipped_only=True))]
+    tables += [(name, cls.CONFIG_KEYS) for reg in REGISTRIES.values() for name in reg.keys()
+               for cls in [reg.get(name)] if cls.__module__.startswith('pdmssd.')]
+    unbounded = []
+    while tables:
+        where, keys = tables.pop()
+        for k, key in keys.items():
+            tables += [(f'{where}.{k}', sub) for sub in (key.schema, key.each) if sub]
+            if re.search(r'THRESH|PROBABILITY|OVERLAP|PCT|MOMS|MOMENTUM|GRAD_ACCUMULATION|WEIGHT_DECAY', k) \
+                    and key.bounds is None:
+                unbounded.append(f'{where}.{k}')
+    assert unbounded == []

@@ -85,7 +85,7 @@ class RandomWorldFlip:
     """Flip the scene with probability ``PROBABILITY`` per axis in ``ALONG_AXIS_LIST``."""
     CONFIG_KEYS = {
         'ALONG_AXIS_LIST': Key(['x'], "axes to flip along: 'x' mirrors y, 'y' mirrors x"),
-        'PROBABILITY': Key(0.5, 'probability of flipping along each listed axis'),
+        'PROBABILITY': Key(0.5, 'probability of flipping along each listed axis', bounds='[0, 1]'),
     }
 
     def __init__(self, cfg, **kwargs):

@@ -11,15 +11,17 @@ NMS_CONFIG_KEYS = {
     'MULTI_CLASSES_NMS': Key(False, 'run NMS per predicted class (True) or once over all classes (False, IA-SSD)'),
     'NMS_TYPE': Key('nms_gpu', 'greedy NMS on rotated BEV IoU (pdmssd.ops.nms_bev; name kept from OpenPCDet, runs on '
                     'CPU and GPU)', choices=['nms_gpu']),
-    'NMS_THRESH': Key(0.01, 'a box is suppressed if its BEV IoU with a kept higher-scored box is > this'),
-    'NMS_PRE_MAXSIZE': Key(4096, 'keep at most this many highest-scored boxes before NMS'),
-    'NMS_POST_MAXSIZE': Key(500, 'keep at most this many boxes after NMS'),
+    'NMS_THRESH': Key(0.01, 'a box is suppressed if its BEV IoU with a kept higher-scored box is > this',
+                      bounds='[0, 1]'),
+    'NMS_PRE_MAXSIZE': Key(4096, 'keep at most this many highest-scored boxes before NMS', bounds='[1, inf)'),
+    'NMS_POST_MAXSIZE': Key(500, 'keep at most this many boxes after NMS', bounds='[1, inf)'),
 }
 
 POST_PROCESSING_KEYS = {
     'RECALL_MODE': Key('normal', 'recall bookkeeping of the eval loop', choices=['normal']),
-    'RECALL_THRESH_LIST': Key([0.3, 0.5, 0.7], '3-D IoU thresholds at which GT recall is counted (logging only)'),
-    'SCORE_THRESH': Key(0.1, 'drop boxes whose max sigmoid class score is below this'),
+    'RECALL_THRESH_LIST': Key([0.3, 0.5, 0.7], '3-D IoU thresholds at which GT recall is counted (logging only)',
+                              bounds='[0, 1]'),
+    'SCORE_THRESH': Key(0.1, 'drop boxes whose max sigmoid class score is below this', bounds='[0, 1]'),
     'OUTPUT_RAW_SCORE': Key(False, 'output the raw max logit instead of the sigmoid score'),
     'EVAL_METRIC': Key('kitti', 'metric used by the dataset evaluation', choices=['kitti']),
     'NMS_CONFIG': Key(schema=NMS_CONFIG_KEYS, doc='non-maximum suppression'),

@@ -73,7 +73,7 @@ class PDMNeck(nn.Module):
             'LOSS_REGION': Key('occupied', "cells entering the heatmap loss and carrying targets: 'occupied' = "
                                "the dilated mask (paper's sparse heatmap), 'all' = every cell.",
                                choices=['occupied', 'all']),
-            'MIN_OVERLAP': Key(0.1, 'CenterNet Gaussian radius: minimum IoU overlap'),
+            'MIN_OVERLAP': Key(0.1, 'CenterNet Gaussian radius: minimum IoU overlap', bounds='(0, 1)'),
             'MIN_RADIUS': Key(2, 'minimum Gaussian radius in cells'),
             'FOCAL_ALPHA': Key(2.0, 'focal loss exponent on (1-p) / p'),
             'FOCAL_BETA': Key(4.0, 'focal loss exponent on (1 - target) for non-peak cells'),
