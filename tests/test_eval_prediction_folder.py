@@ -1,6 +1,7 @@
 """tools/kitti_eval.py on prediction folders that would give silently wrong numbers: rows without a score, a wrong
 or empty folder."""
 import os
+import re
 import shutil
 
 import numpy as np
@@ -56,3 +57,16 @@ def test_folder_without_any_prediction_file_is_an_error(folders, tmp_path):
     os.remove(root / 'pred' / '000009.txt')
     assert cli.main(['--label-dir', str(root / 'label'), '--pred-dir', str(root / 'pred'), '--classes', 'Car',
                      '--no-breakdown']) == 0
+
+
+def test_a_binary_prediction_file_is_an_error_naming_it(folders):
+    """A point cloud (.bin) saved under a prediction name gave a bare utf-8 decoding error."""
+    root, _ = folders
+    binary = root / 'pred' / '000009.txt'
+    shutil.copy(os.path.join(os.path.dirname(__file__), 'data', 'kitti', 'training', 'velodyne', '000008.bin'), binary)
+    cli = load_tool('kitti_eval')
+    with pytest.raises(ValueError, match=rf'^{re.escape(str(binary))}: not a KITTI label text file \(byte \d+ is not UTF-8'):
+        cli.main(['--label-dir', str(root / 'label'), '--pred-dir', str(root / 'pred'), '--classes', 'Car'])
+    shutil.copy(binary, root / 'label' / '000008.txt')                 # a binary label file too
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(root / 'label' / '000008.txt'))}: not a KITTI label text file"):
+        read_label(root / 'label' / '000008.txt')

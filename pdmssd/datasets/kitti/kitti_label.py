@@ -115,11 +115,16 @@ def _is_float(s):
 def read_label(path):
     """Read a KITTI label / result txt into an annos dict (empty file -> zero-length arrays).
 
-    Raises FileNotFoundError for a missing file and ValueError (path + line number) for bad lines.
+    Raises FileNotFoundError for a missing file and ValueError naming the file for one that is not text (a binary
+    file) and (with the line number) for bad lines.
     """
     path = os.fspath(path)
-    with open(path, 'r') as f:
-        lines = f.readlines()
+    try:
+        with open(path, 'r', encoding='utf-8') as f:
+            lines = f.readlines()
+    except UnicodeDecodeError as err:
+        raise ValueError(f'{path}: not a KITTI label text file (byte {err.start} is not UTF-8 text: a binary file '
+                         f'such as a .bin point cloud or a pickle?)') from None
     return annos_from_lines(lines, source=path)
 
 
