@@ -37,11 +37,7 @@ RANSAC_SCORE_POINTS = 5000   # random subset that scores each RANSAC plane (the 
 FAR_RANGE = 30.0             # metres (BEV range of a point)
 CAR_BAND = (10.0, 25.0)      # metres (BEV distance of a Car box centre) of the points-per-car statistic
 QUICK = {'synthetic_frames': 6, 'real_frames': 3}
-# The z conventions (sensor height above the road, where a Car label's bottom lies above the ground) are measured
-# on these real frames only: the two frames of the real split with the most labelled Cars within 30 m (5 and 7 of
-# the split's 16), named before any AP or offset was looked at. They are left out of the real-split AP that the
-# sim-to-real report gives (docs/synthetic.md, "Z conventions").
-CALIBRATION_FRAMES = ('000008', '000010')
+CALIBRATION_FRAMES = sim_to_real.CALIBRATION_FRAMES   # the z conventions are measured on these real frames only
 RING = (0.3, 1.5)            # metres around a box footprint (BEV) whose ground points give the local ground
 LOCAL_BAND = 0.08            # metres from a local ground plane that a point may lie to count as ground
 SENSOR_CORRIDOR = ((4.0, 15.0), 4.0)   # (x range, |y| limit) in metres of the road patch that gives the sensor height
@@ -268,32 +264,34 @@ def write_table(doc, lines, begin=TABLE_BEGIN, end=TABLE_END):
 
 
 def calibrate(real_root=REAL_SPLIT, frames=CALIBRATION_FRAMES):
-    """The z conventions measured on the calibration frames: ``{'frames', 'ground_at_sensor' (per frame),
-    'bottoms' (per Car within BOTTOM_RANGE), 'mount_height' (minus the median ground height under the sensor),
-    'bottom_median', 'bottom_spread' (1.4826 x the median absolute deviation: the standard deviation of a normal
-    law with the same spread)}``, metres, rounded to the millimetre."""
+    """The z conventions measured on the calibration frames, metres: per frame ``ground_at_sensor`` and
+    ``road_slope`` (:func:`ground_at_sensor`), per Car within ``BOTTOM_RANGE`` ``bottoms``
+    (:func:`bottom_above_ground`); ``mount_height`` (minus the median road height under the sensor),
+    ``slope_mean`` (the generator's mean road slope), ``bottom_median`` and ``bottom_spread`` (1.4826 x the median
+    absolute deviation: the standard deviation of a normal law of the same spread), rounded to 1 mm / 0.001."""
     stats = split_stats(real_root, ids=list(frames))
     ground = [s['ground_at_sensor'] for s in stats]
+    slope = [s['road_slope'] for s in stats]
     bottoms = np.array([v for s in stats for v in s['car_bottom_above_ground']])
     med = float(np.median(bottoms))
     return {'frames': list(frames), 'ground_at_sensor': [round(g, 4) for g in ground],
-            'bottoms': [round(float(v), 4) for v in bottoms],
-            'mount_height': round(-float(np.median(ground)), 3), 'bottom_median': round(med, 3),
-            'bottom_spread': round(1.4826 * float(np.median(np.abs(bottoms - med))), 3)}
+            'road_slope': [round(v, 4) for v in slope], 'bottoms': [round(float(v), 4) for v in bottoms],
+            'mount_height': round(-float(np.median(ground)), 3), 'slope_mean': round(float(np.mean(slope)), 3),
+            'bottom_median': round(med, 3), 'bottom_spread': round(1.4826 * float(np.median(np.abs(bottoms - med))), 3)}
 
 
 def calibration_lines(cal):
     """Markdown lines of :func:`calibrate`'s result."""
-    per = ', '.join(f'{f}: {g:+.3f} m' for f, g in zip(cal['frames'], cal['ground_at_sensor']))
-    return [f"Measured on the calibration frames {', '.join(cal['frames'])} of `tests/data/kitti_real` "
-            f"(camera-FOV points; `python benchmarks/realism.py --calibrate`):", '',
-            '| quantity | measured | used by the generator |', '|---|---|---|',
-            f"| ground plane height under the sensor (RANSAC + least squares, {GROUND_BAND:g} m band) | {per} | "
-            f"LiDAR origin {cal['mount_height']:.3f} m above the road |",
-            f"| Car label bottom above the local ground ({len(cal['bottoms'])} Cars within {BOTTOM_RANGE:g} m; "
-            f"median z of the ground points {RING[0]:g}–{RING[1]:g} m around the box) | "
-            f"{' '.join(f'{v:+.3f}' for v in sorted(cal['bottoms']))} | median {cal['bottom_median']:+.3f} m, "
-            f"spread (1.4826 MAD) {cal['bottom_spread']:.3f} m |"]
+    per = lambda key, fmt: ', '.join(f'{f}: {v:{fmt}}' for f, v in zip(cal['frames'], cal[key]))  # noqa: E731
+    return [f"Measured on the calibration frames {', '.join(cal['frames'])} of `tests/data/kitti_real`, camera-FOV "
+            f"points (`python benchmarks/realism.py --calibrate`), metres:", '',
+            '| quantity | measured | summary |', '|---|---|---|',
+            f"| road height under the sensor (LiDAR z) | {per('ground_at_sensor', '+.3f')} | the origin "
+            f"{cal['mount_height']:.3f} above the road (median) |",
+            f"| road slope along x (rising ahead > 0) | {per('road_slope', '+.4f')} | mean {cal['slope_mean']:+.3f} |",
+            f"| Car label bottom above the local ground ({len(cal['bottoms'])} Cars within {BOTTOM_RANGE:g} m) | "
+            f"{' '.join(f'{v:+.3f}' for v in sorted(cal['bottoms']))} | median {cal['bottom_median']:+.3f}, spread "
+            f"(1.4826 MAD) {cal['bottom_spread']:.3f} |"]
 
 
 def generator_version():

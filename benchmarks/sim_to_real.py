@@ -25,6 +25,15 @@ sys.path.insert(0, REPO)
 REAL_ROOT = os.path.join(REPO, 'tests', 'data', 'kitti')
 REAL_SPLIT = os.path.join(REPO, 'tests', 'data', 'kitti_real')     # the real validation split (docs/data.md)
 REAL_FRAME = '000008'
+# The real frames that calibrated a convention of the synthetic world (the road height and slope under the sensor,
+# where a Car label's bottom lies: ``benchmarks/realism.py --calibrate``): the two frames of the real split with the
+# most labelled Cars within 30 m, named before any AP or offset was looked at. The zoo report leaves them out.
+CALIBRATION_FRAMES = ('000008', '000010')
+ZOO_DIR = os.path.join(REPO, 'model_zoo')
+ZOO_MODELS = (('IA-SSD', 'ia_ssd_cpu'), ('PDM-SSD(A)', 'pdm_ssd_aux_cpu'), ('PDM-SSD(J)', 'pdm_ssd_cpu'))
+DOC = os.path.join(REPO, 'docs', 'sim_to_real.md')
+PAIR_BEV = 0.5           # a labelled Car and its predicted Car of highest BEV IoU form a pair from this IoU on
+TIGHT = 0.7              # the Car threshold of the metric
 GROUND_CELL = 4.0        # metres: BEV cell whose lowest point is taken as the local ground height
 GROUND_BAND = 0.25       # metres above the local ground that still count as ground
 DIST_CUTS = (20.0, 40.0)
@@ -154,14 +163,21 @@ def match_frame(det, root, frame, out_dir=None, score_thresh=0.3):
     iou3 = boxes_iou3d(gb, pb).numpy() if len(pb) and len(gb) else np.zeros((len(gb), len(pb)))
     ioub = boxes_iou_bev(gb, pb).numpy() if len(pb) and len(gb) else np.zeros((len(gb), len(pb)))
     objects = []
+    same = np.asarray(pred['names']).astype(str)[None, :] == names.astype(str)[:, None] if len(pb) else None
     for g in range(len(gb)):
         j = int(iou3[g].argmax()) if len(pb) else None
+        k = int(np.where(same[g], ioub[g], -1.0).argmax()) if len(pb) and same[g].any() else None
         objects.append({'name': str(names[g]), 'difficulty': int(difficulty[g]), 'points': int(counts[g]),
                         'distance': float(np.linalg.norm(boxes[g, :2])),
                         'best_iou3d': float(iou3[g, j]) if j is not None else 0.0,
                         'best_iou_bev': float(ioub[g].max()) if len(pb) else 0.0,
                         'score': float(pred['scores'][j]) if j is not None else None,
-                        'pred_class': str(pred['names'][j]) if j is not None else None})
+                        'pred_class': str(pred['names'][j]) if j is not None else None,
+                        # the same-class detection of highest BEV IoU (the box-error pairs)
+                        'pair': None if k is None else {
+                            'iou_bev': float(ioub[g, k]), 'iou3d': float(iou3[g, k]),
+                            'score': float(pred['scores'][k]), 'gt_box': [float(v) for v in boxes[g, :7]],
+                            'pred_box': [float(v) for v in pred['boxes'][k, :7]]}})
     matched = (ioub.max(axis=0) >= 0.1) if len(gb) and len(pb) else np.zeros(len(pb), bool)
     unexplained = [{'score': float(s), 'class': str(n), 'distance': float(np.linalg.norm(b[:2]))}
                    for s, n, b, m in zip(pred['scores'], pred['names'], pred['boxes'], matched) if not m]
@@ -234,6 +250,76 @@ def evaluate_split(ckpt, out_dir=None, cfg_file=None, set_list=None, root=REAL_S
             'confident_false_positives': {r['frame']: r['confident_false_positives'] for r in per}}
 
 
+def box_error_row(result, pair_iou=PAIR_BEV, tight=TIGHT):
+    """Car box errors of an :func:`evaluate_split` result: every labelled Car paired with its predicted Car of
+    highest BEV IoU, pairs with BEV IoU >= ``pair_iou``; medians over the pairs of the bottom offset (predicted
+    bottom minus labelled, cm), the length / width / height errors (predicted minus labelled, cm) and the absolute
+    heading error (degrees, modulo 180: the IoU cannot tell a box from its flip); ``tight_bev`` pairs at BEV IoU
+    >= ``tight`` and ``loose_3d`` of them below ``tight`` in 3D; confident false positives per frame."""
+    from pdmssd.utils.box_utils import limit_period
+    pairs = [o['pair'] for r in result['per_frame'] for o in r['objects']
+             if o['name'] == 'Car' and o['pair'] is not None and o['pair']['iou_bev'] >= pair_iou]
+    cars = sum(o['name'] == 'Car' for r in result['per_frame'] for o in r['objects'])
+    fp = list(result['confident_false_positives'].values())
+    row = {'cars': int(cars), 'pairs': len(pairs), 'fp_per_frame': float(np.mean(fp)) if fp else 0.0}
+    if not pairs:
+        return row
+    g = np.array([p['gt_box'] for p in pairs])
+    d = np.array([p['pred_box'] for p in pairs])
+    bottom = (d[:, 2] - d[:, 5] / 2) - (g[:, 2] - g[:, 5] / 2)
+    head = np.abs(limit_period(d[:, 6] - g[:, 6], 0.5, np.pi))
+    tight_bev = np.array([p['iou_bev'] >= tight for p in pairs])
+    loose = np.array([p['iou3d'] < tight for p in pairs])
+    row.update({'bottom_cm': float(np.median(bottom) * 100), 'dl_cm': float(np.median(d[:, 3] - g[:, 3]) * 100),
+                'dw_cm': float(np.median(d[:, 4] - g[:, 4]) * 100), 'dh_cm': float(np.median(d[:, 5] - g[:, 5]) * 100),
+                'heading_deg': float(np.degrees(np.median(head))), 'tight_bev': int(tight_bev.sum()),
+                'loose_3d': int((tight_bev & loose).sum())})
+    return row
+
+
+def zoo_report(zoo_dir=ZOO_DIR, root=REAL_SPLIT, log=print):
+    """Every zoo model (``ZOO_MODELS``) on the real split less ``CALIBRATION_FRAMES``: ``[{model, file, ap (Car
+    moderate AP_R40: 3D / BEV at 0.7 and 0.5, positives, ceiling), errors (:func:`box_error_row`)}]``."""
+    from pdmssd.datasets.kitti.kitti_readers import read_split
+    ids = [f for f in read_split(os.path.join(root, 'ImageSets', 'val.txt')) if f not in CALIBRATION_FRAMES]
+    rows = []
+    for model, name in ZOO_MODELS:
+        ckpt, cfg = (os.path.join(zoo_dir, f'{name}.{ext}') for ext in ('pth', 'yaml'))
+        res = evaluate_split(ckpt, cfg_file=cfg, root=root, frames=ids)
+        rows.append({'model': model, 'file': name, 'frames': ids, 'ap': res['ap']['Car'],
+                     'errors': box_error_row(res)})
+        log(f"{model}: Car 3D @0.7 {res['ap']['Car']['3D strict']:.1f}, BEV @0.5 {res['ap']['Car']['BEV loose']:.1f}")
+    return rows
+
+
+def zoo_lines(rows, title):
+    """Markdown lines of :func:`zoo_report`'s rows under the heading line ``title``."""
+    a0 = rows[0]['ap']
+    L = [title, '', f"{len(rows[0]['frames'])} frames of `tests/data/kitti_real` ({', '.join(rows[0]['frames'])}; "
+         f"the calibration frames {', '.join(CALIBRATION_FRAMES)} left out), camera field of view, Car moderate "
+         f"AP_R40 in %: {a0['moderate_positives']} moderate Cars, ceiling (n − 1)/40 = {a0['ap_ceiling']:.1f}.", '',
+         '| model | Car 3D @0.7 | Car BEV @0.7 | Car 3D @0.5 | Car BEV @0.5 |', '|---|---|---|---|---|']
+    for r in rows:
+        a = r['ap']
+        L.append(f"| {r['model']} | {a['3D strict']:.1f} | {a['BEV strict']:.1f} | {a['3D loose']:.1f} | "
+                 f"{a['BEV loose']:.1f} |")
+    L += ['', f'Box errors: every labelled Car paired with the predicted Car of highest BEV IoU, pairs at BEV IoU ≥ '
+              f'{PAIR_BEV:g}; medians over the pairs (predicted minus labelled); "BEV-tight, 3D-loose": pairs at BEV '
+              f'IoU ≥ {TIGHT:g} that stay below {TIGHT:g} in 3D; confident false positives: detections with score '
+              f'≥ 0.3 that overlap no labelled object (BEV IoU < 0.1), per frame.', '',
+          '| model | pairs / Cars | bottom (cm) | length (cm) | width (cm) | height (cm) | heading (deg) | '
+          'BEV-tight, 3D-loose | confident FPs per frame |', '|---|---|---|---|---|---|---|---|---|']
+    for r in rows:
+        e = r['errors']
+        if not e['pairs']:
+            L.append(f"| {r['model']} | 0 / {e['cars']} | – | – | – | – | – | – | {e['fp_per_frame']:.1f} |")
+            continue
+        L.append(f"| {r['model']} | {e['pairs']} / {e['cars']} | {e['bottom_cm']:+.1f} | {e['dl_cm']:+.1f} | "
+                 f"{e['dw_cm']:+.1f} | {e['dh_cm']:+.1f} | {e['heading_deg']:.1f} | {e['loose_3d']} of "
+                 f"{e['tight_bev']} | {e['fp_per_frame']:.1f} |")
+    return L
+
+
 def split_lines(result):
     """Plain-text summary of :func:`evaluate_split`: AP per class with its ceiling, worst matches, FPs."""
     L = [f"{len(result['frames'])} frames of {result['root']}: moderate AP_R40 (percent), IoU strict: Car 0.7, "
@@ -254,9 +340,31 @@ def split_lines(result):
     return L
 
 
+def zoo_main(args):
+    """``--zoo``: the report of one zoo into the doc's section ``--section`` (markers ``<!-- sim-to-real: NAME
+    -->`` ... ``<!-- end of sim-to-real: NAME -->``, written by this script only) and ``<out>/zoo_NAME.json``."""
+    import realism
+    rows = zoo_report(args.zoo_dir)
+    lines = zoo_lines(rows, f'{args.title} (`{os.path.relpath(os.path.abspath(args.zoo_dir), REPO)}`, written by '
+                            f'`python benchmarks/sim_to_real.py --zoo --section {args.section}`)')
+    realism.write_table(args.doc, lines, f'<!-- sim-to-real: {args.section} -->',
+                        f'<!-- end of sim-to-real: {args.section} -->')
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, f'zoo_{args.section}.json'), 'w') as f:
+        json.dump(rows, f, indent=1)
+    print('\n'.join(lines))
+    return rows
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
-    p.add_argument('--ckpt', required=True, help='checkpoint of a synthetic-trained model')
+    p.add_argument('--zoo', action='store_true', help='report every zoo model (--zoo-dir) on the real split less '
+                                                      'the calibration frames, into --doc section --section')
+    p.add_argument('--zoo-dir', default=ZOO_DIR, help='folder with the zoo .pth / .yaml pairs (default model_zoo)')
+    p.add_argument('--section', default='after', help='the doc section that --zoo writes (before / after)')
+    p.add_argument('--title', default='The zoo', help='heading line of the --zoo section')
+    p.add_argument('--doc', default=DOC, help='markdown file with the section markers (default docs/sim_to_real.md)')
+    p.add_argument('--ckpt', default=None, help='checkpoint of a synthetic-trained model')
     p.add_argument('--cfg', default=None, help='model config (default: the one stored in the checkpoint)')
     p.add_argument('--split', default=REAL_SPLIT, help='KITTI-format folder with ImageSets/val.txt (default: the '
                                                        'real validation split)')
@@ -266,6 +374,10 @@ def main(argv=None):
     p.add_argument('--no-pictures', action='store_true', help='no pictures')
     p.add_argument('--out', default=os.path.join(REPO, 'output', 'sim_to_real'), help='pictures and JSON')
     args = p.parse_args(argv)
+    if args.zoo:
+        return zoo_main(args)
+    if args.ckpt is None:
+        p.error('--ckpt is required (or --zoo)')
     out = {'split': evaluate_split(args.ckpt, None if args.no_pictures else args.out, args.cfg, root=args.split,
                                    frames=args.frames)}
     if args.data:

@@ -222,3 +222,47 @@ def test_a_frame_without_points_in_the_fov_is_an_error_naming_it(tmp_path):
     behind.tofile(root / 'training' / 'velodyne' / '000008.bin')
     with pytest.raises(ValueError, match=r'k frame 000008: 0 points in the camera field of view'):
         realism.split_stats(str(root))
+
+
+# ---------------------------------------------------------------------------------------------- z conventions
+def _sloped_scene(slope=0.015, height=1.70, bottom=0.05, noise=0.02):
+    """Road ``z = slope x - height`` with range noise, a car box whose bottom is ``bottom`` above the road under
+    its centre, points on its sides, a wall beside it. Returns (points (N, 3), box (7,))."""
+    rng = np.random.default_rng(4)
+    gx, gy = np.meshgrid(np.arange(3.0, 40.0, 0.2), np.arange(-8.0, 8.0, 0.2))
+    road = np.c_[gx.ravel(), gy.ravel(), slope * gx.ravel() - height + rng.normal(0, noise, gx.size)]
+    box = np.array([20.0, 3.0, 0.0, 4.0, 1.7, 1.5, 0.3])
+    box[2] = slope * 20.0 - height + bottom + box[5] / 2
+    from pdmssd.utils.box_utils import points_in_boxes_mask
+    road = road[~points_in_boxes_mask(road, box[None], margin=0.0)[0] | (road[:, 2] < box[2] - box[5] / 2)]
+    body = np.c_[rng.uniform(-2, 2, 500), rng.uniform(-0.85, 0.85, 500), rng.uniform(0.3, 1.5, 500)]
+    c, s = np.cos(box[6]), np.sin(box[6])
+    body = np.c_[box[0] + body[:, 0] * c - body[:, 1] * s, box[1] + body[:, 0] * s + body[:, 1] * c,
+                 box[2] - box[5] / 2 + body[:, 2]]
+    wall = np.c_[rng.uniform(15, 25, 400), np.full(400, 5.2), rng.uniform(-1.5, 2.0, 400)]
+    return np.r_[road, body, wall], box
+
+
+def test_local_ground_and_the_bottom_offset_are_not_biased_by_noise_or_slope():
+    points, box = _sloped_scene()
+    bottom = realism.bottom_above_ground(points, box[None])
+    assert abs(bottom[0] - 0.05) < 0.01                    # the lowest ring points would say ~0.05 + 2-4 cm
+    z, slope = realism.ground_at_sensor(points)
+    assert abs(z + 1.70) < 0.01 and abs(slope - 0.015) < 1e-3
+    assert np.isnan(realism.bottom_above_ground(points[:3], box[None])[0])   # too few points around the box
+
+
+def test_the_generator_uses_the_z_conventions_the_calibration_frames_measure():
+    """A fresh measurement on the calibration frames: the generator's mean road slope is the measured mean, the
+    published 1.73 m mounting height lies within the measurement's few centimetres, and the label bottoms sit on
+    the ground within twice the standard error of their median (so the generator adds no offset)."""
+    from pdmssd.datasets.synthetic import scene
+    from pdmssd.datasets.synthetic.sensor import LidarModel
+    cal = realism.calibrate()
+    assert cal['frames'] == list(realism.CALIBRATION_FRAMES) == ['000008', '000010']
+    assert scene.ROAD_SLOPE == pytest.approx(cal['slope_mean'], abs=5e-4)
+    assert abs(LidarModel().mount_height - cal['mount_height']) < 0.05
+    se = cal['bottom_spread'] / np.sqrt(len(cal['bottoms']))
+    assert abs(cal['bottom_median']) < 2 * se
+    doc = open(realism.DOC).read()                          # the doc's table is this measurement
+    assert '\n'.join(realism.calibration_lines(cal)) in doc

@@ -43,11 +43,12 @@ FURNITURE_PER_SIDE = 4.0    # bins, benches, bollards, cabinets, bicycle stands 
 P_STREET_END = 0.5          # chance of buildings / trees across the far end of the street
 END_SPAN = (60.0, 110.0)    # m along the road of that far end
 P_CURB = 0.85               # the rest: roads without a raised kerb (rural roads, KITTI's "Road" drives)
-# The road as seen from the sensor rises ahead: measured on the calibration frames 000008 and 000010
-# (``python benchmarks/realism.py --calibrate``: a robust plane through the ego lane 4-15 m ahead has slope
-# +0.0172 and +0.0068 along x, mean 0.012 = 0.69 deg). Whether it is the LiDAR's mounting pitch or the grade of
+# The road as seen from the sensor rises ahead: ROAD_SLOPE is the mean slope along x of the road 4-15 m ahead on
+# the calibration frames 000008 and 000010 (``python benchmarks/realism.py --calibrate``, docs/synthetic.md "Z
+# conventions"; tests/test_realism.py re-measures it). Whether it is the LiDAR's mounting pitch or the grade of
 # Karlsruhe's streets the yaw-only KITTI labels cannot tell; objects here stand upright on the sloped road.
-ROAD_PITCH_MEAN = math.atan(0.012)
+ROAD_SLOPE = 0.012
+ROAD_PITCH_MEAN = math.atan(ROAD_SLOPE)
 ROAD_PITCH_STD = math.radians(0.3)
 
 
