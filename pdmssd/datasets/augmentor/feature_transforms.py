@@ -19,8 +19,9 @@ class RandomIntensityDrop:
     """Set the reflectance (column ``FEATURE_INDEX`` of ``points``) of a share ~ U(DROP_SHARE) of the frame's
     points, chosen at random, to 0."""
     CONFIG_KEYS = {
-        'DROP_SHARE': Key([0.0, 0.2], 'range of the per-frame share of points whose reflectance is set to 0'),
-        'FEATURE_INDEX': Key(3, 'column of the reflectance in the point array (x, y, z are 0-2)'),
+        'DROP_SHARE': Key([0.0, 0.2], 'range (lo <= hi) of the per-frame share of points whose reflectance is set '
+                                      'to 0', bounds='[0, 1]', length=2),
+        'FEATURE_INDEX': Key(3, 'column of the reflectance in the point array (x, y, z are 0-2)', bounds='[3, inf)'),
     }
 
     def __init__(self, cfg, **kwargs):

@@ -83,7 +83,8 @@ class RandomObjectScaling:
     """ST3D's random object scaling: every labelled object is scaled by its own factor ~ U(SCALE_UNIFORM_NOISE),
     the same along its length, width and height, so the detector cannot rely on the source domain's exact sizes."""
     CONFIG_KEYS = {
-        'SCALE_UNIFORM_NOISE': Key([0.9, 1.1], 'range of the per-object scale factor (lo <= hi, both > 0)'),
+        'SCALE_UNIFORM_NOISE': Key([0.9, 1.1], 'range of the per-object scale factor (lo <= hi)', bounds='(0, inf)',
+                                   length=2),
     }
 
     def __init__(self, cfg, **kwargs):

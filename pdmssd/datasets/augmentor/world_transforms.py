@@ -142,7 +142,8 @@ class RandomWorldTranslation:
     that bends up or down) and cannot tie a box's height to one absolute z."""
     CONFIG_KEYS = {
         'NOISE_TRANSLATE_STD': Key([0.0, 0.0, 0.05], 'standard deviation (m) of the x, y, z shift; a number: '
-                                                     'the same for the three axes', types=(list, tuple, int, float)),
+                                                     'the same for the three axes', types=(list, tuple, int, float),
+                                   bounds='[0, inf)'),
     }
 
     def __init__(self, cfg, **kwargs):
