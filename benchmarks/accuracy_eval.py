@@ -12,7 +12,7 @@ import numpy as np
 from accuracy_plan import (DISTANCE_CUTS, HEADLINE, MAIN, NMS_KEY, NMS_VALUES, POINT_CUTS, REACH_RADIUS, cfg_get,
                            checkpoints, clean_metrics, quiet, read_json, recipe_sets, spec_cfg, train_record,
                            write_json)
-from overfit_ap import gt_as_detections
+from metric_ceiling import gt_as_detections
 
 # ------------------------------------------------------------------------------------------------ evaluation
 def val_dataset(ctx, cfg, frames=None):

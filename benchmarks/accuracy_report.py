@@ -14,7 +14,7 @@ from accuracy_plan import (ABLATION_TITLES, CLASSES, CONVERGENCE, DIFFS, DISTANC
                            convergence_ctx, read_json, recipe_sets, run_invocations, spec_cfg, steps_reached,
                            thread_layouts, train_record, with_convergence)
 from model_bench_report import machine_line
-from overfit_ap import git_commit
+from pdmssd.utils.provenance import git_commit
 
 
 # ------------------------------------------------------------------------------------------------ statistics

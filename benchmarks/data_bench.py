@@ -81,7 +81,7 @@ def main(argv=None):
         return child(args)
     if args.data is None or args.make_data:
         sys.path.insert(0, REPO)
-        from overfit_ap import make_frames   # synthetic frames with infos and the GT database
+        from synthetic_frames import make_frames   # synthetic frames with infos and the GT database
         args.data = args.data or os.path.join(REPO, 'output', 'data_bench')
         make_frames(args.data, args.frames, 0)
     args.data = os.path.abspath(args.data)

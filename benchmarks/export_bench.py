@@ -24,11 +24,14 @@ import torch
 
 BENCH = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(BENCH)
-sys.path[:0] = [REPO, BENCH, os.path.join(REPO, 'tools')]
+sys.path[:0] = [REPO, BENCH]
 
-import export as export_tool  # noqa: E402  (tools/export.py)
+from doc_tables import write_between_markers  # noqa: E402
 from model_bench import interleaved  # noqa: E402
 from model_bench_report import machine_line  # noqa: E402
+from tool_modules import load_tool  # noqa: E402
+
+export_tool = load_tool('export')   # tools/export.py
 
 DOC = os.path.join(REPO, 'docs', 'deploy.md')
 TABLE_BEGIN = '<!-- export latency table: written by benchmarks/export_bench.py, do not edit by hand -->'
@@ -92,18 +95,6 @@ def table(rows, threads, repeats, loads):
     return lines
 
 
-def write_table(doc, lines):
-    """Replace the text between ``TABLE_BEGIN`` and ``TABLE_END`` in ``doc``; ValueError naming the file when a
-    marker is missing or repeated."""
-    with open(doc) as f:
-        text = f.read()
-    i, j = text.find(TABLE_BEGIN), text.find(TABLE_END)
-    if i < 0 or j < i or text.count(TABLE_BEGIN) != 1 or text.count(TABLE_END) != 1:
-        raise ValueError(f'{doc}: needs one line {TABLE_BEGIN!r} and, after it, one line {TABLE_END!r}')
-    with open(doc, 'w') as f:
-        f.write(text[:i + len(TABLE_BEGIN)] + '\n' + '\n'.join(lines) + '\n' + text[j:])
-
-
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('--configs', nargs='+', choices=CONFIGS, default=CONFIGS)
@@ -120,7 +111,7 @@ def main(argv=None):
     lines = table(rows, args.threads, args.repeats, (load_start, load_average()))
     print('\n'.join(lines))
     if args.write_docs:
-        write_table(DOC, lines)
+        write_between_markers(DOC, TABLE_BEGIN, TABLE_END, lines)
         print(f'wrote {DOC}')
     return rows
 

@@ -200,7 +200,7 @@ def training_batches(cfg, batch_size, root=BENCH_DATA, frames=16):
     sampling, collation) over ``frames`` synthetic frames generated once into ``root``, loaded in the main
     process (``--workers 0``, as benchmarks/accuracy.py trains)."""
     import logging
-    from overfit_ap import make_frames
+    from synthetic_frames import make_frames
     from pdmssd.datasets.dataloader import build_loader
     from pdmssd.train.runs import build_dataset
     make_frames(root, frames, 0)

@@ -23,42 +23,23 @@ for moderate cars is around 70, so the script evaluates the GT boxes themselves 
 prints the model's AP next to it, the ratio AP / ceiling, and the GT recall at 3-D IoU 0.7 and 0.5.
 """
 import argparse
-import copy
-import importlib.util
 import json
 import os
-import subprocess
 import sys
 import time
 
 import numpy as np
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, REPO)
+BENCH = os.path.dirname(os.path.abspath(__file__))
+REPO = os.path.dirname(BENCH)
+sys.path[:0] = [REPO, BENCH]
+from metric_ceiling import gt_as_detections  # noqa: E402
+from synthetic_frames import make_frames  # noqa: E402
+from tool_modules import load_tool  # noqa: E402
+
+from pdmssd.utils.provenance import git_commit  # noqa: E402
 CLASS_IOU = {'Car': 0.7, 'Pedestrian': 0.5, 'Cyclist': 0.5}
 HEADLINE = [('Car', '3d'), ('Car', 'bev'), ('Pedestrian', '3d'), ('Cyclist', '3d')]
-
-
-def load_tool(name):
-    spec = importlib.util.spec_from_file_location(f'pdmssd_tool_{name}', os.path.join(REPO, 'tools', f'{name}.py'))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def make_frames(data_dir, frames, seed):
-    """``frames`` synthetic training frames (+1 unused val frame) with infos; reused if already there."""
-    stamp = os.path.join(data_dir, 'overfit_stamp.json')
-    want = {'frames': frames, 'seed': seed}
-    from pdmssd.datasets.synthetic.generate import generate_dataset, stale_reason
-    if os.path.isfile(stamp) and json.load(open(stamp)) == want:
-        why = stale_reason(data_dir)
-        if why is None:
-            return
-        print(f'{why}: regenerating it', flush=True)
-    generate_dataset(data_dir, frames, 1, seed=seed, workers=1)
-    load_tool('create_kitti_infos').main(['--data-path', data_dir, '--workers', '1'])
-    json.dump(want, open(stamp, 'w'))
 
 
 def overfit_sets(cfg_file):
@@ -118,21 +99,6 @@ def frozen_config(cfg_file, out_dir):
         f.write(f'# Written by benchmarks/overfit_ap.py: {cfg_file} on frozen frames (no sampling, no shuffling).\n')
         yaml.safe_dump({'_BASE_CONFIG_': cfg_file, 'DATA_CONFIG': {'DATA_PROCESSOR': procs}}, f, sort_keys=False)
     return path
-
-
-def gt_as_detections(dataset, class_names):
-    """KITTI metric of the GT boxes themselves (scores spread in (0.5, 1]): the ceiling of the metric here."""
-    rng = np.random.default_rng(0)
-    dets = []
-    for info in dataset.infos:
-        a = info['annos']
-        keep = np.isin(a['name'], class_names)
-        d = {k: (v[keep] if isinstance(v, np.ndarray) and len(v) == len(keep) else copy.deepcopy(v))
-             for k, v in a.items()}
-        d['score'] = rng.uniform(0.5, 1.0, int(keep.sum()))
-        d['frame_id'] = str(info['point_cloud']['lidar_idx'])
-        dets.append(d)
-    return dataset.evaluation(dets, class_names)[1]
 
 
 def run_one(cfg_file, data_dir, out_dir, args):
@@ -201,18 +167,6 @@ def table_lines(rows):
 
 def print_table(rows):
     print('\n' + '\n'.join(table_lines(rows)))
-
-
-def git_commit():
-    """Short HEAD commit of the repository, marked when tracked files have uncommitted changes."""
-    try:
-        sha = subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], cwd=REPO, capture_output=True, text=True,
-                             timeout=10).stdout.strip()
-        dirty = subprocess.run(['git', 'status', '--porcelain', '--untracked-files=no'], cwd=REPO,
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-        return (sha or 'unknown') + (' (with uncommitted changes)' if dirty else '')
-    except (OSError, subprocess.SubprocessError):
-        return 'unknown'
 
 
 def write_report(path, rows, argv):

@@ -25,6 +25,7 @@ sys.path.insert(0, BENCH)
 sys.path.insert(0, REPO)
 
 import sim_to_real  # noqa: E402
+from doc_tables import write_between_markers  # noqa: E402
 
 REAL_SPLIT = os.path.join(REPO, 'tests', 'data', 'kitti_real')
 DOC = os.path.join(REPO, 'docs', 'synthetic.md')
@@ -252,15 +253,7 @@ def table_lines(rows, meta):
 def write_table(doc, lines, begin=TABLE_BEGIN, end=TABLE_END):
     """Replace the text between the marker lines ``begin`` and ``end`` in ``doc`` by ``lines``; ValueError naming
     the file when a marker is missing or out of order."""
-    with open(doc) as f:
-        text = f.read()
-    i, j = text.find(begin), text.find(end)
-    if i < 0 or j < 0 or j < i or text.count(begin) != 1 or text.count(end) != 1:
-        raise ValueError(f'{doc}: needs exactly one line {begin!r} followed by one line {end!r} '
-                         f'to write the table between them')
-    new = text[:i + len(begin)] + '\n' + '\n'.join(lines) + '\n' + text[j:]
-    with open(doc, 'w') as f:
-        f.write(new)
+    write_between_markers(doc, begin, end, lines)
 
 
 def calibrate(real_root=REAL_SPLIT, frames=CALIBRATION_FRAMES):

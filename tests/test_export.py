@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import load_tool
 from pdmssd.api import Detector
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(REPO, 'tools'))
-import export as export_tool  # noqa: E402  (tools/export.py)
+export_tool = load_tool('export')   # tools/export.py, under a private module name (tools/ stays off sys.path)
 
 BIN = os.path.join(REPO, 'tests', 'data', 'kitti', 'training', 'velodyne', '000008.bin')
 CFGS = ['ia_ssd_cpu.yaml', 'pdm_ssd_cpu.yaml']

@@ -1,6 +1,7 @@
 """The memorisation check (benchmarks/overfit_ap.py): the metric ceiling, the frozen input, and a short real run."""
-import importlib.util
+import importlib
 import os
+import sys
 
 import numpy as np
 import pytest
@@ -8,11 +9,13 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+def _bench(name):
+    sys.path.insert(0, os.path.join(ROOT, 'benchmarks'))
+    return importlib.import_module(name)
+
+
 def _overfit():
-    spec = importlib.util.spec_from_file_location('overfit_ap', os.path.join(ROOT, 'benchmarks', 'overfit_ap.py'))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return _bench('overfit_ap')
 
 
 class _Infos:
@@ -46,7 +49,7 @@ def _frame(idx, n_cars):
 def test_gt_as_detections_shows_the_r40_ceiling(n_gt, expect):
     """Perfect detections reach AP_R40 100 only with >= 41 GT; with n < 41 GT the official metric gives (n-1)/40."""
     infos = [_frame(i, 5) for i in range(n_gt // 5)]
-    ceiling = _overfit().gt_as_detections(_Infos(infos), ['Car', 'Pedestrian', 'Cyclist'])
+    ceiling = _bench('metric_ceiling').gt_as_detections(_Infos(infos), ['Car', 'Pedestrian', 'Cyclist'])
     assert ceiling['Car_3d/easy_R40'] == pytest.approx(expect, abs=1e-3)
 
 

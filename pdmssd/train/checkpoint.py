@@ -19,7 +19,6 @@ import json
 import os
 import pickle
 import re
-import subprocess
 import tempfile
 import warnings
 
@@ -28,6 +27,7 @@ import torch
 import pdmssd
 from pdmssd.config import to_plain
 from pdmssd.train.checkpoint_compat import describe_checkpoint, has_legacy_keys
+from pdmssd.utils.provenance import git_head
 
 
 class ResumeError(ValueError):
@@ -42,18 +42,12 @@ def config_hash(cfg):
 
 @functools.lru_cache(maxsize=1)
 def code_version():
-    """``'<pdmssd version>+<git commit>[-dirty]'`` (commit part omitted outside a git checkout)."""
-    root = os.path.dirname(os.path.dirname(os.path.abspath(pdmssd.__file__)))
-    try:
-        commit = subprocess.run(['git', '-C', root, 'rev-parse', '--short=10', 'HEAD'], capture_output=True,
-                                text=True, timeout=5)
-        if commit.returncode != 0:
-            return pdmssd.__version__
-        dirty = subprocess.run(['git', '-C', root, 'status', '--porcelain', '--untracked-files=no'],
-                               capture_output=True, text=True, timeout=5).stdout.strip()
-        return f'{pdmssd.__version__}+{commit.stdout.strip()}' + ('-dirty' if dirty else '')
-    except (OSError, subprocess.SubprocessError):
+    """``'<pdmssd version>+<git commit>[-dirty]'`` (commit part omitted outside a git checkout): the checkout of the
+    first call in this process, i.e. the code the process started with (tools/train.py asks before training)."""
+    head = git_head(digits=10)
+    if head is None:
         return pdmssd.__version__
+    return f'{pdmssd.__version__}+{head[0]}' + ('-dirty' if head[1] else '')
 
 
 def unwrap_model(model):
