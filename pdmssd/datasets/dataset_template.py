@@ -20,6 +20,7 @@ import numpy as np
 import torch.utils.data as torch_data
 
 from pdmssd.config import ConfigError, Key, resolve_keys
+from pdmssd.errors import did_you_mean
 from .augmentor import DATA_AUGMENTOR_KEYS, DataAugmentor
 from .collate import collate_batch
 from pdmssd.utils.point_io import NONFINITE_POLICIES
@@ -74,6 +75,8 @@ class DatasetTemplate(torch_data.Dataset):
     # (lo, hi) of the stored intensity column, so that the predict API can flag an input on another scale
     # (None: not known, not checked)
     INTENSITY_RANGE = None
+    # the object types the dataset's label files can hold (case-sensitive); None: those its infos hold
+    LABEL_TYPES = None
 
     def __init__(self, dataset_cfg, class_names, training=True, root_path=None, logger=None, seed=None, rank=None):
         super().__init__()
@@ -106,6 +109,54 @@ class DatasetTemplate(torch_data.Dataset):
         self.worker_id = None
         self.infos = []
         self.reseed()
+
+    # ------------------------------------------------------------------ labels
+    def label_frames(self):
+        """{label name: frame ids whose labels hold it} over the infos' ``annos`` (DontCare left out)."""
+        frames = {}
+        for info in self.infos:
+            if 'annos' in info:
+                fid = str(info['point_cloud']['lidar_idx'])
+                for name in dict.fromkeys(np.asarray(info['annos']['name']).astype(str).tolist()):
+                    if name != 'DontCare':
+                        frames.setdefault(name, []).append(fid)
+        return frames
+
+    def label_file(self, frame_id):
+        """Where a frame's labels are written (named in warnings); subclasses with label files override it."""
+        return f'frame {frame_id}'
+
+    def check_class_names(self):
+        """Before training: every class name must be a label name, else ConfigError naming the names that exist
+        (``[1, 2, 3]`` or a typo ``'Cars'`` would train without one positive). A valid type with no label in these
+        infos (a subset without cyclists) and labels of unknown types (``car``: types are case-sensitive, so they
+        are not trained on) are warnings, once per dataset, naming the label files."""
+        frames = self.label_frames()
+        infos = [os.path.join(self.root_path, p) for p in self.dataset_cfg.INFO_PATH[self.mode]]
+        types = [t for t in self.LABEL_TYPES or () if t != 'DontCare']
+        known = sorted(set(types) | set(frames))
+        bad = [c for c in self.class_names if not isinstance(c, str) or c not in known]
+        if bad:
+            named = ', '.join(f'{c!r}' + (did_you_mean(c, known) if isinstance(c, str) else '') for c in bad)
+            counts = ', '.join(f'{n} ({len(f)} frames)' for n, f in sorted(frames.items())) or 'none (no annos)'
+            raise ConfigError(f'CLASS_NAMES {list(self.class_names)!r}: no label of the {self.mode} infos {infos} is '
+                              f'named {named}; the labels there: {counts}'
+                              + (f"; the dataset's types: {types}" if types else ''))
+        for c in self.class_names:
+            if c not in frames:
+                self.logger.warning(f'CLASS_NAMES {c!r}: no label of the {self.mode} infos {infos} has it, so the '
+                                    f'model learns no positive of it')
+        if types:
+            self._warn_unknown_types(frames, types)
+
+    def _warn_unknown_types(self, frames, types):
+        """One warning per label name that is neither one of ``types`` nor a class name, naming its label files."""
+        for name, fids in sorted(frames.items()):
+            if name not in types and name not in self.class_names:
+                files = ', '.join(self.label_file(f) for f in fids[:5]) + (', ...' if len(fids) > 5 else '')
+                self.logger.warning(f'labels of type {name!r} ({len(fids)} frames: {files}) are not a type of '
+                                    f'{type(self).__name__} (types are case-sensitive: {types})'
+                                    f'{did_you_mean(name, types)}; they are not trained on')
 
     # ------------------------------------------------------------------ RNG
     def reseed(self, worker_id=None):

@@ -156,9 +156,14 @@ def init_device(args):
 
 
 def build_dataset(cfg, training, logger, root_path=None):
-    """The dataset of ``cfg.DATA_CONFIG`` (logged with its frame count)."""
+    """The dataset of ``cfg.DATA_CONFIG`` (logged with its frame count); the class names of a training set built on
+    ``DatasetTemplate`` are checked against its labels (``check_class_names``): one that matches none stops the
+    run before its first step."""
     from pdmssd.datasets import build_dataset as build
+    from pdmssd.datasets.dataset_template import DatasetTemplate
     dataset = build(cfg.DATA_CONFIG, cfg.CLASS_NAMES, training=training, root_path=root_path, logger=logger)
+    if training and isinstance(dataset, DatasetTemplate):
+        dataset.check_class_names()
     logger.info(f'{"training" if training else "evaluation"} set: {type(dataset).__name__}, {len(dataset)} frames')
     return dataset
 

@@ -15,6 +15,7 @@ from pdmssd.registry import DATASETS
 from ..dataset_template import TEMPLATE_KEYS, DatasetTemplate
 from .calibration import Calibration
 from .kitti_infos import annos_to_lidar_boxes, load_infos
+from .kitti_label import KITTI_TYPES
 from .kitti_readers import read_points_bin, read_road_plane
 
 __all__ = ['KittiDataset']
@@ -28,6 +29,7 @@ class KittiDataset(DatasetTemplate):
     ``training/`` except for a split literally named ``test`` (``testing/``).
     """
     INTENSITY_RANGE = (0.0, 1.0)          # KITTI stores the reflectance in [0, 1]
+    LABEL_TYPES = KITTI_TYPES
     CONFIG_KEYS = {
         **TEMPLATE_KEYS,
         'FOV_POINTS_ONLY': Key(True, 'keep only points that project into image_2 with rect depth >= 0'),
@@ -59,6 +61,9 @@ class KittiDataset(DatasetTemplate):
         """float32 (N, NUM_SRC_FEATURES) of velodyne/<idx>.bin (non-finite rows per NONFINITE_POINTS)."""
         return read_points_bin(os.path.join(self.root_split_path, 'velodyne', f'{idx}.bin'),
                                self.dataset_cfg.NUM_SRC_FEATURES, nonfinite=self.dataset_cfg.NONFINITE_POINTS)
+
+    def label_file(self, frame_id):
+        return os.path.join(self.root_split_path, 'label_2', f'{frame_id}.txt')
 
     def get_calib(self, idx):
         return Calibration.from_file(os.path.join(self.root_split_path, 'calib', f'{idx}.txt'))
