@@ -129,8 +129,9 @@ def import_custom_modules(names, source='config', allow=True):
     if pending and not allow:
         raise ConfigError(f'{source}: its stored config names CUSTOM_IMPORTS {pending}; importing a module runs its '
                           f'code, and reading a checkpoint runs none unless you ask. If you trust {source}, pass '
-                          f'--allow_ckpt_imports (tools/demo.py, tools/export.py) or Detector(..., allow_imports=True); '
-                          f'or import the modules yourself first, or give your own config file (--cfg_file)')
+                          f'--allow_ckpt_imports (tools/demo.py, tools/export.py) or Detector(..., '
+                          f'allow_imports=True); or import the modules yourself first, or give your own config file '
+                          f'(--cfg_file)')
     cwd = os.getcwd()
     if pending and '' not in sys.path and cwd not in sys.path:
         sys.path.append(cwd)      # last: the working directory must not shadow installed packages

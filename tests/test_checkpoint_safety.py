@@ -129,7 +129,7 @@ def test_junk_files_give_one_clear_error_naming_the_file(tmp_path):
         assert 'not a readable checkpoint' in str(err.value), name
 
 
-# ----------------------------------------------------------------------------------------- CUSTOM_IMPORTS of a stored config
+# ------------------------------------------------------------------------------- CUSTOM_IMPORTS of a stored config
 MARKER_MODULE = 'ckpt_marker_22'
 
 

@@ -65,8 +65,8 @@ def test_a_binary_prediction_file_is_an_error_naming_it(folders):
     binary = root / 'pred' / '000009.txt'
     shutil.copy(os.path.join(os.path.dirname(__file__), 'data', 'kitti', 'training', 'velodyne', '000008.bin'), binary)
     cli = load_tool('kitti_eval')
-    with pytest.raises(ValueError, match=rf'^{re.escape(str(binary))}: not a KITTI label text file \(byte \d+ is not UTF-8'):
+    with pytest.raises(ValueError, match=rf'^{re.escape(str(binary))}: not a KITTI label text file \(byte \d+ is not'):
         cli.main(['--label-dir', str(root / 'label'), '--pred-dir', str(root / 'pred'), '--classes', 'Car'])
     shutil.copy(binary, root / 'label' / '000008.txt')                 # a binary label file too
-    with pytest.raises(ValueError, match=rf"^{re.escape(str(root / 'label' / '000008.txt'))}: not a KITTI label text file"):
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(root / 'label' / '000008.txt'))}: not a KITTI label"):
         read_label(root / 'label' / '000008.txt')
