@@ -34,6 +34,11 @@ def _footprints_overlap(a, b):
     return True
 
 
+def _radius(boxes):
+    """(M,) BEV half-diagonal of boxes (M, 7+)."""
+    return 0.5 * np.hypot(boxes[:, 3], boxes[:, 4])
+
+
 def resize_objects(points, boxes, factors):
     """Resize each box k by ``factors[k]`` = (fl, fw, fh) about its bottom centre, with its points.
 
@@ -42,7 +47,7 @@ def resize_objects(points, boxes, factors):
     overlap another box keep their size (and their points stay)."""
     points = np.array(points, copy=True)
     boxes = np.array(boxes, dtype=np.float64, copy=True)
-    factors = np.asarray(factors, np.float64).reshape(len(boxes), 3)
+    factors = np.array(factors, np.float64).reshape(len(boxes), 3)
     if len(boxes) == 0 or len(points) == 0:
         return points, boxes.astype(np.float32)
     inside = points_in_boxes_mask(points[:, :3], boxes)
@@ -50,19 +55,22 @@ def resize_objects(points, boxes, factors):
     new = boxes.copy()
     new[:, 3:6] *= factors
     new[:, 2] = boxes[:, 2] - boxes[:, 5] / 2 + new[:, 5] / 2
+    reach = np.maximum(_radius(new), _radius(boxes))    # footprints farther apart than this cannot touch
     for k in range(len(boxes)):
-        if any(_footprints_overlap(new[k], new[j] if j < k else boxes[j]) for j in range(len(boxes)) if j != k):
+        near = np.flatnonzero(np.hypot(*(boxes[:, :2] - boxes[k, :2]).T) < reach + reach[k])
+        if any(_footprints_overlap(new[k], new[j] if j < k else boxes[j]) for j in near if j != k):
             new[k] = boxes[k]
             factors[k] = 1.0
-    for k in np.flatnonzero((factors != 1.0).any(axis=1)):
-        b, sel = boxes[k], owner == k
-        c, s = np.cos(b[6]), np.sin(b[6])
-        dx, dy = points[sel, 0] - b[0], points[sel, 1] - b[1]
-        lx, ly = (dx * c + dy * s) * factors[k, 0], (-dx * s + dy * c) * factors[k, 1]
-        bottom = b[2] - b[5] / 2
-        points[sel, 0] = b[0] + lx * c - ly * s
-        points[sel, 1] = b[1] + lx * s + ly * c
-        points[sel, 2] = bottom + (points[sel, 2] - bottom) * factors[k, 2]
+    moved = owner >= 0
+    moved[moved] = (factors[owner[moved]] != 1.0).any(axis=1)
+    b, f = boxes[owner[moved]], factors[owner[moved]]
+    c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
+    dx, dy = points[moved, 0] - b[:, 0], points[moved, 1] - b[:, 1]
+    lx, ly = (dx * c + dy * s) * f[:, 0], (-dx * s + dy * c) * f[:, 1]
+    bottom = b[:, 2] - b[:, 5] / 2
+    points[moved, 0] = b[:, 0] + lx * c - ly * s
+    points[moved, 1] = b[:, 1] + lx * s + ly * c
+    points[moved, 2] = bottom + (points[moved, 2] - bottom) * f[:, 2]
     grown = np.flatnonzero((factors > 1.0).any(axis=1))
     if len(grown):
         hidden = points_in_boxes_mask(points[:, :3], new[grown]).any(axis=0) & (owner < 0)
