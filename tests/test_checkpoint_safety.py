@@ -189,8 +189,7 @@ def test_demo_and_export_import_nothing_from_a_checkpoint_unless_asked(importing
               _tool('export', '--ckpt', path, '--out', str(tmp_path / 'x.pt2'), '--format', 'ep', cwd=tmp_path)):
         assert r.returncode == 1 and f"CUSTOM_IMPORTS ['{MARKER_MODULE}']" in r.stderr, r.stderr[-2000:]
         assert '--allow_ckpt_imports' in r.stderr and not marker.exists()
-    r = _tool('demo', *demo, '--allow_ckpt_imports', cwd=tmp_path)
-    assert r.returncode == 0 and marker.exists(), r.stderr[-2000:]
+    assert len(load_tool('demo').main(demo + ['--allow_ckpt_imports'])) == 1 and marker.exists()   # one frame
 
 
 @pytest.mark.subprocess
