@@ -343,12 +343,13 @@ def split_lines(result):
 def zoo_main(args):
     """``--zoo``: the report of one zoo into the doc's section ``--section`` (markers ``<!-- sim-to-real: NAME
     -->`` ... ``<!-- end of sim-to-real: NAME -->``, written by this script only) and ``<out>/zoo_NAME.json``."""
-    import realism
+    sys.path.insert(0, BENCH)
+    from doc_tables import write_between_markers
     rows = zoo_report(args.zoo_dir)
     lines = zoo_lines(rows, f'{args.title} (`{os.path.relpath(os.path.abspath(args.zoo_dir), REPO)}`, written by '
                             f'`python benchmarks/sim_to_real.py --zoo --section {args.section}`)')
-    realism.write_table(args.doc, lines, f'<!-- sim-to-real: {args.section} -->',
-                        f'<!-- end of sim-to-real: {args.section} -->')
+    write_between_markers(args.doc, f'<!-- sim-to-real: {args.section} -->',
+                          f'<!-- end of sim-to-real: {args.section} -->', lines)
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, f'zoo_{args.section}.json'), 'w') as f:
         json.dump(rows, f, indent=1)

@@ -15,8 +15,11 @@ qs = load_tool('quickstart')
 
 def test_defaults_and_smoke_arguments():
     a = qs.parse_args([])
-    assert (a.minutes, a.train_frames, a.val_frames, a.smoke) == (12.0, 80, 16, False)
-    assert a.cfg_file.endswith(os.path.join('cfgs', 'kitti_models', 'pdm_ssd_cpu.yaml')) and os.path.isfile(a.cfg_file)
+    assert (a.minutes, a.train_frames, a.val_frames, a.smoke, a.from_scratch) == (12.0, 80, 16, False, False)
+    assert a.cfg_file == qs.ZOO_CFG and os.path.isfile(a.cfg_file) and os.path.isfile(qs.ZOO_CKPT)
+    assert a.seed != qs.ZOO_DATA_SEED               # the fine-tuned model is evaluated on frames it never saw
+    f = qs.parse_args(['--from-scratch'])
+    assert f.cfg_file.endswith(os.path.join('cfgs', 'kitti_models', 'pdm_ssd_cpu.yaml')) and os.path.isfile(f.cfg_file)
     s = qs.parse_args(['--smoke'])
     assert (s.minutes, s.train_frames, s.val_frames) == (1.5, 4, 2)
     assert qs.parse_args(['--minutes', '3']).minutes == 3.0
@@ -77,7 +80,9 @@ def test_smoke_end_to_end(tmp_path):
     assert 'quickstart finished in' in proc.stdout
     with open(out / 'summary.json') as f:
         s = json.load(f)
-    assert set(s['stage_seconds']) == {'data', 'plan', 'train', 'eval', 'pictures'}
+    assert set(s['stage_seconds']) == {'data', 'plan', 'train', 'eval', 'real', 'pictures'}
+    assert s['start'] == qs.ZOO_CKPT and set(s['real']) == {'trained', 'zoo'}
+    assert s['real']['trained']['frames'] == 9 and 'real frames, this model' in proc.stdout
     assert s['train']['stopped'] == 'done' and os.path.isfile(s['train']['checkpoint'])
     assert s['train']['loss']['steps'] == s['plan']['epochs'] * s['plan']['steps_per_epoch'] == 4
     assert s['plan']['cpu_wait'] is None or 0.0 <= s['plan']['cpu_wait'] <= 1.0

@@ -6,10 +6,14 @@ Stages (everything under ``--out_dir``):
 
 1. ``data/``      a synthetic ray-cast KITTI-format dataset (tools/make_synthetic_kitti.py's generator),
                   then infos pkls and the GT database (tools/create_kitti_infos.py),
-2. ``train/``     PDM-SSD (cfgs/kitti_models/pdm_ssd_cpu.yaml) trained by tools/train.py; the number of epochs
-                  is chosen from a measured training step so that the one-cycle schedule *finishes* inside the
-                  time budget (``--max_minutes`` is only the safety net),
-3. evaluation     tools/test.py on the synthetic val split with the KITTI metric (AP_R40 / AP_R11),
+2. ``train/``     the zoo's PDM-SSD(J) (model_zoo/pdm_ssd_cpu.pth, its config model_zoo/pdm_ssd_cpu.yaml)
+                  fine-tuned on the new frames by tools/train.py (``--from-scratch``: cfgs/kitti_models/
+                  pdm_ssd_cpu.yaml from random weights); the number of epochs is chosen from a measured training
+                  step so that the one-cycle schedule *finishes* inside the time budget (``--max_minutes`` is only
+                  the safety net),
+3. evaluation     tools/test.py on the synthetic val split with the KITTI metric (AP_R40 / AP_R11), and the
+                  real KITTI frames of tests/data/kitti_real less the calibration frames (benchmarks/sim_to_real.py)
+                  before and after the fine-tuning,
 4. ``pictures/``  BEV, camera and PDM-figure pictures of val frames and of the real KITTI frame 000008
                   (shipped in tests/data/kitti), with JSON and KITTI-txt detections (tools/demo.py),
 5. ``summary.json`` / ``summary.txt``: what was done, how long each stage took, the metrics, where files are.
@@ -27,6 +31,10 @@ import time
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEFAULT_CFG = os.path.join(REPO, 'cfgs', 'kitti_models', 'pdm_ssd_cpu.yaml')
+ZOO_CKPT = os.path.join(REPO, 'model_zoo', 'pdm_ssd_cpu.pth')
+ZOO_CFG = os.path.join(REPO, 'model_zoo', 'pdm_ssd_cpu.yaml')
+ZOO_DATA_SEED = 0          # the zoo trained on the synthetic frames 0-1199 of data seed 0 (docs/model_zoo.md)
+FINETUNE_LR_FACTOR = 0.1   # fine-tuning runs the one-cycle schedule at a tenth of the recipe's learning rate
 REAL_FRAME_ROOT = os.path.join(REPO, 'tests', 'data', 'kitti')
 REAL_FRAME = '000008'
 HEADLINE_KEYS = ('Car_3d/moderate_R40', 'Pedestrian_3d/moderate_R40', 'Cyclist_3d/moderate_R40',
@@ -40,11 +48,16 @@ def parse_args(argv=None):
     p.add_argument('--minutes', type=float, default=None,
                    help='total time budget in minutes, data generation included (default 12; --smoke: 1.5)')
     p.add_argument('--smoke', action='store_true', help='tiny version of every stage (~1-2 min), used by the tests')
-    p.add_argument('--cfg_file', default=DEFAULT_CFG, help='model config to train (default: pdm_ssd_cpu.yaml)')
+    p.add_argument('--cfg_file', default=None, help='model config (default: the zoo checkpoint\'s own config; '
+                                                   'with --from-scratch cfgs/kitti_models/pdm_ssd_cpu.yaml)')
+    p.add_argument('--from-scratch', dest='from_scratch', action='store_true',
+                   help='train from random weights instead of fine-tuning the zoo\'s PDM-SSD(J)')
     p.add_argument('--train_frames', type=int, default=None, help='synthetic training frames (default 80; smoke 4)')
     p.add_argument('--val_frames', type=int, default=None, help='synthetic val frames (default 16; smoke 2)')
     p.add_argument('--workers', type=int, default=2, help='processes for data generation / info threads')
-    p.add_argument('--seed', type=int, default=0, help='seed of the data and of training')
+    p.add_argument('--seed', type=int, default=1, help=f'seed of the data and of training (default 1: the zoo '
+                                                       f'trained on seed {ZOO_DATA_SEED}\'s frames, so its val '
+                                                       f'frames would not be new to a fine-tuned model)')
     p.add_argument('--device', default='cpu', help="'cpu' or 'cuda'")
     p.add_argument('--vis_thresh', type=float, default=0.1,
                    help="pictures draw predictions with at least this score (0.1 = the model's SCORE_THRESH: a "
@@ -60,12 +73,16 @@ def parse_args(argv=None):
         args.val_frames = 2 if args.smoke else 16
     if args.minutes <= 0 or args.train_frames < 2 or args.val_frames < 1:
         p.error('--minutes must be > 0, --train_frames >= 2 and --val_frames >= 1')
+    if args.cfg_file is None:
+        args.cfg_file = DEFAULT_CFG if args.from_scratch else ZOO_CFG
+    if not args.from_scratch and not os.path.isfile(ZOO_CKPT):
+        p.error(f'the zoo checkpoint {ZOO_CKPT} is missing (use --from-scratch to train from random weights)')
     return args
 
 
-def load_tool(name):
-    """Import ``tools/<name>.py`` as a module (the tools are scripts, not a package)."""
-    path = os.path.join(REPO, 'tools', f'{name}.py')
+def load_tool(name, folder='tools'):
+    """Import ``<folder>/<name>.py`` of the repository as a module (the tools and benchmarks are scripts)."""
+    path = os.path.join(REPO, folder, f'{name}.py')
     if not os.path.isfile(path):
         raise FileNotFoundError(f'quickstart needs {path}')
     spec = importlib.util.spec_from_file_location(f'pdmssd_tool_{name}', path)
@@ -263,6 +280,20 @@ def summarize_history(history):
     return {'steps': len(losses), 'loss_first': sum(losses[:k]) / k, 'loss_last': sum(losses[-k:]) / k}
 
 
+def real_split_ap(cfg_file, ckpt, args):
+    """Car AP on the real frames of tests/data/kitti_real less the calibration frames (benchmarks/sim_to_real.py):
+    ``{'frames', 'positives', 'ceiling', '3D strict', 'BEV strict', '3D loose', 'BEV loose'}``."""
+    s2r = load_tool('sim_to_real', 'benchmarks')
+    from pdmssd.datasets.kitti.kitti_readers import read_split
+    frames = [f for f in read_split(os.path.join(s2r.REAL_SPLIT, 'ImageSets', 'val.txt'))
+              if f not in s2r.CALIBRATION_FRAMES]
+    from pdmssd.api import Detector
+    det = Detector(cfg_file, ckpt=ckpt, device=args.device)
+    car = s2r.evaluate_split(None, detector=det, frames=frames)['ap']['Car']
+    return {'frames': len(frames), 'positives': car['moderate_positives'], 'ceiling': car['ap_ceiling'],
+            **{k: round(float(car[k]), 2) for k in ('3D strict', 'BEV strict', '3D loose', 'BEV loose')}}
+
+
 def pictures(out_dir, cfg_file, ckpt, data_dir, args):
     """Demo on 2 synthetic val frames and on the real frame 000008. Returns {frame: {kind: path}}."""
     demo = load_tool('demo')
@@ -299,7 +330,11 @@ def main(argv=None):
     clock = Clock(args.minutes * 60.0)
     print(f'pdmssd quickstart: budget {args.minutes:g} min, output in {out_dir}'
           + (' (smoke run)' if args.smoke else ''))
-    summary = {'out_dir': out_dir, 'budget_minutes': args.minutes, 'smoke': args.smoke, 'seed': args.seed}
+    summary = {'out_dir': out_dir, 'budget_minutes': args.minutes, 'smoke': args.smoke, 'seed': args.seed,
+               'start': 'random weights' if args.from_scratch else ZOO_CKPT}
+    if not args.from_scratch and args.seed == ZOO_DATA_SEED:
+        print(f'WARNING: data seed {args.seed} is the zoo\'s: its val frames are frames the zoo trained on, so the '
+              f'synthetic AP of the fine-tuned model is not a held-out number (use another --seed)')
     cfg_file = os.path.abspath(args.cfg_file)
     if args.smoke:
         cfg_file = write_smoke_config(out_dir, cfg_file)
@@ -313,9 +348,9 @@ def main(argv=None):
     with clock.stage('plan', 'measuring one training step on this machine'):
         step_s, steps_per_epoch, bs, cpu_wait = measure_train_step(cfg_file, data_dir, args.seed, args.device,
                                                                    max_timed=2 if args.smoke else 8)
-        # Reserve time for tool start-up (train, test), the evaluation (about one forward per val frame) and the
-        # pictures (three demo runs).
-        reserve = 40 + args.val_frames * step_s / bs * 0.6 + 3 * (8 + step_s)
+        # Reserve time for tool start-up (train, test), the evaluation (about one forward per val frame), the
+        # real frames (nine frames, once or twice) and the pictures (three demo runs).
+        reserve = 40 + (args.val_frames + 18) * step_s / bs * 0.6 + 3 * (8 + step_s)
         train_s = max(step_s * 4, clock.left() - reserve)
         epochs = plan_epochs(step_s, steps_per_epoch, train_s, args.smoke)
         print(f'one step (batch {bs}) takes {step_s:.2f} s, {steps_per_epoch} steps per epoch; '
@@ -333,15 +368,21 @@ def main(argv=None):
     train_root = os.path.join(out_dir, 'train')
     run_name = os.path.splitext(os.path.basename(cfg_file))[0]
     run = os.path.join(train_root, run_name, 'quickstart')
-    if os.path.isdir(run):                 # a quickstart run always trains from scratch
+    if os.path.isdir(run):                 # a quickstart run always starts from its start weights
         shutil.rmtree(run)
-    with clock.stage('train', f'{run_name} for {epochs} epoch(s) (tools/train.py)'):
+    start = []
+    if not args.from_scratch:
+        from pdmssd.config import load_config
+        lr = float(load_config(cfg_file).OPTIMIZATION.LR) * FINETUNE_LR_FACTOR
+        start = ['--pretrained_model', ZOO_CKPT, '--set', 'OPTIMIZATION.LR', f'{lr:.6g}']
+    what = 'from random weights' if args.from_scratch else f'fine-tuned from {os.path.relpath(ZOO_CKPT, REPO)}'
+    with clock.stage('train', f'{run_name} {what} for {epochs} epoch(s) (tools/train.py)'):
         train_tool = load_tool('train')
         res = train_tool.stop_if_signalled(train_tool.main([
             '--cfg_file', cfg_file, '--data_path', data_dir, '--output_dir', train_root, '--extra_tag', 'quickstart',
             '--epochs', str(epochs), '--workers', '0', '--seed', str(args.seed), '--device', args.device,
             '--skip_eval', '--max_minutes', f'{max(train_s, 30) / 60:.3f}', '--ckpt_save_interval', '1',
-            '--max_ckpt_save_num', '2']))
+            '--max_ckpt_save_num', '2'] + start))
     ckpt = res['last_ckpt']
     if ckpt is None:
         raise RuntimeError(f'training wrote no checkpoint in {run}/ckpt')
@@ -357,6 +398,11 @@ def main(argv=None):
                        'folder': os.path.join(run, 'eval')}
     with open(os.path.join(out_dir, 'metrics.json'), 'w') as f:
         json.dump({k: float(v) for k, v in metrics.items() if isinstance(v, (int, float))}, f, indent=1)
+
+    with clock.stage('real', 'KITTI metric on the real frames of tests/data/kitti_real (calibration frames left out)'):
+        summary['real'] = {'trained': real_split_ap(cfg_file, ckpt, args)}
+        if not args.from_scratch:
+            summary['real']['zoo'] = real_split_ap(cfg_file, ZOO_CKPT, args)
 
     with clock.stage('pictures', 'detections and pictures: synthetic val frames and the real KITTI frame 000008'):
         summary['pictures'] = pictures(out_dir, cfg_file, ckpt, data_dir, args)
@@ -384,7 +430,15 @@ def format_summary(s):
                     if loss else '') + ')')
     lines.append(f'  checkpoint  {t["checkpoint"]}')
     m = s['eval']['metrics']
-    lines.append('  KITTI AP_R40 (moderate, val): ' + (', '.join(f'{k} {v:.2f}' for k, v in m.items()) or 'n/a'))
+    lines.append(f'  start       {s["start"]}')
+    lines.append('  KITTI AP_R40 (moderate, synthetic val): '
+                 + (', '.join(f'{k} {v:.2f}' for k, v in m.items()) or 'n/a'))
+    for key, label in (('trained', 'this model'), ('zoo', 'the zoo model before fine-tuning')):
+        r = s.get('real', {}).get(key)
+        if r:
+            lines.append(f'  KITTI AP_R40 (moderate Car, {r["frames"]} real frames, {label}): 3D @0.7 '
+                         f'{r["3D strict"]:.2f}, BEV @0.7 {r["BEV strict"]:.2f}, 3D @0.5 {r["3D loose"]:.2f}, '
+                         f'BEV @0.5 {r["BEV loose"]:.2f} ({r["positives"]} moderate Cars: ceiling {r["ceiling"]:.1f})')
     lines.append(f'  eval files  {s["eval"]["folder"]}  (result.pkl, log); all metrics: '
                  f'{os.path.join(s["out_dir"], "metrics.json")}')
     for name, p in s['pictures'].items():
