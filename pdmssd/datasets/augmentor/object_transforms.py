@@ -12,31 +12,9 @@ import numpy as np
 
 from pdmssd.config import Key
 from pdmssd.registry import AUGMENTORS
-from pdmssd.utils.box_utils import points_in_boxes_mask
+from pdmssd.utils.box_utils import boxes_bev_overlap, points_in_boxes_mask
 
 __all__ = ['RandomObjectScaling', 'ObjectSizeNormalization', 'resize_objects']
-
-
-def _footprints_overlap(a, b):
-    """True if the BEV rectangles of boxes a, b (7+,) overlap (separating-axis test on their corners)."""
-    def corners(box):
-        c, s = np.cos(box[6]), np.sin(box[6])
-        loc = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * (box[3] / 2, box[4] / 2)
-        return loc @ np.array([[c, s], [-s, c]]) + box[:2]
-    pa, pb = corners(a), corners(b)
-    for poly in (pa, pb):
-        for i in range(4):
-            edge = poly[(i + 1) % 4] - poly[i]
-            axis = np.array([-edge[1], edge[0]])
-            ra, rb = pa @ axis, pb @ axis
-            if ra.max() < rb.min() or rb.max() < ra.min():
-                return False
-    return True
-
-
-def _radius(boxes):
-    """(M,) BEV half-diagonal of boxes (M, 7+)."""
-    return 0.5 * np.hypot(boxes[:, 3], boxes[:, 4])
 
 
 def resize_objects(points, boxes, factors):
@@ -55,10 +33,8 @@ def resize_objects(points, boxes, factors):
     new = boxes.copy()
     new[:, 3:6] *= factors
     new[:, 2] = boxes[:, 2] - boxes[:, 5] / 2 + new[:, 5] / 2
-    reach = np.maximum(_radius(new), _radius(boxes))    # footprints farther apart than this cannot touch
-    for k in range(len(boxes)):
-        near = np.flatnonzero(np.hypot(*(boxes[:, :2] - boxes[k, :2]).T) < reach + reach[k])
-        if any(_footprints_overlap(new[k], new[j] if j < k else boxes[j]) for j in near if j != k):
+    for k in range(len(boxes)):      # in order: the boxes before k as decided, those after it as they were
+        if boxes_bev_overlap(new[k:k + 1], np.r_[new[:k], boxes[k + 1:]]).any():
             new[k] = boxes[k]
             factors[k] = 1.0
     moved = owner >= 0
