@@ -12,18 +12,24 @@ curves: ``accuracy_curves.py``) is always rewritten from the cached results.
 See docs/benchmark.md.
 """
 import argparse
+import contextlib
 import datetime
 import math
 import os
 import sys
 import time
 
-from accuracy_eval import evaluate_run, update_cost, update_sim_to_real
-from accuracy_plan import (CONVERGENCE, HEADLINE, MAIN, REPO, Ctx, all_progress, all_specs, check_same_recipe,
-                           convergence_ctx, make_ctx, quiet, read_json, recipe_sets, steps_reached, train_record,
-                           with_convergence, write_json)
-from accuracy_report import metric, per_seed, stat, write_report
-from overfit_ap import git_commit, load_tool
+STARTED = time.time()   # before the imports below: the command line's wall time counts them too
+
+from accuracy_eval import evaluate_run, update_cost, update_sim_to_real  # noqa: E402
+from accuracy_plan import (CONVERGENCE, HEADLINE, MAIN, REPO, Ctx, all_progress, all_specs,  # noqa: E402
+                           check_same_recipe, convergence_ctx, make_ctx, quiet, read_json, recipe_sets,
+                           steps_reached, train_record, with_convergence, write_json)
+from accuracy_report import metric, per_seed, stat, write_report  # noqa: E402
+from stopping import Stopped, active, install, run_processes  # noqa: E402
+from tool_modules import load_tool  # noqa: E402
+
+from pdmssd.utils.provenance import git_commit  # noqa: E402
 
 _TOOLS = {}
 
@@ -91,34 +97,43 @@ def train_argv(ctx, spec, seed):
 
 def train_run(ctx, spec, seed):
     """Train one run to the step budget in segments that end at its curve steps (one checkpoint each).
-    Returns True when the run is finished, False when the time budget stopped it."""
+    Returns True when the run is finished, False when the time budget stopped it.
+
+    Each segment is recorded in ``train.json`` (steps reached, minutes, the commit its training process ran), also
+    one that a signal stopped: its checkpoint is written, and :class:`stopping.Stopped` is raised once the record
+    is."""
     path = os.path.join(ctx.result_dir(spec, seed), 'train.json')
     rec = train_record(ctx, spec, seed)
     if rec['done']:
         return True
     train_tool = tool('train')
     sets = recipe_sets() + list(spec.sets)
+    stop = active()
     for target in ctx.curve_steps(spec):
         if steps_reached(rec) >= target:
             continue
         left = ctx.minutes_left()
         if left <= 0:
             return False
-        t0 = time.time()
         argv = train_argv(ctx, spec, seed) + ['--max_iters', str(target)]
         if math.isfinite(left):
             argv += ['--max_minutes', f'{left:.3f}']
-        with quiet(os.path.join(ctx.train_dir(spec, seed), 'console.txt')):
-            ret = train_tool.stop_if_signalled(train_tool.main(argv + ['--set', *sets]))
-        it = int(ret['state'].it)
-        import torch
-        rec['segments'].append({'it': it, 'minutes': (time.time() - t0) / 60, 'reason': ret['reason'],
-                                'checkpoint': os.path.basename(ret['last_ckpt'] or ''),
-                                'jobs': max(1, ctx.args.jobs), 'threads': torch.get_num_threads()})
-        rec['done'] = it >= ctx.total_steps
-        write_json(path, rec)
-        print(f'    {ctx.run_id(spec, seed)}: step {it}/{ctx.total_steps} '
-              f'({rec["segments"][-1]["minutes"]:.1f} min, {ret["reason"]})', flush=True)
+        with stop or contextlib.nullcontext():   # a signal from here on stops the training, then is raised
+            t0 = time.time()
+            with quiet(os.path.join(ctx.train_dir(spec, seed), 'console.txt')):
+                ret = train_tool.main(argv + ['--set', *sets], stop_signals=stop)
+            it = int(ret['state'].it)
+            import torch
+            rec['segments'].append({'it': it, 'minutes': (time.time() - t0) / 60, 'reason': ret['reason'],
+                                    'checkpoint': os.path.basename(ret['last_ckpt'] or ''),
+                                    'commit': ret['code_version'],
+                                    'jobs': max(1, ctx.args.jobs), 'threads': torch.get_num_threads()})
+            rec['done'] = it >= ctx.total_steps
+            write_json(path, rec)
+            print(f'    {ctx.run_id(spec, seed)}: step {it}/{ctx.total_steps} '
+                  f'({rec["segments"][-1]["minutes"]:.1f} min, {ret["reason"]})', flush=True)
+        if stop is None:       # called without main's handlers: the training's own stopped it
+            train_tool.stop_if_signalled(ret)
         if it < target:
             return False
     return rec['done']
@@ -143,16 +158,23 @@ def do_run(ctx, spec, seed):
     return ok
 
 
-def _pool_item(payload):
+BUDGET_STOPPED = 3   # exit status of a worker whose run the time budget stopped (0: finished)
+
+
+def _worker(payload):
+    """One run in a worker process (:func:`stopping.run_processes`): its exit status."""
     ctx, spec, seed, threads = payload     # ctx without its caches (they stay in the parent)
     import torch
     torch.set_num_threads(threads)
-    return do_run(ctx, spec, seed)
+    return 0 if do_run(ctx, spec, seed) else BUDGET_STOPPED
 
 
 def do_runs(ctx, order):
-    """All runs in ``order``: one after the other, or ``--jobs`` at a time in worker processes (each with its share
-    of the CPU threads). Returns True when every run finished."""
+    """All runs in ``order``: one after the other in this process, or ``--jobs`` at a time, each in its own worker
+    process with its share of the CPU threads. Returns True when every run finished.
+
+    A signal stops the training in progress (checkpointed and recorded, every worker's) and starts no further run;
+    the workers are waited for, then :class:`stopping.Stopped` is raised (exit status 143 / 130)."""
     jobs = max(1, ctx.args.jobs)
     if jobs == 1:
         for run_ctx, spec, seed in order:
@@ -160,36 +182,38 @@ def do_runs(ctx, order):
                 return False                                            # stops at the first budget stop
             record_invocation(ctx)
         return True
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
     threads = max(1, (os.cpu_count() or 1) // jobs)
 
     def bare(c):
         return Ctx(c.args, c.scale, c.out, c.data_dir, c.work, c.report, c.curves_png, c.deadline, c.batch)
-    results = []
-    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context('spawn')) as pool:
-        for ok in pool.map(_pool_item, [(bare(c), spec, seed, threads) for c, spec, seed in order]):
-            results.append(ok)
-            record_invocation(ctx)
-    return all(results)
+    codes = run_processes(_worker, [(bare(c), spec, seed, threads) for c, spec, seed in order], jobs, active(),
+                          ok=(0, BUDGET_STOPPED), on_exit=lambda i, code: record_invocation(ctx))
+    signalled = sorted({c for c in codes if c in (130, 143)})
+    if signalled:       # a worker was signalled on its own: the invocation stops as if it had been
+        raise Stopped('SIGTERM' if 143 in signalled else 'SIGINT')
+    failed = [(ctx.run_id(spec, seed), c) for (_, spec, seed), c in zip(order, codes)
+              if c not in (None, 0, BUDGET_STOPPED)]
+    if failed:
+        raise SystemExit('accuracy: ' + ', '.join(f'run {r} failed (worker exit status {c})' for r, c in failed) +
+                         '; its error is printed above')
+    return all(c == 0 for c in codes)
 
 
 def record_invocation(ctx):
     """Write this invocation's entry of ``invocations.json`` (start, minutes so far, commit, command, threads).
-    Called at the start and after every run, so that a killed invocation still counts in the wall time. The commit
-    is the one the invocation started on (the code it runs), not the checkout's later state."""
+    Called at the start, after every run and on the way out (also after a signal), so that a stopped invocation
+    counts in the wall time. The entry is created once, with the commit the invocation started on (the code it
+    runs, not the checkout's later state); later calls only update its minutes, and other entries are never
+    touched."""
     t0 = ctx.cache.setdefault('t0', time.time())
     path = os.path.join(ctx.work, 'invocations.json')
     inv = read_json(path, [])
-    entry = {'started': datetime.datetime.fromtimestamp(t0).isoformat(timespec='seconds'),
-             'minutes': (time.time() - t0) / 60, 'commit': ctx.cache.setdefault('commit', git_commit()),
-             'argv': ctx.args.argv,
-             'omp_threads': os.environ.get('OMP_NUM_THREADS'), 'jobs': ctx.args.jobs}
     if 'invocation' not in ctx.cache:
         ctx.cache['invocation'] = len(inv)
-        inv.append(entry)
-    else:
-        inv[ctx.cache['invocation']] = entry
+        inv.append({'started': datetime.datetime.fromtimestamp(t0).isoformat(timespec='seconds'), 'minutes': 0.0,
+                    'commit': git_commit(), 'argv': ctx.args.argv,
+                    'omp_threads': os.environ.get('OMP_NUM_THREADS'), 'jobs': ctx.args.jobs})
+    inv[ctx.cache['invocation']]['minutes'] = (time.time() - t0) / 60
     write_json(path, inv)
 
 
@@ -224,9 +248,24 @@ def parse_args(argv=None):
     return args
 
 
-def main(argv=None):
+def main(argv=None, started=None):
+    """The benchmark; returns a dict (finished, report, done, total). A SIGTERM / SIGINT ends it cleanly (see
+    :func:`do_runs`) with :class:`stopping.Stopped`, a ``SystemExit`` of status 143 / 130. ``started``: when the
+    invocation began (default: now), for its wall time."""
     args = parse_args(argv)
-    t0 = time.time()
+    t0 = time.time() if started is None else started
+    stop = install()
+    try:
+        return run_benchmark(args, t0, stop)
+    except Stopped as err:
+        print(f'\nstopped by {err.signal_name}: every training in progress wrote its checkpoint and was recorded; '
+              f'run the same command again to continue', flush=True)
+        raise
+    finally:
+        stop.uninstall()
+
+
+def run_benchmark(args, t0, stop):
     ctx = make_ctx(args)
     ctx.cache['t0'] = t0
     specs = all_specs(ctx.scale, args.models)
@@ -253,9 +292,12 @@ def main(argv=None):
                 update_cost(ctx)
                 update_sim_to_real(ctx)
     finally:
-        if not args.report_only:
-            record_invocation(ctx)
-        path = write_report(ctx, specs)
+        with stop:      # a signal now waits until the invocation's record and the report are written
+            if not args.report_only:
+                record_invocation(ctx)      # before the report (its header gives the wall time) and after
+            path = write_report(ctx, specs)
+            if not args.report_only:
+                record_invocation(ctx)
     done, total, _, left = all_progress(ctx, specs)
     print(f'\n{done}/{total} runs done' + ('' if done == total else f', ~{left:.0f} min of training left') +
           f'; this invocation {(time.time() - t0) / 60:.1f} min; report: {path}')
@@ -265,5 +307,13 @@ def main(argv=None):
     return {'finished': finished and done == total, 'report': path, 'done': done, 'total': total}
 
 
+def cli_main(argv):
+    """The command line: exit status 0 (finished or stopped by the budget), 143 / 130 (stopped by SIGTERM /
+    SIGINT), 1 with one ``error:`` line."""
+    main(argv, started=STARTED)
+    return 0
+
+
 if __name__ == '__main__':
-    main()
+    from pdmssd.utils import cli
+    cli.run_main(cli_main)

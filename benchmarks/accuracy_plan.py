@@ -345,6 +345,12 @@ def thread_layouts(rec, invocations):
     return sorted(found)
 
 
+def segment_commits(rec):
+    """The code versions (``<pdmssd version>+<commit>[-dirty]``, as each training process recorded it) of a run's
+    segments, in order of first use; ``'not recorded'`` for segments written before the script recorded it."""
+    return list(dict.fromkeys(s.get('commit', 'not recorded') for s in rec['segments']))
+
+
 def minutes_at(rec):
     """{step: cumulative wall minutes of the training calls} at the end of each segment."""
     out, total = {}, 0.0

@@ -11,8 +11,8 @@ from accuracy_curves import CURVES, curve, curve_runs, plot_curves
 from accuracy_eval import BOX_GROUPS, ceiling, match_iou
 from accuracy_plan import (ABLATION_TITLES, CLASSES, CONVERGENCE, DIFFS, DISTANCE_CUTS, HEADLINE, MAIN, NMS_KEY,
                            NMS_VALUES, POINT_CUTS, REACH_RADIUS, ablation_rows, all_progress, cfg_get,
-                           convergence_ctx, read_json, recipe_sets, run_invocations, spec_cfg, steps_reached,
-                           thread_layouts, train_record, with_convergence)
+                           convergence_ctx, read_json, recipe_sets, run_invocations, segment_commits, spec_cfg,
+                           steps_reached, thread_layouts, train_record, with_convergence)
 from model_bench_report import machine_line
 from pdmssd.utils.provenance import git_commit
 
@@ -273,7 +273,8 @@ def header_lines(ctx, specs):
         '# Synthetic benchmark results', '',
         '_Written by `benchmarks/accuracy.py`; do not edit by hand. What it measures and how: docs/benchmark.md._',
         '',
-        f'- git commit: {", ".join(commits)}',
+        f'- git commit the invocations started on: {", ".join(commits)} (the code that trained each run, as its '
+        f'training process recorded it: the Runs table)',
         f'- machine: {machine_line()}',
         f'- wall time: {wall:.1f} min over {len(inv)} invocation(s); report written '
         f'{datetime.datetime.now().strftime("%Y-%m-%d %H:%M")}', *runs,
@@ -369,9 +370,9 @@ def run_rows(ctx, specs):
             if rec['segments']:
                 rows.append([c.run_id(spec, seed), f'{steps_reached(rec)}/{c.total_steps}',
                              fmt1(sum(s['minutes'] for s in rec['segments'])), len(rec['segments']),
-                             layout_text(c.work, c.train_dir(spec, seed), rec)])
-    return md_table(['run', 'steps', 'training minutes', 'segments', 'jobs×threads'], rows) if rows else \
-        ['No run has started yet.']
+                             layout_text(c.work, c.train_dir(spec, seed), rec), ', '.join(segment_commits(rec))])
+    return md_table(['run', 'steps', 'training minutes', 'segments', 'jobs×threads', 'code (per segment)'], rows) \
+        if rows else ['No run has started yet.']
 
 
 # ------------------------------------------------------------------------------------------------ curves

@@ -213,9 +213,9 @@ def check_config(yaml_path, ckpt, spec, pth):
 
 def provenance(ctx, spec, ckpt, pth):
     from pdmssd.datasets.synthetic.generate import dataset_generator_version
-    from accuracy_plan import run_invocations, thread_layouts, train_record
-    s, inv = ctx.scale, run_invocations(ctx.work, ctx.train_dir(spec, SEED))
-    layouts = thread_layouts(train_record(ctx, spec, SEED), inv)
+    from accuracy_plan import run_invocations, segment_commits, thread_layouts, train_record
+    s, inv, rec = ctx.scale, run_invocations(ctx.work, ctx.train_dir(spec, SEED)), train_record(ctx, spec, SEED)
+    layouts = thread_layouts(rec, inv)
     return {'run': ctx.run_id(spec, SEED), 'seed': SEED, 'steps': int(ckpt['it']), 'epochs': int(ckpt['epoch']),
             'source_checkpoint': rel(pth), 'shipped_config': rel(spec.cfg_file),
             'set': recipe_sets() + list(spec.sets),
@@ -223,7 +223,7 @@ def provenance(ctx, spec, ckpt, pth):
                      'seed': s.data_seed, 'train_frames': s.train_frames, 'val_frames': s.val_frames,
                      'lidar_columns': s.lidar_columns},
             'code_version': ckpt.get('version'), 'torch_version': ckpt.get('torch_version'),
-            'commits': sorted({str(r['commit']) for r in inv}), 'layout': layouts, 'invocations': inv,
+            'commits': segment_commits(rec), 'layout': layouts, 'invocations': inv,
             'reproduce': reproduce_command(ctx, spec)}
 
 

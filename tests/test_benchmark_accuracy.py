@@ -129,6 +129,62 @@ def test_models_and_report_for_a_longer_run(tmp_path):
     assert ctx.report == str(tmp_path / 'long.md') and ctx.curves_png == str(tmp_path / 'long_curves.png')
 
 
+class _FakeTrainTool:
+    """tools/train.py as train_run calls it: stops at --max_iters, or at ``stop_at`` like a budget stop; each call
+    reports the next of ``versions`` as the code its training process ran."""
+
+    def __init__(self, versions, stop_at=None):
+        self.versions, self.stop_at, self.calls = list(versions), stop_at, 0
+
+    def main(self, argv, stop_signals=None):
+        from pdmssd.train.train_loop import TrainState
+        it = int(argv[argv.index('--max_iters') + 1])
+        reason = 'max_iters'
+        if self.stop_at is not None and self.stop_at < it:
+            it, reason = self.stop_at, 'max_minutes'
+        self.calls += 1
+        return {'state': TrainState(it=it), 'reason': reason, 'signal': None, 'code_version': self.versions.pop(0),
+                'last_ckpt': f'/run/ckpt/checkpoint_iter_{it}.pth'}
+
+    @staticmethod
+    def stop_if_signalled(result):
+        return result
+
+
+def test_each_segment_records_the_code_its_training_process_ran_and_records_are_kept(tmp_path, monkeypatch):
+    ctx = plan.make_ctx(acc.parse_args(['--quick', '--out', str(tmp_path)]))
+    spec = plan.MAIN[0]
+    assert ctx.curve_steps(spec) == [3, 6]
+    monkeypatch.setitem(acc._TOOLS, 'train', _FakeTrainTool(['0.1.0+aaa'], stop_at=2))
+    assert acc.train_run(ctx, spec, 0) is False                          # stopped by the budget at step 2
+    first = plan.train_record(ctx, spec, 0)['segments']
+    monkeypatch.setitem(acc._TOOLS, 'train', _FakeTrainTool(['0.1.0+bbb-dirty', '0.1.0+bbb-dirty']))
+    assert acc.train_run(ctx, spec, 0) is True
+    rec = plan.train_record(ctx, spec, 0)
+    assert rec['segments'][:1] == first and rec['done']
+    assert [(s['it'], s['reason'], s['commit'], s['checkpoint']) for s in rec['segments']] == [
+        (2, 'max_minutes', '0.1.0+aaa', 'checkpoint_iter_2.pth'), (3, 'max_iters', '0.1.0+bbb-dirty',
+                                                                    'checkpoint_iter_3.pth'),
+        (6, 'max_iters', '0.1.0+bbb-dirty', 'checkpoint_iter_6.pth')]
+    assert plan.segment_commits(rec) == ['0.1.0+aaa', '0.1.0+bbb-dirty']
+    assert plan.segment_commits({'segments': [{'it': 3}]}) == ['not recorded']    # a record of an older script
+
+
+def test_an_invocation_record_is_written_once_then_only_its_minutes_change(tmp_path, monkeypatch):
+    ctx = plan.make_ctx(acc.parse_args(['--quick', '--out', str(tmp_path)]))
+    older = {'started': '2026-01-01T10:00:00', 'minutes': 30.0, 'commit': 'aaa', 'argv': [], 'jobs': 1,
+             'omp_threads': '1'}
+    plan.write_json(os.path.join(ctx.work, 'invocations.json'), [older])
+    monkeypatch.setattr(acc, 'git_commit', lambda: 'bbb')
+    acc.record_invocation(ctx)
+    monkeypatch.setattr(acc, 'git_commit', lambda: 'ccc (with uncommitted changes)')   # the checkout moved on
+    ctx.cache['t0'] -= 60
+    acc.record_invocation(ctx)
+    inv = plan.read_json(os.path.join(ctx.work, 'invocations.json'))
+    assert len(inv) == 2 and inv[0] == older and inv[1]['commit'] == 'bbb'
+    assert inv[1]['minutes'] == pytest.approx(1.0, abs=0.05)
+
+
 def test_budget_table_collects_every_step_budget(tmp_path):
     """The training-budget table lists the final results of the same models from every work folder of the data
     scale (one per --steps), in model, seed, step order; with a single budget it is left out."""

@@ -151,6 +151,26 @@ def test_max_minutes_bound_writes_resumable_checkpoint(toy_yaml, tmp_path):
     assert r2['reason'] == 'max_iters' and [h[0] for h in r2['history']] == list(range(5))
 
 
+def test_the_code_version_is_taken_before_training_and_is_that_of_every_checkpoint(toy_yaml, tmp_path,
+                                                                                   monkeypatch):
+    """The commit a run trained on comes from its training process: asked once before the first step (a checkout
+    that moves on meanwhile does not change it), logged, stored in every checkpoint and returned (accuracy.py
+    records it per segment)."""
+    from pdmssd.train import checkpoint as ckpt_utils
+    heads = iter([('abc1234567', False), ('def7654321', True)])
+    monkeypatch.setattr(ckpt_utils, 'git_head', lambda digits=10: next(heads))
+    ckpt_utils.code_version.cache_clear()
+    try:
+        r = _train(toy_yaml(), tmp_path, '--max_iters', '6', '--ckpt_save_interval', '1', '--skip_eval')
+    finally:
+        ckpt_utils.code_version.cache_clear()
+    ckpts = ckpt_utils.list_checkpoints(os.path.join(r['run_dir'], 'ckpt'))
+    assert r['code_version'].endswith('+abc1234567') and len(ckpts) == 2
+    assert {ckpt_utils.load_checkpoint_file(p)['version'] for p in ckpts} == {r['code_version']}
+    log = open(sorted(glob.glob(os.path.join(r['run_dir'], 'log_train_*.txt')))[-1]).read()
+    assert f'code version {r["code_version"]}' in log
+
+
 @pytest.mark.subprocess
 def test_command_line_errors_are_one_line(tmp_path):
     import subprocess

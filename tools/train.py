@@ -172,8 +172,11 @@ def _setup_locked(args, cfg, rank, world, device, seed, out):
                 logger=logger, tb_log=tb_log)
 
 
-def main(argv=None):
-    """Train; returns a dict (state, reason, run_dir, last_ckpt, eval, history, model) for scripted use."""
+def main(argv=None, stop_signals=None):
+    """Train; returns a dict (state, reason, signal, run_dir, last_ckpt, eval, history, model, code_version) for
+    scripted use. ``stop_signals``: an in-process caller's own SIGTERM / SIGINT handling, used by the training loop
+    instead of its :class:`~pdmssd.train.train_loop.StopSignals` (it has ``received`` / ``ignored`` and is entered
+    while training; benchmarks/stopping.py)."""
     args = parse_args(argv)
     import torch
     from pdmssd.train import checkpoint as ckpt_utils
@@ -186,6 +189,8 @@ def main(argv=None):
 
     s = setup(args)
     cfg, rank, world, device, logger = s['cfg'], s['rank'], s['world'], s['device'], s['logger']
+    version = ckpt_utils.code_version()   # asked before training: the code this process runs (in every checkpoint)
+    logger.info(f'code version {version}')
     optim_cfg = cfg.OPTIMIZATION
     held_signals = {}   # handlers replaced while a signalled stop finishes; restored on the way out
     from pdmssd.models.model_utils import pointwise
@@ -280,7 +285,7 @@ def main(argv=None):
         per_epoch_eval = args.eval_after_epoch and not args.skip_eval
         eval_fn = (lambda e: evaluate(e, trainer_state_it())) if per_epoch_eval else None
         state, reason = trainer.train(state, int(optim_cfg.NUM_EPOCHS), max_iters=args.max_iters,
-                                      max_minutes=args.max_minutes, eval_fn=eval_fn)
+                                      max_minutes=args.max_minutes, eval_fn=eval_fn, stop_signals=stop_signals)
         logger.info(f'training stopped ({reason}) at {state} after {(time.time() - t0) / 60:.1f} min')
         signalled = reason if reason in SIGNAL_EXIT_CODES else None   # agreed by every rank (a signal may reach one)
         if signalled:   # the checkpoint is written and we are on the way out: a repeated signal must not kill us
@@ -292,7 +297,7 @@ def main(argv=None):
         found = ckpt_utils.list_checkpoints(s['ckpt_dir'])
         return {'state': state, 'reason': reason, 'signal': signalled, 'run_dir': s['out'],
                 'last_ckpt': found[-1] if found else None, 'eval': eval_state.get('last'), 'history': trainer.history,
-                'model': ckpt_utils.unwrap_model(model)}
+                'model': ckpt_utils.unwrap_model(model), 'code_version': version}
     except NonFiniteLossError as err:
         logger.error(str(err))
         raise

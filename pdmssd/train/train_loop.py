@@ -248,13 +248,15 @@ class Trainer:
                              f'{"" if stepped else "[skipped] "}{term_str}')
 
     # ------------------------------------------------------------------------------------- epochs
-    def train(self, state, total_epochs, max_iters=None, max_minutes=None, eval_fn=None):
+    def train(self, state, total_epochs, max_iters=None, max_minutes=None, eval_fn=None, stop_signals=None):
         """Train from ``state`` until ``total_epochs`` (or a bound). Returns (final TrainState, reason).
 
         ``reason`` is 'done', 'max_iters', 'max_minutes', 'SIGTERM' or 'SIGINT' (every stop but 'done' writes a
-        checkpoint of the position reached). ``eval_fn(epoch)`` runs after each saved epoch.
+        checkpoint of the position reached). ``eval_fn(epoch)`` runs after each saved epoch. ``stop_signals``: a
+        caller's signal handling entered instead of a new :class:`StopSignals` (same ``received`` / ``ignored``;
+        a signal it received before training starts stops at the first step boundary).
         """
-        with StopSignals() as self.stop_signals:
+        with (StopSignals() if stop_signals is None else stop_signals) as self.stop_signals:
             return self._train(state, total_epochs, max_iters, max_minutes, eval_fn)
 
     def _agreed(self, reason):
