@@ -26,23 +26,32 @@ def test_sync_bn_on_cpu_is_refused():
         wrap_ddp(torch.nn.BatchNorm1d(3), torch.device('cpu'), sync_bn=True)
 
 
+# After main(): the threads of the process (their kernel names; gloo's are pt_gloo_runloop / gloo_tcp_loop) and
+# Python's. A thread still running at exit can abort the process ("terminate called without an active exception").
 _WRAPPER = '''
-import os, sys, importlib.util, torch
+import os, sys, importlib.util, threading, torch
 sys.path.insert(0, {tests!r})
 import test_train_standins  # registers the stand-in dataset / detector names
 spec = importlib.util.spec_from_file_location('train_tool', {train!r})
 tool = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(tool)
 res = tool.main(sys.argv[2:])
-torch.save({{'params': dict(res['model'].named_parameters()), 'history': res['history'], 'it': res['state'].it}},
+threads = [open(f'/proc/self/task/{{t}}/comm').read().strip() for t in sorted(os.listdir('/proc/self/task'))]
+torch.save({{'params': dict(res['model'].named_parameters()), 'history': res['history'], 'it': res['state'].it,
+            'threads': threads, 'py_threads': [t.name for t in threading.enumerate()],
+            'initialized': torch.distributed.is_initialized()}},
            os.path.join({out!r}, 'rank%s_%s.pt' % (os.environ['RANK'], sys.argv[1])))
 '''
+HOG = 'while True: pass'   # a busy core beside the two ranks: the load under which the exit path once aborted
 
 
 @pytest.mark.slow
 @pytest.mark.subprocess
+@pytest.mark.skipif(not os.path.isdir('/proc/self/task'), reason='lists the threads of the process from /proc')
 def test_torchrun_train_tool_two_processes_and_resume(tmp_path):
-    """tools/train.py --launcher pytorch under torchrun (2 CPU processes, gloo), then a resumed second launch."""
+    """tools/train.py --launcher pytorch under torchrun (2 CPU processes, gloo), then a resumed second launch, both
+    beside a busy process; main() leaves no thread behind on either rank (the process group is torn down: a
+    barrier, the DDP wrapper dropped, destroy_process_group), so the ranks exit cleanly."""
     tests = os.path.dirname(os.path.abspath(__file__))
     repo = os.path.dirname(tests)
     wrapper = tmp_path / 'run_train.py'
@@ -64,11 +73,20 @@ def test_torchrun_train_tool_two_processes_and_resume(tmp_path):
                '--skip_eval', '--dist_timeout', '10', '--batch_size', '4', *extra]
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env)
         assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-        return [torch.load(tmp_path / f'rank{r}_{tag}.pt', weights_only=False) for r in (0, 1)]
+        ranks = [torch.load(tmp_path / f'rank{r}_{tag}.pt', weights_only=False) for r in (0, 1)]
+        for r, res in enumerate(ranks):
+            assert len(res['threads']) == 1 and res['py_threads'] == ['MainThread'], (tag, r, res['threads'])
+            assert not res['initialized']
+        return ranks
 
-    first = launch('a', '--max_iters', '2')            # 10 frames / 2 ranks / 2 per gpu -> 3 steps per epoch
+    hog = subprocess.Popen([sys.executable, '-c', HOG])
+    try:
+        first = launch('a', '--max_iters', '2')        # 10 frames / 2 ranks / 2 per gpu -> 3 steps per epoch
+        second = launch('b')                           # auto-resume: rank 0 reads checkpoint_iter_2, broadcasts
+    finally:
+        hog.kill()
+        hog.wait()
     assert first[0]['it'] == first[1]['it'] == 2
-    second = launch('b')                               # auto-resume: rank 0 reads checkpoint_iter_2, broadcasts
     r0, r1 = second
     assert [h[0] for h in r0['history']] == [2, 3, 4, 5] and r0['it'] == 6
     for k, v in r0['params'].items():

@@ -193,6 +193,7 @@ def main(argv=None, stop_signals=None):
     logger.info(f'code version {version}')
     optim_cfg = cfg.OPTIMIZATION
     held_signals = {}   # handlers replaced while a signalled stop finishes; restored on the way out
+    every_rank_done = False
     from pdmssd.models.model_utils import pointwise
     layout = contextlib.ExitStack()   # --mlp_layout holds for this run only (in-process callers keep theirs)
     try:
@@ -295,6 +296,7 @@ def main(argv=None, stop_signals=None):
         elif not args.skip_eval and not (args.eval_after_epoch and reason == 'done'):
             evaluate(state.epoch if state.batch_in_epoch == 0 else f'{state.epoch}_it{state.it}', state.it)
         found = ckpt_utils.list_checkpoints(s['ckpt_dir'])
+        every_rank_done = True   # the stop was agreed by all ranks: the teardown may wait for the others
         return {'state': state, 'reason': reason, 'signal': signalled, 'run_dir': s['out'],
                 'last_ckpt': found[-1] if found else None, 'eval': eval_state.get('last'), 'history': trainer.history,
                 'model': ckpt_utils.unwrap_model(model), 'code_version': version}
@@ -306,7 +308,8 @@ def main(argv=None, stop_signals=None):
             s['tb_log'].close()
         if s['lock'] is not None:
             s['lock'].release()
-        dist_utils.destroy()
+        model = trainer = None   # the DDP wrapper holds the process group: let it go before the group is destroyed
+        dist_utils.destroy(wait_for_all=every_rank_done)
         layout.close()
         for sig, handler in held_signals.items():   # a caller in the same process (quickstart, benchmarks) gets
             signal.signal(sig, handler)              # its own handlers back: Ctrl-C works there again

@@ -44,6 +44,10 @@ def init_dist_pytorch(backend=None, timeout_min=30):
         device = torch.device('cuda', local_rank)
     else:
         device = torch.device('cuda', local_rank) if torch.cuda.is_available() else torch.device('cpu')
+    # torch.distributed.nn binds the default group of the moment to its functions' default arguments when first
+    # imported (DDP imports it): imported while the group exists, it would keep that group, and gloo's threads,
+    # alive until the process exits, where they can abort it. Imported first, it binds None.
+    import torch.distributed.nn as _distributed_nn  # noqa: F401
     dist.init_process_group(backend=backend, init_method='env://',
                             timeout=datetime.timedelta(minutes=float(timeout_min)))
     return dist.get_rank(), dist.get_world_size(), local_rank, device
@@ -59,9 +63,19 @@ def barrier():
         dist.barrier()
 
 
-def destroy():
-    if is_dist():
-        dist.destroy_process_group()
+def destroy(wait_for_all=False):
+    """End the process group (a no-op without one). ``wait_for_all``: first a barrier, so that no rank tears its
+    connections down while another still uses them (only when every rank is known to get here: after an error
+    on one rank the others would wait for the collective timeout). Drop the DDP wrapper before: it holds the group,
+    whose threads would outlive ``destroy_process_group``; garbage is collected first in case a reference cycle
+    still holds one."""
+    if not is_dist():
+        return
+    import gc
+    gc.collect()
+    if wait_for_all:
+        dist.barrier()
+    dist.destroy_process_group()
 
 
 def broadcast_object(obj, src=0):
