@@ -237,6 +237,21 @@ def reproduce_command(ctx, spec):
                                f'{out}/{spec.name}_results.md'])
 
 
+def previous_zoo(zoo_dir, models):
+    """What the new ``expected.json`` keeps of the zoo it replaces: its numbers (``synthetic_val``, ``real_split``,
+    the data it trained on) under ``previous``, so docs/model_zoo.md shows them beside the new ones. A rebuild of
+    the same checkpoints (same sha256) keeps the old file's own ``previous``. None without an old zoo."""
+    old = read_json(os.path.join(zoo_dir, 'expected.json'))
+    if not old or not old.get('models'):
+        return None
+    if {n: m['sha256'] for n, m in old['models'].items()} == {n: m['sha256'] for n, m in models.items()}:
+        return old.get('previous')
+    return {'command': old.get('command'),
+            'models': {n: {'label': m['label'], 'data': m['provenance']['data'], 'steps': m['provenance']['steps'],
+                           'synthetic_val': m['synthetic_val'], 'real_split': m['real_split']}
+                       for n, m in old['models'].items()}}
+
+
 def build_zoo(args):
     """Check the three runs, then write the zoo into a staging folder, verify it, and move it into place."""
     from pdmssd.train.checkpoint import atomic_torch_save, load_checkpoint_file
@@ -264,6 +279,9 @@ def build_zoo(args):
         exp = {'written_by': 'benchmarks/model_zoo.py', 'command': build_command(args),
                'frame': f'tests/data/kitti/training/velodyne/{FRAME}.bin, camera field of view',
                'tolerances': {'score': SCORE_ATOL, 'box': BOX_ATOL}, 'models': models}
+        previous = previous_zoo(zoo, models)
+        if previous:
+            exp['previous'] = previous
         write_json(os.path.join(stage, 'expected.json'), exp)
         os.makedirs(zoo, exist_ok=True)
         for f in sorted(os.listdir(stage)):
@@ -320,16 +338,26 @@ def doc_lines(exp, zoo_dir):
               f'training seed {SEED}.', '',
           '## Synthetic val split', '', 'KITTI metric on the synthetic val frames (`final.json` of each run), '
           'moderate AP_R40 in %; strict IoU: Car 0.7, Pedestrian / Cyclist 0.5.', '']
+    prev = exp.get('previous', {}).get('models', {})
+    was = {n: f'{p["label"]}, previous zoo (generator v{p["data"]["generator_version"]}, {p["steps"]} steps)'
+           for n, p in prev.items()}
+    if prev:
+        L += ['The previous zoo\'s rows (its own `expected.json`, kept by the builder) are beside each model: its '
+              'synthetic val frames came from its own generator version, so only the real frames compare like '
+              'with like.', '']
     L += md_table(['model'] + [f'{h}' for h, _ in HEAD_KEYS],
-                  [[m['label']] + [fmt1(m['synthetic_val'].get(k)) for _, k in HEAD_KEYS] for m in models.values()])
+                  [[label] + [fmt1(m['synthetic_val'].get(k)) for _, k in HEAD_KEYS]
+                   for n, m0 in models.items()
+                   for label, m in [(m0['label'], m0)] + ([(was[n], prev[n])] if n in prev else [])])
     ceil = ', '.join(f'{c} {a["moderate_positives"]} (ceiling {a["ap_ceiling"]:.1f})'
                      for c, a in next(iter(models.values()))['real_split'].items())
     L += ['', '## Real KITTI frames', '', f'The real validation split (tests/data/kitti_real, never used to train or '
           f'choose anything; `real_split.json` of each run), camera field of view, moderate AP_R40 in %. Moderate '
           f'positives and the AP ceiling (n − 1)/40 they allow: {ceil}.', '']
     L += md_table(['model'] + [h for _, _, h in REAL_COLS],
-                  [[m['label']] + [fmt1(m['real_split'].get(c, {}).get(k)) for c, k, _ in REAL_COLS]
-                   for m in models.values()])
+                  [[label] + [fmt1(m['real_split'].get(c, {}).get(k)) for c, k, _ in REAL_COLS]
+                   for n, m0 in models.items()
+                   for label, m in [(m0['label'], m0)] + ([(was[n], prev[n])] if n in prev else [])])
     L += ['', '## Provenance and reproduction', '',
           'A different jobs × threads layout changes the float rounding and with it the training trajectory '
           '(by about as much as a seed does), so a re-run matches these numbers only on the same layout.', '']

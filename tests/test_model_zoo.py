@@ -2,7 +2,9 @@
 builder's refusals on fake work folders, and (slow) a zoo built from a real quick benchmark run, checked and
 documented. The committed zoo itself: tests/test_model_zoo_checkpoints.py.
 """
+import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -156,9 +158,16 @@ def test_zoo_built_from_a_quick_benchmark_run_checks_and_documents_itself(tmp_pa
                          text=True, timeout=600)
     assert acc.returncode == 0, acc.stdout[-2000:] + acc.stderr[-2000:]
     zoo, doc = tmp_path / 'zoo', tmp_path / 'model_zoo.md'
+    os.makedirs(zoo)
+    shutil.copy(os.path.join(REPO_ROOT, 'model_zoo', 'expected.json'), zoo / 'expected.json')   # the zoo replaced
+    shipped = json.load(open(zoo / 'expected.json'))
     argv = ['--quick', '--out', str(tmp_path / 'acc'), '--zoo-dir', str(zoo), '--doc', str(doc)]
     exp = model_zoo.main(argv)
     assert sorted(os.listdir(zoo)) == sorted(['expected.json'] + [n + e for n in NAMES for e in ('.pth', '.yaml')])
+    old = exp['previous']['models']['pdm_ssd_cpu']          # the replaced zoo's numbers are kept, and shown
+    assert old['real_split'] == shipped['models']['pdm_ssd_cpu']['real_split']
+    assert 'previous zoo (generator v' in doc.read_text()
+    assert model_zoo.main(argv)['previous'] == exp['previous']      # a rebuild keeps them, not itself
     model_zoo.main(argv[:3] + ['--zoo-dir', str(zoo), '--check'])
     text = doc.read_text()
     assert text.startswith('# Model zoo') and 'benchmarks/model_zoo.py --out' in text
