@@ -397,3 +397,39 @@ def test_overfit_frames_of_an_old_generator_are_regenerated(tmp_path, monkeypatc
     with pytest.raises(Regenerated):
         frames.make_frames(str(tmp_path), 2, 0)
     assert 'generator version 1' in capsys.readouterr().out
+
+
+def test_street_types_build_their_streets():
+    """Residential streets are narrow, lined with front-garden boundaries at the back of the sidewalk, and their
+    parked cars stand in the kerb's stalls (neighbours about one stall pitch apart); city streets have facades at
+    the back of the sidewalk; every road rises on average by the calibrated slope; an unknown type is refused."""
+    from pdmssd.datasets.synthetic.scene import ROAD_SLOPE, STALL_PITCH, STREETS
+    gaps, boundary, facade = [], 0, 0
+    for i in range(12):
+        sc = sample_scene(np.random.default_rng([11, i]), street='residential')
+        g = sc.ground
+        assert g.street == 'residential' and STREETS['residential'].road_half[0] <= g.road_half <= 4.0
+        kerb = {-1: [], 1: []}
+        for o in sc.objects:
+            s_c, u = (v[0] for v in g.road_coords(o.box[None, :2]))
+            if o.name is None and 1.5 >= o.box[5] >= 0.5 and abs(abs(u) - g.road_half - g.sidewalk) < 0.6:
+                boundary += 1
+            if o.name == 'Car' and abs(abs(u) - (g.road_half - o.box[4] / 2)) < 0.35:
+                kerb[int(np.sign(u))].append(s_c)
+        for side in kerb.values():
+            gaps += list(np.diff(np.sort(side)))
+    assert boundary >= 12
+    near = [d for d in gaps if d < 2 * STALL_PITCH[1]]
+    assert len(near) >= 5 and min(near) > STALL_PITCH[0] - 1.0          # neighbours: about one stall apart
+    for i in range(12):
+        sc = sample_scene(np.random.default_rng([12, i]), street='city')
+        g = sc.ground
+        for o in sc.objects:
+            u = g.road_coords(o.box[None, :2])[1][0]
+            facade += o.name is None and o.box[5] >= 3 and abs(u) - o.box[4] / 2 - g.road_half - g.sidewalk < 0.6
+    assert facade >= 12
+    from pdmssd.datasets.synthetic.scene import _sample_ground
+    slopes = [_sample_ground(np.random.default_rng([13, i]), 1.73, 'road').plane[0] for i in range(200)]
+    assert abs(np.mean(slopes) - ROAD_SLOPE) < 0.001
+    with pytest.raises(ValueError, match='street type'):
+        sample_scene(np.random.default_rng(0), street='motorway')

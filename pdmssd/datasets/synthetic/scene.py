@@ -7,10 +7,13 @@ LiDAR frame: road users (Car, Van, Truck, Pedestrian, Cyclist, Misc; label candi
 with signs, trees, bushes, street furniture). Objects stand on the ground and never overlap in bird's-eye view
 (oriented-rectangle separating-axis test with a margin).
 
-The street runs roughly along LiDAR +x (yaw within +-0.15 rad); the ego vehicle is in one of its lanes. The
-road users inside the camera's view follow KITTI's per-frame class counts (``KITTI_RATES``), spread uniformly
-along the street (a constant density of parked and moving vehicles) out to the labelled range; as many again
-stand on the rest of the street, out of the view, and distant traffic lies beyond the labelled range.
+The street runs roughly along LiDAR +x (yaw within +-0.15 rad) and rises ahead by the slope measured on the
+calibration frames (``ROAD_SLOPE``); the ego vehicle is in one of its lanes. It is one of three KITTI street types
+(``STREETS``: residential, city, road), which set its width, the buildings and front-garden boundaries along it
+and the share of parked vehicles; parked vehicles stand in rows of parallel stalls along the kerbs. The road users
+inside the camera's view follow KITTI's per-frame class counts (``KITTI_RATES``), spread uniformly along the street
+out to the labelled range; as many again stand on the rest of the street, out of the view, and distant traffic lies
+beyond the labelled range.
 """
 import math
 from dataclasses import dataclass, field
