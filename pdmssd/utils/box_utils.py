@@ -219,6 +219,17 @@ def mask_boxes_outside_range(boxes, limit_range, min_num_corners=1, use_center_t
     return inside.sum(axis=1) >= min_num_corners
 
 
+def mask_points_in_range(points, point_cloud_range, use_z=False):
+    """Bool (N,) mask of the points (N, 3+) inside ``point_cloud_range`` (x_min, y_min, z_min, x_max, y_max, z_max),
+    bounds inclusive: x and y, and z too with ``use_z``. numpy arrays or torch tensors (the same comparisons, also
+    when traced by ``torch.export``); the range is compared in its own dtype."""
+    r = point_cloud_range
+    keep = (points[:, 0] >= r[0]) & (points[:, 0] <= r[3]) & (points[:, 1] >= r[1]) & (points[:, 1] <= r[4])
+    if use_z:
+        keep = keep & (points[:, 2] >= r[2]) & (points[:, 2] <= r[5])
+    return keep
+
+
 def enlarge_box3d(boxes3d, extra_width=(0, 0, 0)):
     """Add ``extra_width`` (3,) to dx, dy, dz (centre kept). (N,7+) -> copy."""
     b = np.array(check_boxes(boxes3d, 'enlarge_box3d'), copy=True)

@@ -6,6 +6,7 @@ edge (the heading direction), and each prediction is labelled ``name score``.
 """
 import numpy as np
 
+from pdmssd.utils.box_utils import mask_points_in_range
 from pdmssd.vis.common import (GT_COLOR, as_numpy, box_corners_bev, class_color, clean_boxes, new_figure,
                                save_png, setup_bev_axes, to_uv)
 
@@ -19,9 +20,7 @@ def draw_points_bev(ax, points, pc_range=None, max_points=60000, color_by='heigh
         return
     points = points.reshape(-1, points.shape[-1])
     if pc_range is not None:
-        r = np.asarray(pc_range, dtype=np.float64)
-        inside = ((points[:, 0] >= r[0]) & (points[:, 0] <= r[3]) & (points[:, 1] >= r[1]) & (points[:, 1] <= r[4]))
-        points = points[inside]
+        points = points[mask_points_in_range(points, np.asarray(pc_range, dtype=np.float64))]
     if len(points) > max_points:       # thin evenly (not randomly) so the picture is reproducible
         points = points[np.linspace(0, len(points) - 1, max_points).astype(np.int64)]
     if color_by == 'intensity' and points.shape[1] > 3:

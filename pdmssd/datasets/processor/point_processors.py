@@ -72,10 +72,7 @@ class MaskPointsAndBoxesOutsideRange:
     def __call__(self, data_dict, rng=None):
         pts = data_dict['points']
         r = self.pc_range
-        keep = (pts[:, 0] >= r[0]) & (pts[:, 0] <= r[3]) & (pts[:, 1] >= r[1]) & (pts[:, 1] <= r[4])
-        if self.cfg['FILTER_Z']:
-            keep &= (pts[:, 2] >= r[2]) & (pts[:, 2] <= r[5])
-        data_dict['points'] = pts[keep]
+        data_dict['points'] = pts[box_utils.mask_points_in_range(pts, r, use_z=self.cfg['FILTER_Z'])]
         data_dict = handle_empty_points(data_dict, self.empty_frame_policy, r, 'mask_points_and_boxes_outside_range')
         if self.training and self.cfg['REMOVE_OUTSIDE_BOXES'] and data_dict.get('gt_boxes') is not None:
             boxes = data_dict['gt_boxes']
