@@ -7,16 +7,22 @@ Then, with only torch and the custom ops (no model code):
 
     import torch, pdmssd.ops
     run = torch._inductor.aoti_load_package('model.pt2')
-    boxes, scores, labels = run(points)     # points (N, 4) float32: x, y, z, intensity
+    boxes, scores, labels = run(points)     # points (N, 4) float32, contiguous, CPU: x, y, z, intensity
+
+The package checks its input (dtype, shape, strides, device) on every call and raises RuntimeError naming what
+differs; cast other clouds first (``points.float().contiguous()``, 4 columns).
 
 The graph holds the inference model as ``Detector.predict`` runs it (BatchNorm folded, ``fuse_for_inference``),
 batch 1, N dynamic, preceded by the point-cloud-range crop and followed by the descending-score order of
 ``predict``. The test-time ``sample_points`` step is *not* in the graph: it draws with numpy's per-frame generator
 (``TEST_SEED`` + crc32 of the frame id), which no traced torch op reproduces; give the package the sampled points
 (``sampled_points``), or export a config whose test-time NUM_POINTS is -1. ``--format ep`` writes a
-``torch.export.save`` ExportedProgram instead (``torch.export.load(path).module()(points)``).
+``torch.export.save`` ExportedProgram instead (``torch.export.load(path).module()(points)``). ``--out`` is written
+atomically (a temp file in its folder, renamed over it): a failed write leaves an existing file as it was.
 """
 import argparse
+import contextlib
+import io
 import os
 import warnings
 
@@ -24,6 +30,7 @@ import numpy as np
 import torch
 
 from pdmssd.utils import cli
+from pdmssd.utils.box_utils import mask_points_in_range
 
 __all__ = ['ExportableDetector', 'export_program', 'sampled_points', 'save_package', 'main']
 
@@ -46,13 +53,9 @@ class ExportableDetector(torch.nn.Module):
         self.score_thresh = score_thresh
 
     def forward(self, points):
-        r = self.pc_range
         points = points[torch.isfinite(points).all(dim=1)]          # predict drops such rows (with a warning)
-        if self.crop_z is not None:
-            keep = (points[:, 0] >= r[0]) & (points[:, 0] <= r[3]) & (points[:, 1] >= r[1]) & (points[:, 1] <= r[4])
-            if self.crop_z:
-                keep = keep & (points[:, 2] >= r[2]) & (points[:, 2] <= r[5])
-            points = points[keep]
+        if self.crop_z is not None:                                 # the data processor's own rule
+            points = points[mask_points_in_range(points, self.pc_range, use_z=self.crop_z)]
         # A frame with no point in range has no graph to run (predict returns 0 boxes): the package raises.
         torch._check(points.shape[0] >= 1, lambda: 'no point inside the point cloud range')
         pts = torch.cat([points.new_zeros(points.shape[0], 1), points], dim=1)
@@ -102,12 +105,59 @@ def export_program(det, example_points, min_points=2):
         return torch.export.export(module, (example_points,), dynamic_shapes=({0: n},), strict=False)
 
 
+# AOTInductor compiles a check of every input's dtype, sizes, strides and device into the package, but runs it only
+# where the environment variable AOTI_RUNTIME_CHECK_INPUTS is set; unchecked, 3 columns read past the tensor (a
+# segfault) and float64 / int32 / (1, N, 4) / 5 columns are read as float32 (N, 4): nonsense boxes. The package is
+# compiled with the check always on (its cost is a few comparisons per call).
+_CHECK_GATE = "env_var_value != nullptr && env_var_value[0] != '0'"
+
+
+@contextlib.contextmanager
+def _input_checks_always_on():
+    """While active, AOTInductor packages compile with their input checks switched on unconditionally; a torch
+    whose generated code no longer has that switch is an error (a package is never written unchecked)."""
+    from torch._inductor import codecache
+    original = codecache.AotCodeCompiler.__dict__['compile']     # a classmethod
+
+    def compile_with_checks(graph, wrapper_code, *args, **kwargs):
+        if _CHECK_GATE not in wrapper_code:
+            raise RuntimeError(f'export: the AOTInductor of torch {torch.__version__} has no input-check switch '
+                               f'({_CHECK_GATE!r}) to turn on; tools/export.py must be adapted to it')
+        return original.__func__(codecache.AotCodeCompiler, graph, wrapper_code.replace(_CHECK_GATE, 'true'),
+                                 *args, **kwargs)
+    codecache.AotCodeCompiler.compile = staticmethod(compile_with_checks)
+    try:
+        yield
+    finally:
+        codecache.AotCodeCompiler.compile = original
+
+
+def check_out_path(out):
+    """``--out`` must be a regular file or not exist yet (a device such as /dev/full, or a folder, would be
+    replaced by the rename): ValueError otherwise."""
+    if os.path.lexists(out) and not os.path.isfile(out):
+        raise ValueError(f'export.py: --out {out} exists and is not a regular file; give the path of a .pt2 file')
+
+
 def save_package(program, out, fmt='aoti'):
-    """Write ``program`` to ``out``: an AOTInductor package (``aoti``) or an ExportedProgram (``ep``)."""
+    """Write ``program`` to ``out``: an AOTInductor package (``aoti``, with its input checks on) or an
+    ExportedProgram (``ep``). Built in memory, then written atomically: when the write fails (a full disk), an
+    existing ``out`` is left as it was and an OSError names the file. Returns ``out``."""
+    from pdmssd.train.checkpoint import atomic_write
+    check_out_path(out)
+    buf = io.BytesIO()
     if fmt == 'ep':
-        torch.export.save(program, out)
-        return out
-    return torch._inductor.aoti_compile_and_package(program, package_path=out)
+        torch.export.save(program, buf)
+    else:
+        with _input_checks_always_on():
+            torch._inductor.aoti_compile_and_package(program, package_path=buf)
+    existed = os.path.isfile(out)
+    try:
+        atomic_write(out, lambda f: f.write(buf.getbuffer()))
+    except OSError as err:
+        raise OSError(f'export.py: could not write {out} ({err.strerror or err}); '
+                      + ('the file there is unchanged' if existed else 'nothing was written')) from None
+    return out
 
 
 def parse_args(argv=None):
@@ -134,6 +184,7 @@ def main(argv=None):
     from pdmssd.api import Detector
     if args.cfg_file is None and args.ckpt is None:
         raise ValueError('export.py: give --cfg_file, --ckpt, or both')
+    check_out_path(args.out)                        # before minutes of compiling
     torch.manual_seed(args.seed)
     with warnings.catch_warnings():
         if args.ckpt is None:

@@ -72,18 +72,17 @@ def _fsync_dir(path):
         os.close(fd)
 
 
-def atomic_torch_save(obj, path):
-    """``torch.save`` to ``path`` atomically: temp file in the same folder, fsync, ``os.replace``.
-
-    On any exception the temp file is removed and an existing ``path`` is left untouched.
-    """
+def atomic_write(path, write):
+    """Write a file atomically: ``write(f)`` into a temp file of the same folder (binary), fsync, ``os.replace``
+    over ``path``. On any exception the temp file is removed and an existing ``path`` is left untouched.
+    Returns the absolute path."""
     path = os.path.abspath(path)
     folder = os.path.dirname(path)
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=folder, prefix='.' + os.path.basename(path) + '.', suffix='.tmp')
     try:
         with os.fdopen(fd, 'wb') as f:
-            torch.save(obj, f)
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -93,6 +92,11 @@ def atomic_torch_save(obj, path):
         raise
     _fsync_dir(folder)
     return path
+
+
+def atomic_torch_save(obj, path):
+    """``torch.save`` to ``path`` atomically (:func:`atomic_write`)."""
+    return atomic_write(path, lambda f: torch.save(obj, f))
 
 
 UNSAFE_CKPT_ENV = 'PDMSSD_ALLOW_UNSAFE_CKPT'
