@@ -139,7 +139,8 @@ def test_signals_stop_the_benchmark_and_its_workers_cleanly_and_it_resumes(tmp_p
     wall, text = _stopped_invocation(out, tmp_path, 1, signal.SIGINT, True, (0,), 'training: world_size')
     segs = _segments(out, 0)
     assert segs[:1] == first and len(segs) == 2 and _segments(out, 1) == other
-    assert _logged(work, 0, f"auto-resume from {os.path.join(work, 'train', 'ia_ssd_cpu', 'ia_ssd_seed0', 'ckpt', first[0]['checkpoint'])}", 0)
+    ckpt = os.path.join(work, 'train', 'ia_ssd_cpu', 'ia_ssd_seed0', 'ckpt', first[0]['checkpoint'])
+    assert _logged(work, 0, f'auto-resume from {ckpt}', 0)
     _check_segment(out, 0, segs[1], 'SIGINT')
     assert segs[1]['it'] >= first[0]['it']
     invs = json.load(open(os.path.join(work, 'invocations.json')))
