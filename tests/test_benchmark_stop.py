@@ -145,3 +145,25 @@ def test_signals_stop_the_benchmark_and_its_workers_cleanly_and_it_resumes(tmp_p
     assert segs[1]['it'] >= first[0]['it']
     invs = json.load(open(os.path.join(work, 'invocations.json')))
     assert len(invs) == 2 and invs[0] == inv and wall - 15 < invs[1]['minutes'] * 60 <= wall
+
+
+@pytest.mark.slow
+@pytest.mark.subprocess
+def test_an_error_in_a_run_is_one_line_in_process_and_in_a_worker(tmp_path):
+    """A run folder held by another training (here: this test holds its lock): the benchmark names the holder in
+    one ``error:`` line, whether the run trains in the benchmark's process (--jobs 1) or in a worker (--jobs 2)."""
+    from pdmssd.train.runs import RunLock
+    out = str(tmp_path / 'acc')
+    lock = RunLock(os.path.join(out, 'quick_6f_4steps', 'train', 'ia_ssd_cpu', 'ia_ssd_seed0')).acquire()
+    try:
+        for jobs in (1, 2):
+            proc = subprocess.run([sys.executable, SCRIPT, '--quick', '--models', 'ia_ssd', '--seeds', '0', '--jobs',
+                                   str(jobs), '--out', out], capture_output=True, text=True, timeout=600,
+                                  env=dict(os.environ, OMP_NUM_THREADS='1'))
+            errors = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+            assert proc.returncode == 1 and 'Traceback' not in proc.stderr + proc.stdout, proc.stderr[-3000:]
+            assert errors[0].startswith('error: ') and f'in use by another training: pid {os.getpid()}' in errors[0]
+            assert errors[1:] == ([] if jobs == 1 else ['accuracy: run ia_ssd_seed0 failed (worker exit status 1); '
+                                                        'its error is printed above'])
+    finally:
+        lock.release()
