@@ -32,11 +32,8 @@ def test_data_dir():
 
 def load_tool(name):
     """Import ``tools/<name>.py`` as a module (the tools are scripts, not package modules)."""
-    import importlib.util
-    spec = importlib.util.spec_from_file_location(f'pdmssd_tool_{name}', os.path.join(REPO_ROOT, 'tools', f'{name}.py'))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    from pdmssd.utils.scripts import load_script
+    return load_script(os.path.join(REPO_ROOT, 'tools', f'{name}.py'))
 
 
 @pytest.fixture(scope='session')

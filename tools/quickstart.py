@@ -21,7 +21,6 @@ Stages (everything under ``--out_dir``):
 ``--smoke`` is the same pipeline on 6 frames with a smaller model and 2 epochs (about 1-2 minutes); the tests run it.
 """
 import argparse
-import importlib.util
 import json
 import math
 import os
@@ -81,14 +80,9 @@ def parse_args(argv=None):
 
 
 def load_tool(name, folder='tools'):
-    """Import ``<folder>/<name>.py`` of the repository as a module (the tools and benchmarks are scripts)."""
-    path = os.path.join(REPO, folder, f'{name}.py')
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f'quickstart needs {path}')
-    spec = importlib.util.spec_from_file_location(f'pdmssd_tool_{name}', path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    """``<folder>/<name>.py`` of the repository as a module (the tools and benchmarks are scripts)."""
+    from pdmssd.utils.scripts import load_script
+    return load_script(os.path.join(REPO, folder, f'{name}.py'))
 
 
 class Clock:
