@@ -40,3 +40,17 @@ def test_model_checks_run_on_cpu(tmp_path):
                       '--warmup', '0', '--big-batch', '2', '--amp-steps', '1', '--out', str(out)]) == 0
     text = out.read_text()
     assert 'ia_ssd_cpu inference  ok' in text and 'ia_ssd_cpu AMP train' in text and 'FAIL' not in text
+
+
+def test_the_three_full_size_models_are_timed_beside_the_papers_fps():
+    """Defaults: IA-SSD, PDM-SSD(A), PDM-SSD(J) at batch 1 and 16 on 16384 points; the batch-1 FPS is printed
+    beside the paper's (Table 8: 84 / 84 / 68 on an RTX 3090)."""
+    tool = load_tool('gpu_check')
+    assert tool.DEFAULT_CONFIGS == ['ia_ssd', 'pdm_ssd_aux', 'pdm_ssd']
+    assert tool.PAPER_FPS == {'ia_ssd': 84, 'pdm_ssd_aux': 84, 'pdm_ssd': 68}
+    row = tool.inference_row('pdm_ssd', 0.02, 0.16, 16)
+    assert row == ('pdm_ssd inference', 'ok', 'batch 1: 20.0 ms = 50.0 FPS (paper: 68 FPS on an RTX 3090); '
+                                              'batch 16: 100.0 frames/s')
+    assert 'paper' not in tool.inference_row('ia_ssd_cpu', 0.1, 0.2, 2)[2]
+    text = open(os.path.join(REPO_ROOT, 'tools', 'gpu_check.sh')).read()
+    assert 'tests/test_fake_cuda.py tests/test_cuda_emu.py' in text and 'tests/test_ops_cuda.py' in text

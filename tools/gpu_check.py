@@ -1,11 +1,12 @@
-"""Python half of tools/gpu_check.sh: model timings on the GPU, a few AMP training steps, one summary table.
+"""Python half of tools/gpu_check.sh: model timings on the GPU, an AMP training step per model, one summary table.
 
     python tools/gpu_check.py --summary-in build.tsv --out summary.txt      # what gpu_check.sh runs
     python tools/gpu_check.py --device cpu --configs ia_ssd_cpu --points 2048 --repeats 1 --no-amp   # CPU smoke
 
-Timings: the inference path (``fuse_for_inference``) at batch 1 (median latency with CUDA events, after warm-up)
-and at batch 8 (frames/s), on the synthetic frames of benchmarks/model_bench.py. AMP: ``torch.autocast`` (float16
-with a GradScaler on CUDA, bfloat16 on CPU) training steps of each config; the loss must stay finite.
+Timings: the inference path (``fuse_for_inference``) of the full-size IA-SSD, PDM-SSD(A) and PDM-SSD(J) on
+16384-point frames (the synthetic frames of benchmarks/model_bench.py), at batch 1 (median latency with CUDA
+events, after warm-up; printed as FPS beside the paper's) and at batch 16 (frames/s). AMP: ``torch.autocast``
+(float16 with a GradScaler on CUDA, bfloat16 on CPU) training steps of each config; the loss must stay finite.
 Without CUDA (and ``--device cuda``) it prints why and exits 0 with every GPU row marked SKIP.
 """
 import argparse
@@ -27,6 +28,8 @@ from pdmssd.models import load_data_to_device  # noqa: E402
 from pdmssd.models.model_utils.fuse import fuse_for_inference  # noqa: E402
 
 DEFAULT_CONFIGS = ['ia_ssd', 'pdm_ssd_aux', 'pdm_ssd']
+# PDM-SSD paper, Table 8: inference speed on one NVIDIA RTX 3090 (IA-SSD, PDM-SSD(A), PDM-SSD)
+PAPER_FPS = {'ia_ssd': 84, 'pdm_ssd_aux': 84, 'pdm_ssd': 68}
 
 
 def cuda_unavailable_reason():
@@ -101,6 +104,13 @@ def amp_steps(name, device, points, steps, batch_size=2):
     return all(math.isfinite(v) for v in losses), statistics.median(times), losses[-1]
 
 
+def inference_row(name, t1, tb, big_batch):
+    """Summary row of one model: batch-1 latency ``t1`` and batch-``big_batch`` time ``tb`` (seconds)."""
+    paper = f' (paper: {PAPER_FPS[name]} FPS on an RTX 3090)' if name in PAPER_FPS else ''
+    return (f'{name} inference', 'ok', f'batch 1: {t1 * 1e3:.1f} ms = {1 / t1:.1f} FPS{paper}; '
+                                       f'batch {big_batch}: {big_batch / tb:.1f} frames/s')
+
+
 def read_rows(path):
     """Rows 'check<TAB>status<TAB>detail' written by gpu_check.sh."""
     if not path or not os.path.exists(path):
@@ -122,8 +132,8 @@ def main(argv=None):
     ap.add_argument('--points', type=int, default=16384)
     ap.add_argument('--repeats', type=int, default=20)
     ap.add_argument('--warmup', type=int, default=5)
-    ap.add_argument('--big-batch', type=int, default=8)
-    ap.add_argument('--amp-steps', type=int, default=4)
+    ap.add_argument('--big-batch', type=int, default=16)
+    ap.add_argument('--amp-steps', type=int, default=1)
     ap.add_argument('--no-amp', action='store_true')
     ap.add_argument('--summary-in', default=None, help='rows of the shell half (build, op tests)')
     ap.add_argument('--out', default=None, help='also write the summary table here')
@@ -139,8 +149,7 @@ def main(argv=None):
             try:
                 t1 = time_inference(name, device, args.points, 1, args.repeats, args.warmup)
                 tb = time_inference(name, device, args.points, args.big_batch, max(3, args.repeats // 4), 2)
-                rows.append((f'{name} inference', 'ok', f'batch 1: {t1 * 1e3:.1f} ms ({1 / t1:.1f} FPS); batch '
-                             f'{args.big_batch}: {args.big_batch / tb:.1f} frames/s'))
+                rows.append(inference_row(name, t1, tb, args.big_batch))
             except Exception as err:  # noqa: BLE001 - the table reports every failure, then the script fails
                 rows.append((f'{name} inference', 'FAIL', f'{type(err).__name__}: {err}'[:200]))
             if args.no_amp:
@@ -148,8 +157,8 @@ def main(argv=None):
             try:
                 finite, dt, last = amp_steps(name, device, args.points, args.amp_steps)
                 rows.append((f'{name} AMP train', 'ok' if finite else 'FAIL',
-                             f'{args.amp_steps} steps, batch 2, {dt * 1e3:.0f} ms/step, last loss {last:.3f}'
-                             + ('' if finite else ' (non-finite loss)')))
+                             f'{args.amp_steps} step(s), batch 2, {dt * 1e3:.0f} ms/step (the first includes '
+                             f'warm-up), loss {last:.3f}' + ('' if finite else ' (non-finite loss)')))
             except Exception as err:  # noqa: BLE001
                 rows.append((f'{name} AMP train', 'FAIL', f'{type(err).__name__}: {err}'[:200]))
     dev = torch.cuda.get_device_name(0) if device.type == 'cuda' and not reason else str(device)

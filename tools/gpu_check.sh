@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
-# One-stop GPU check (fits in ~8 min on one H100): build the CUDA kernels, compare every op with the CPU kernels,
-# time the three models, run a few AMP training steps, print one summary table.
+# One-stop GPU check (under 8 min on one H100): build the CUDA kernels, compare every op with the CPU kernels, run
+# the GPU-readiness suites (models on fake CUDA tensors, the CUDA kernels emulated on the CPU; they need no GPU and
+# run alongside), time the full-size IA-SSD, PDM-SSD(A) and PDM-SSD(J) at batch 1 and 16 on 16384-point frames
+# (FPS beside the paper's), run one AMP training step per model, print one summary table.
 #
 #   tools/gpu_check.sh                        # python of ./.venv (or PDMSSD_PYTHON / python3), archs of the GPU
 #   PDMSSD_PYTHON=/path/venv/bin/python TORCH_CUDA_ARCH_LIST="9.0" tools/gpu_check.sh
@@ -45,11 +47,23 @@ ARCHS=${TORCH_CUDA_ARCH_LIST:-$("$PY" -c "import torch; print('%d.%d' % torch.cu
 QUICK=${GPU_CHECK_QUICK:-0}
 
 WORK=$(mktemp -d /tmp/pdmssd_gpu_check.XXXXXX)
-trap 'rm -rf "$WORK"' EXIT
+SUITES_PID=
+trap '[ -n "$SUITES_PID" ] && kill "$SUITES_PID" 2>/dev/null; rm -rf "$WORK"' EXIT
 ROWS="$WORK/rows.tsv"
 row() { printf '%s\t%s\t%s\n' "$1" "$2" "$3" >> "$ROWS"; }
-tar -C "$REPO" --exclude='*.so' --exclude='build' --exclude='*.egg-info' --exclude='__pycache__' \
-    -cf - setup.py csrc pdmssd tests benchmarks tools cfgs | tar -C "$WORK" -xf -
+copy_sources() {  # the sources only: no compiled objects of the working tree
+  mkdir -p "$1"
+  tar -C "$REPO" --exclude='*.so' --exclude='build' --exclude='*.egg-info' --exclude='__pycache__' \
+      -cf - setup.py csrc pdmssd tests benchmarks tools cfgs model_zoo | tar -C "$1" -xf -
+}
+copy_sources "$WORK"
+# The GPU-readiness suites run on the CPU from a copy of their own (the build below writes into $WORK meanwhile);
+# they import the ops without the compiled extension there and compare the emulated kernels with the torch ops.
+copy_sources "$WORK/suites"
+t_suites=$SECONDS
+(cd "$WORK/suites" && PYTHONPATH="$WORK/suites" exec timeout 300 "$PY" -m pytest -q -p no:cacheprovider \
+   tests/test_fake_cuda.py tests/test_cuda_emu.py -rs > "$WORK/suites.log" 2>&1) &
+SUITES_PID=$!
 
 say "python $PY; torch $("$PY" -c 'import torch; print(torch.__version__, "CUDA", torch.version.cuda, torch.cuda.get_device_name(0))')"
 say "building with FORCE_CUDA=1 TORCH_CUDA_ARCH_LIST=\"$ARCHS\" in $WORK (CUDA_HOME=${CUDA_HOME:-torch default})"
@@ -80,7 +94,18 @@ else
   row "op equality CUDA vs CPU" "ok" "$summary ($((SECONDS - t0)) s)"
 fi
 
-if [ "$QUICK" = 1 ]; then EXTRA=(--repeats 5 --warmup 2 --amp-steps 2); else EXTRA=(); fi
+wait "$SUITES_PID"
+SUITES_PID=
+tail -n 5 "$WORK/suites.log"
+summary=$(grep -E '[0-9]+ (passed|failed|skipped|error)' "$WORK/suites.log" | tail -n 1)
+if grep -qE '[0-9]+ (failed|error)' <<<"$summary" || ! grep -q 'passed' <<<"$summary"; then
+  tail -n 40 "$WORK/suites.log"
+  row "fake CUDA + emulated kernels (CPU)" "FAIL" "${summary:-no result} ($((SECONDS - t_suites)) s)"
+else
+  row "fake CUDA + emulated kernels (CPU)" "ok" "$summary ($((SECONDS - t_suites)) s)"
+fi
+
+if [ "$QUICK" = 1 ]; then EXTRA=(--repeats 5 --warmup 2); else EXTRA=(); fi
 timeout 150 "$PY" tools/gpu_check.py --summary-in "$ROWS" --out "$WORK/summary.txt" "${EXTRA[@]}"
 status=$?
 [ -f "$WORK/summary.txt" ] && cp "$WORK/summary.txt" "${GPU_CHECK_OUT:-/tmp/gpu_check_summary.txt}"

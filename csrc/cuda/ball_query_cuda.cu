@@ -4,6 +4,7 @@
 #include <c10/cuda/CUDAStream.h>
 #include <c10/cuda/CUDAGuard.h>
 
+#include "launch.h"
 #include "ops.h"
 
 namespace {
@@ -42,7 +43,7 @@ std::tuple<at::Tensor, at::Tensor> ball_query_cuda(double r2, int64_t nsample, c
   const int64_t blocks = (B * M + threads - 1) / threads;
   auto stream = c10::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES(xyz.scalar_type(), "ball_query_cuda", [&] {
-    ball_query_kernel<scalar_t><<<blocks, threads, 0, stream>>>(
+    PDMSSD_LAUNCH(ball_query_kernel<scalar_t>, blocks, threads, stream)(
         xyz.data_ptr<scalar_t>(), new_xyz.data_ptr<scalar_t>(), B, N, M, scalar_t(r2), nsample,
         idx.data_ptr<int64_t>(), cnt.data_ptr<int64_t>());
   });

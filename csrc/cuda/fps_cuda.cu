@@ -5,6 +5,7 @@
 #include <c10/cuda/CUDAStream.h>
 #include <c10/cuda/CUDAGuard.h>
 
+#include "launch.h"
 #include "ops.h"
 
 namespace {
@@ -73,8 +74,8 @@ at::Tensor fps_cuda(const at::Tensor& xyz, int64_t npoint) {
   auto mind = at::empty({B, N}, xyz.options());
   auto stream = c10::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES(xyz.scalar_type(), "fps_cuda", [&] {
-    fps_kernel<scalar_t><<<B, kThreads, 0, stream>>>(xyz.data_ptr<scalar_t>(), mind.data_ptr<scalar_t>(), N,
-                                                      npoint, out.data_ptr<int64_t>());
+    PDMSSD_LAUNCH(fps_kernel<scalar_t>, B, kThreads, stream)(xyz.data_ptr<scalar_t>(), mind.data_ptr<scalar_t>(),
+                                                             N, npoint, out.data_ptr<int64_t>());
   });
   C10_CUDA_KERNEL_LAUNCH_CHECK();
   return out;

@@ -5,6 +5,7 @@
 #include <c10/cuda/CUDAStream.h>
 #include <c10/cuda/CUDAGuard.h>
 
+#include "launch.h"
 #include "ops.h"
 
 namespace {
@@ -39,9 +40,8 @@ at::Tensor gather_forward_cuda(const at::Tensor& features, const at::Tensor& idx
   const int64_t blocks = (B * C * L + threads - 1) / threads;
   auto stream = c10::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, features.scalar_type(), "gather_forward_cuda", [&] {
-    gather_fwd_kernel<scalar_t><<<blocks, threads, 0, stream>>>(features.data_ptr<scalar_t>(),
-                                                                 idx.data_ptr<int64_t>(), B, C, N, L,
-                                                                 out.data_ptr<scalar_t>());
+    PDMSSD_LAUNCH(gather_fwd_kernel<scalar_t>, blocks, threads, stream)(
+        features.data_ptr<scalar_t>(), idx.data_ptr<int64_t>(), B, C, N, L, out.data_ptr<scalar_t>());
   });
   C10_CUDA_KERNEL_LAUNCH_CHECK();
   return out;
@@ -57,9 +57,8 @@ at::Tensor gather_backward_cuda(const at::Tensor& grad_out, const at::Tensor& id
   const int64_t blocks = (B * C * L + threads - 1) / threads;
   auto stream = c10::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, grad_out.scalar_type(), "gather_backward_cuda", [&] {
-    gather_bwd_kernel<scalar_t><<<blocks, threads, 0, stream>>>(grad_out.data_ptr<scalar_t>(),
-                                                                 idx.data_ptr<int64_t>(), B, C, n, L,
-                                                                 grad.data_ptr<scalar_t>());
+    PDMSSD_LAUNCH(gather_bwd_kernel<scalar_t>, blocks, threads, stream)(
+        grad_out.data_ptr<scalar_t>(), idx.data_ptr<int64_t>(), B, C, n, L, grad.data_ptr<scalar_t>());
   });
   C10_CUDA_KERNEL_LAUNCH_CHECK();
   return grad;

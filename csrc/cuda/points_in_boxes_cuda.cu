@@ -4,6 +4,7 @@
 #include <c10/cuda/CUDAStream.h>
 #include <c10/cuda/CUDAGuard.h>
 
+#include "launch.h"
 #include "ops.h"
 
 namespace {
@@ -42,7 +43,7 @@ at::Tensor points_in_boxes_cuda(const at::Tensor& points, const at::Tensor& para
   const int64_t blocks = (B * N + threads - 1) / threads;
   auto stream = c10::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES(points.scalar_type(), "points_in_boxes_cuda", [&] {
-    points_in_boxes_kernel<scalar_t><<<blocks, threads, 0, stream>>>(
+    PDMSSD_LAUNCH(points_in_boxes_kernel<scalar_t>, blocks, threads, stream)(
         points.data_ptr<scalar_t>(), params.data_ptr<scalar_t>(), B, N, M, out.data_ptr<int64_t>());
   });
   C10_CUDA_KERNEL_LAUNCH_CHECK();

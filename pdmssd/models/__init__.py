@@ -7,10 +7,12 @@ import numpy as np
 import torch
 
 from pdmssd.models import backbones, necks, heads, detectors, model_utils  # noqa: F401  (registration)
+from pdmssd.models.model_utils.host import point_layout
 from pdmssd.registry import DETECTORS
 
 # Keys that stay numpy / python objects (strings, calibration objects, metadata).
-_KEEP_ON_HOST = ('frame_id', 'metadata', 'calib', 'image_shape', 'db_flag', 'batch_size', 'use_lead_xyz')
+_KEEP_ON_HOST = ('frame_id', 'metadata', 'calib', 'image_shape', 'db_flag', 'batch_size', 'use_lead_xyz',
+                 'point_layout')
 
 
 def build_detector(model_cfg, num_class, dataset=None, **info):
@@ -27,8 +29,17 @@ def build_detector(model_cfg, num_class, dataset=None, **info):
 
 def load_data_to_device(batch_dict, device='cpu'):
     """In place: numpy arrays (except the host-side keys) -> tensors on ``device`` (float arrays as float32, integer
-    arrays as int64); tensors are moved. Returns the batch_dict."""
+    arrays as int64); tensors are moved. Returns the batch_dict.
+
+    ``points`` still on the host (numpy or a CPU tensor) are checked here, where reading them costs nothing: frame
+    indices in [0, batch_size) and finite values, else a ValueError naming the frame. Their layout (points per frame)
+    goes to ``batch_dict['point_layout']`` (:class:`pdmssd.models.model_utils.host.PointLayout`), so the model
+    never reads it back from the device."""
     device = torch.device(device)
+    pts = batch_dict.get('points', None)
+    on_host = isinstance(pts, np.ndarray) or (isinstance(pts, torch.Tensor) and pts.device.type == 'cpu')
+    if on_host and pts.ndim == 2 and pts.shape[1] >= 4 and 'batch_size' in batch_dict:  # (else the model says why)
+        batch_dict['point_layout'] = point_layout(pts, batch_dict['batch_size'], batch_dict.get('frame_id', None))
     for key, val in batch_dict.items():
         if key in _KEEP_ON_HOST:
             continue

@@ -16,6 +16,10 @@ logger = logging.getLogger('pdmssd')
 
 _VALID = ('auto', 'ext', 'torch')
 
+# The ops with a CUDA kernel in csrc/cuda: a CUDA build of the extension lists exactly these in cuda_ops(). The
+# others (topk_indices, the IoU ops, nms_bev: small or host-bound work) run torch ops on the GPU by design.
+CUDA_KERNELS = ('furthest_point_sample', 'ball_query', 'grouping_operation', 'gather_operation', 'points_in_boxes')
+
 
 class _State:
     ext = None            # the loaded extension module, or None
@@ -26,6 +30,16 @@ class _State:
 
 
 state = _State()
+
+
+def check_cuda_kernels(ext):
+    """Warn (at import) when a CUDA build of the extension lacks kernels of CUDA_KERNELS, e.g. built from other
+    sources: those ops would use the pure-torch ops on CUDA tensors. Returns the missing op names."""
+    missing = sorted(set(CUDA_KERNELS) - set(ext.cuda_ops())) if ext.has_cuda() else []
+    if missing:
+        logger.warning('pdmssd.ops: the CUDA build of the extension has no kernel for %s; CUDA tensors use the '
+                       'pure-torch ops there (rebuild with `pip install -e .`)', ', '.join(missing))
+    return missing
 
 
 def _load():
@@ -43,6 +57,7 @@ def _load():
         state.backend = 'ext'
         cuda = 'CUDA kernels for ' + state.ext.cuda_arch_list() if state.ext.has_cuda() else 'no CUDA kernels'
         logger.info('pdmssd.ops backend: ext (compiled C++ CPU kernels, %s)', cuda)
+        check_cuda_kernels(state.ext)
     elif requested == 'ext':
         raise ImportError('PDMSSD_OPS_BACKEND=ext but the compiled extension pdmssd.ops._ext could not be '
                           f'loaded ({state.ext_error}); rebuild with `pip install -e .`')
@@ -128,8 +143,11 @@ def use_ext(op, tensor):
                                  'the pure-torch ops on the GPU (slower). Rebuild with FORCE_CUDA=1 and '
                                  'TORCH_CUDA_ARCH_LIST set for your GPU.')
             return False
-        if op not in ext.cuda_ops():  # by design (small ops): torch on the GPU is the implementation
-            if _first_time('info:' + op):
+        if op not in ext.cuda_ops():
+            if op in CUDA_KERNELS:   # the build lacks a kernel it should have: never a silent fallback
+                _warn_once('missing:' + op, f'pdmssd.ops.{op}: the extension was built without its CUDA kernel; '
+                                            'CUDA tensors use the pure-torch op (slower). Rebuild with `pip install -e .`')
+            elif _first_time('info:' + op):   # by design (small ops): torch on the GPU is the implementation
                 logger.info('pdmssd.ops.%s: no CUDA kernel by design, using the torch op on the GPU', op)
             return False
         dev = str(tensor.device)

@@ -22,10 +22,12 @@ frame gives the same output alone or in a ragged batch (tested).
 Padding policy of every sampling stage (npoint > available points): the sampler's result over all points followed by
 cyclic repeats, the rule of ``pdmssd.ops.furthest_point_sample`` / ``topk_indices``, identical on every backend.
 """
+import numpy as np
 import torch
 import torch.nn as nn
 
 from pdmssd.config import REQUIRED, ConfigError, Key, resolve_keys
+from pdmssd.models.model_utils.host import point_layout, values_known
 from pdmssd.models.backbones.sa_layer import SAMPLE_METHODS, SAModuleMSG
 from pdmssd.models.backbones.vote_layer import VoteLayer
 from pdmssd.registry import BACKBONES
@@ -204,7 +206,6 @@ class IASSD_Backbone(nn.Module):
         and n_valid (B,) real point counts when frames were padded (None when all frames have the same count)."""
         points = batch_dict['points']
         B = int(batch_dict['batch_size'])
-        frame_ids = batch_dict.get('frame_id', None)
         if not isinstance(points, torch.Tensor):
             raise ValueError(f"IASSD_Backbone: batch_dict['points'] is a {type(points).__name__}, not a tensor; call "
                              'pdmssd.models.load_data_to_device(batch_dict, device) before the model')
@@ -224,35 +225,39 @@ class IASSD_Backbone(nn.Module):
             xyz = per[..., :3].contiguous()
             feats = per[..., 3:].transpose(1, 2).contiguous() if self.in_feature_channels > 0 else None
             return xyz, feats, valid, None
-        bidx = points[:, 0].long()
-        if points.shape[0] and (int(bidx.min()) < 0 or int(bidx.max()) >= B):
-            raise ValueError(f'IASSD_Backbone: frame indices in points[:, 0] span [{int(bidx.min())}, '
-                             f'{int(bidx.max())}] but batch_size is {B}')
-        bad = ~torch.isfinite(points[:, 1:4 + self.in_feature_channels]).all(dim=1)
-        if bool(bad.any()):
-            b = int(bidx[bad][0])
-            name = str(frame_ids[b]) if frame_ids is not None else str(b)
-            raise ValueError(f'IASSD_Backbone: frame {name!r} (batch index {b}) has {int(bad.sum())} points with '
-                             f'NaN/Inf coordinates or features')
         data = points[:, 1:4 + self.in_feature_channels]
-        counts = torch.bincount(bidx, minlength=B)
-        sorted_ok = points.shape[0] == 0 or bool((bidx[1:] >= bidx[:-1]).all())
+        layout = self._layout(batch_dict, points[:, :4 + self.in_feature_channels], B)
+        counts = layout.counts
         n_valid = None
-        if sorted_ok and B > 0 and bool((counts == counts[0]).all()) and int(counts[0]) > 0:
+        if layout.frames_sorted and B > 0 and counts.min() == counts.max() > 0:
             per = data.view(B, int(counts[0]), -1)
             valid = torch.ones(B, dtype=torch.bool, device=points.device)
         else:
-            n_valid = torch.clamp(counts, min=1)
-            n_max = max(int(counts.max()) if B else 0, 1)
+            n_valid = np.maximum(counts, 1)   # host values: the samplers' padding rule reads them
+            n_max = int(n_valid.max()) if B else 1
             per = data.new_zeros((B, n_max, data.shape[1]))
+            bidx = points[:, 0].long()
             for b in range(B):
-                rows = data[bidx == b]
-                if rows.shape[0]:
-                    per[b] = rows[torch.arange(n_max, device=rows.device) % rows.shape[0]]
-            valid = counts > 0
+                if counts[b]:
+                    rows = data[bidx == b]
+                    per[b] = rows[torch.arange(n_max, device=rows.device) % int(counts[b])]
+            valid = torch.tensor((counts > 0).tolist(), dtype=torch.bool, device=points.device)
         xyz = per[..., :3].contiguous()
         feats = per[..., 3:].transpose(1, 2).contiguous() if self.in_feature_channels > 0 else None
         return xyz, feats, valid, n_valid
+
+    @staticmethod
+    def _layout(batch_dict, points, B):
+        """The :class:`PointLayout` of ``points``: the one ``load_data_to_device`` read on the host, or else read here
+        from the tensor (one copy to the host; impossible for fake tensors)."""
+        layout = batch_dict.get('point_layout', None)
+        if layout is not None and layout.rows == points.shape[0] and len(layout.counts) == B:
+            return layout
+        if not values_known(points):
+            raise ValueError("IASSD_Backbone: batch_dict['points'] has no values to read (a fake or traced tensor) "
+                             "and no matching batch_dict['point_layout']; prepare the batch with "
+                             'pdmssd.models.load_data_to_device, which reads the layout on the host')
+        return point_layout(points, B, batch_dict.get('frame_id', None), where='IASSD_Backbone')
 
     # ------------------------------------------------------------------------------------------- stages
     def _run_sa(self, k, batch_dict, centers=None):

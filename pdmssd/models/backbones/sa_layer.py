@@ -11,6 +11,7 @@ import torch.nn.functional as F
 
 from pdmssd import ops
 from pdmssd.models.model_utils import pointwise
+from pdmssd.models.model_utils.host import may_be_true
 
 SAMPLE_METHODS = ('D-FPS', 'ctr_aware')
 
@@ -79,7 +80,7 @@ class SAModuleMSG(nn.Module):
     def sample(self, xyz, cls_logits=None, n_valid=None):
         """Query-centre indices (B, npoint) into the source points.
 
-        ``n_valid`` (B,) long: real points per frame when the frames were padded to a common N by cyclic repetition
+        ``n_valid`` (B,) int numpy array (host values): real points per frame when the frames were padded to a common N by cyclic repetition
         of their own points. D-FPS over such a padded frame picks its real points first (a repeat ties with its
         original, which has the lower index), so only the entries past n_valid differ from an unpadded run; they are
         reset to the cyclic rule (entry j repeats entry j % n_valid), which makes the result batch-independent."""
@@ -89,10 +90,10 @@ class SAModuleMSG(nn.Module):
         if self.sample_method == 'D-FPS':
             idx = ops.furthest_point_sample(xyz.detach().contiguous(), self.npoint)
             if n_valid is not None:
-                short = (n_valid < self.npoint).nonzero().flatten().tolist()
                 j = torch.arange(self.npoint, device=idx.device)
-                for b in short:
-                    idx[b] = idx[b, j % max(int(n_valid[b]), 1)]
+                for b, n in enumerate(n_valid.tolist()):
+                    if n < self.npoint:
+                        idx[b] = idx[b, j % max(n, 1)]
             return idx
         if cls_logits is None:
             raise ValueError("SAModuleMSG: 'ctr_aware' sampling needs the class logits of the source points; the "
@@ -143,7 +144,7 @@ class SAModuleMSG(nn.Module):
             # An empty ball (never the case in the reference config) gives zero input, not point 0's data. The
             # mask is applied only when needed: multiplying by 1 changes no bit, but costs a pass forward and back.
             empty = count == 0
-            if bool(empty.any()):
+            if may_be_true(empty):
                 grouped = grouped * (~empty)[:, None, :, None].to(grouped.dtype)
             scales.append(mlp(grouped).max(dim=-1)[0])
         return torch.cat(scales, dim=1)
@@ -173,9 +174,9 @@ class SAModuleMSG(nn.Module):
             pre = F.linear(rel, w_xyz, layer.bias)
         else:
             pre = torch.addmm(point_part.index_select(0, idx), rel, w_xyz.t())
-        # An empty ball sees zero input (see _group_channels_first). The test only skips a no-op where; a traced
-        # graph (export) cannot branch on it and always applies the where.
-        if torch.compiler.is_exporting() or bool(empty.any()):
+        # An empty ball sees zero input (see _group_channels_first). The test only skips a no-op where; without
+        # values to test (a traced graph, fake tensors) the where is always applied.
+        if may_be_true(empty):
             fill = layer.bias if layer.bias is not None else pre.new_zeros(pre.shape[1])
             pre = torch.where(empty.view(L, 1, 1), fill.to(pre.dtype), pre.view(L, K, -1)).view(-1, pre.shape[1])
         return pre

@@ -19,6 +19,7 @@ import torch.nn.functional as F
 
 from pdmssd.config import ConfigError, Key
 from pdmssd.models.heads.ia_ssd_head import IASSD_Head
+from pdmssd.models.model_utils.host import may_be_true
 from pdmssd.models.necks.heatmap_branch import heatmap_peaks
 from pdmssd.models.necks.pdm_neck import PDM_MODES
 from pdmssd.models.model_utils.pointwise import mlp_rows
@@ -122,8 +123,8 @@ class PDM_HybridHead(IASSD_Head):
             pseudo = torch.cat([xy, z[..., None]], dim=-1).to(votes.dtype)
             # a frame without any covered cell (no F4 point in range) repeats its votes
             empty = ~eligible.any(dim=1)
-            # (a select, not a masked write, and always taken when exported: a traced graph cannot branch on values)
-            if torch.compiler.is_exporting() or bool(empty.any()):
+            # (a select, not a masked write, and always taken without values to test: export, fake tensors)
+            if may_be_true(empty):
                 j = torch.arange(pseudo.shape[1], device=votes.device) % votes.shape[1]
                 pseudo = torch.where(empty[:, None, None], votes.detach()[:, j], pseudo)
         batch_dict['pdm_pseudo_centers'] = pseudo

@@ -15,6 +15,7 @@ import torch.nn.functional as F
 from pdmssd.config import Key, resolve_keys
 from pdmssd.models.model_utils import losses as L
 from pdmssd.models.model_utils.box_coder import BOX_CODERS, MEAN_SIZE_KITTI
+from pdmssd.models.model_utils.host import host_item, may_be_true, values_known
 from pdmssd.models.model_utils.pointwise import mlp_rows
 from pdmssd.models.model_utils.target_assigner import assign_points_to_boxes
 from pdmssd.registry import HEADS
@@ -63,11 +64,6 @@ LOSS_CONFIG_KEYS = {
                               "predicted class (reference, the published recipe), 'gt' = the GT class (as the "
                               "regression targets)", choices=['gt', 'predicted']),
 }
-
-
-def _f(x):
-    """Loss value as a python float for the tb_dict (no autograd warning)."""
-    return float(x.detach()) if isinstance(x, torch.Tensor) else float(x)
 
 
 def fc_branch(in_channels, widths, out_channels):
@@ -162,7 +158,7 @@ class IASSD_Head(nn.Module):
         if gt_boxes.dim() != 3 or gt_boxes.shape[-1] != 8:
             raise ValueError(f"IASSD_Head: batch_dict['gt_boxes'] must be (B, M, 8) = box + 1-based class id, "
                              f'got {tuple(gt_boxes.shape)}')
-        if gt_boxes.shape[1] and int(gt_boxes[..., 7].max()) > self.num_class:
+        if gt_boxes.shape[1] and values_known(gt_boxes) and int(gt_boxes[..., 7].max()) > self.num_class:
             raise ValueError(f'IASSD_Head: gt_boxes hold class id {int(gt_boxes[..., 7].max())} but the model has '
                              f'{self.num_class} classes (frames {batch_dict.get("frame_id")})')
         gt_boxes = gt_boxes.to(batch_dict['centers_xyz'].dtype)
@@ -171,7 +167,7 @@ class IASSD_Head(nn.Module):
         out = {}
         vt = assign_points_to_boxes(batch_dict['vote_seeds'], gt_boxes, extend_width=tc.VOTE_EXTRA_WIDTH,
                                     frame_valid=valid)
-        out['gt_class_counts'] = [int(((gt_boxes[..., 7] == c)).sum()) for c in range(1, self.num_class + 1)]
+        out['gt_class_counts'] = [host_item((gt_boxes[..., 7] == c).sum()) for c in range(1, self.num_class + 1)]
         out['vote_cls_labels'] = vt['point_cls_labels']
         out['vote_center_targets'] = vt['gt_of_points'][..., :3]
         out.update(self.assign_center_targets(batch_dict['centers_xyz'], gt_boxes, valid))
@@ -207,19 +203,20 @@ class IASSD_Head(nn.Module):
         for fn in terms:
             term, tb_dict = fn(tb_dict)
             loss = loss + term
-        tb_dict['loss_point'] = _f(loss)
-        tb_dict['loss'] = _f(loss)
+        tb_dict['loss_point'] = host_item(loss)
+        tb_dict['loss'] = host_item(loss)
         return loss, tb_dict
 
     def _cls_loss(self, logits, labels, centerness=None):
         """IA-SSD classification loss of (N, C) logits against (N,) labels (-1 ignored, 0 background, else class id):
         weighted sigmoid BCE of the one-hot (x ``centerness`` (N,) if given) targets, summed / max(P, 1).
-        Returns (loss, number of positives P)."""
+        Returns (loss, number of positives P as a python number for the tb_dict)."""
         pos = labels > 0
-        n_pos = int(pos.sum())
-        w = (labels >= 0).float() / max(n_pos, 1)
+        n_pos = pos.sum()
+        # a tensor divisor (no host read): float32 / float32(P), the same division as by the int max(P, 1)
+        w = (labels >= 0).float() / n_pos.clamp(min=1)
         targets = L.soft_class_targets(labels, self.num_class, centerness)
-        return L.weighted_sigmoid_bce(logits, targets, w), n_pos
+        return L.weighted_sigmoid_bce(logits, targets, w), host_item(n_pos)
 
     def _center_labels(self):
         """(B*Nc,) centre class labels and their positive mask."""
@@ -230,10 +227,10 @@ class IASSD_Head(nn.Module):
         r = self.forward_ret_dict
         labels = r['vote_cls_labels'].reshape(-1)
         loss = L.vote_loss(r['vote_seeds'].detach().reshape(-1, 3), r['vote_offsets'].reshape(-1, 3),
-                           r['vote_center_targets'].reshape(-1, 3), labels)
+                           r['vote_center_targets'].reshape(-1, 3), labels, self.num_class)
         loss = loss * self.model_cfg.LOSS_CONFIG.LOSS_WEIGHTS.vote_weight
-        tb_dict['loss_vote'] = _f(loss)
-        tb_dict['num_pos_vote'] = int((labels > 0).sum())
+        tb_dict['loss_vote'] = host_item(loss)
+        tb_dict['num_pos_vote'] = host_item((labels > 0).sum())
         return loss, tb_dict
 
     def get_sa_ins_loss(self, tb_dict):
@@ -248,11 +245,11 @@ class IASSD_Head(nn.Module):
             soft = r['sa_centerness'][k].reshape(-1) if lc.CENTERNESS_REGULARIZATION_SA else None
             lk, n_pos = self._cls_loss(preds.reshape(-1, self.num_class), r['sa_cls_labels'][k].reshape(-1), soft)
             lk = lk * (weights[k] if k < len(weights) else 0.0)
-            tb_dict[f'loss_sa_layer{k}'] = _f(lk)
+            tb_dict[f'loss_sa_layer{k}'] = host_item(lk)
             tb_dict[f'num_pos_sa_layer{k}'] = n_pos
             total, n_layers = total + lk, n_layers + 1
         loss = total / max(n_layers, 1) if n_layers else L.zero_with_graph(r['center_cls_preds'])
-        tb_dict['loss_sa'] = _f(loss)
+        tb_dict['loss_sa'] = host_item(loss)
         return loss, tb_dict
 
     def get_center_cls_loss(self, tb_dict):
@@ -262,18 +259,19 @@ class IASSD_Head(nn.Module):
         soft = r['center_centerness'].reshape(-1) if lc.CENTERNESS_REGULARIZATION else None
         loss, n_pos = self._cls_loss(r['center_cls_preds'], labels, soft)
         loss = loss * lc.LOSS_WEIGHTS.point_cls_weight
-        tb_dict['loss_cls'] = _f(loss)
+        tb_dict['loss_cls'] = host_item(loss)
         tb_dict['num_pos_center'] = n_pos
         for c in range(1, self.num_class + 1):
-            tb_dict[f'num_pos_center_cls{c}'] = int((labels == c).sum())
+            tb_dict[f'num_pos_center_cls{c}'] = host_item((labels == c).sum())
         self._watch_positives(tb_dict, r['gt_class_counts'])
         return loss, tb_dict
 
     def _watch_positives(self, tb_dict, gt_counts):
-        """Count consecutive iterations in which a class had GT boxes but no positive centre; warn at the limit."""
+        """Count consecutive iterations in which a class had GT boxes but no positive centre; warn at the limit.
+        (Nothing to count without values: fake tensors give NaN counts.)"""
         limit = self.model_cfg.WARN_NO_POSITIVE_ITERS
         for c in range(self.num_class):
-            if gt_counts[c] == 0:
+            if gt_counts[c] == 0 or gt_counts[c] != gt_counts[c]:
                 continue
             if tb_dict[f'num_pos_center_cls{c + 1}'] > 0:
                 self._no_pos_iters[c] = 0
@@ -289,8 +287,11 @@ class IASSD_Head(nn.Module):
         lc = self.model_cfg.LOSS_CONFIG
         lw = lc.LOSS_WEIGHTS
         _, pos = self._center_labels()
-        n_pos = int(pos.sum())
-        inv = 1.0 / max(n_pos, 1)
+        n_pos = pos.sum()
+        # 1 / max(P, 1) without a host read: in float64, then rounded to float32, as the python float it replaces
+        # was when it multiplied a float32 tensor
+        inv64 = 1.0 / n_pos.clamp(min=1).double()
+        inv = inv64.float()
         box_labels = r['center_box_labels'].reshape(-1, 8)
         reg, bin_logits, bin_res = self.box_coder.split_code(r['center_box_preds'])
         cw = reg.new_tensor(lw.code_weights)
@@ -301,22 +302,22 @@ class IASSD_Head(nn.Module):
         if lc.REFERENCE_RES_LOSS:
             # Reference: mean over every centre (non-positives have bin 0 / residual 0 labels) x sum of w+.
             res_sel = torch.gather(bin_res, 1, bin_t[:, None])[:, 0]
-            loss_res = L.smooth_l1(res_sel - box_labels[:, 7], 1.0).mean() * (n_pos * inv)
+            loss_res = L.smooth_l1(res_sel - box_labels[:, 7], 1.0).mean() * (n_pos * inv64).float()
         else:
             res_sel = torch.gather(bin_res[pos], 1, bin_t[pos][:, None])[:, 0]
             loss_res = L.smooth_l1(res_sel - box_labels[pos, 7], 1.0).sum() * inv
         loss = (loss_xyzwhl + loss_res + lw.dir_weight * loss_bin) * lw.point_box_weight
-        if n_pos == 0:
-            loss = loss + L.zero_with_graph(r['center_box_preds'])  # keep the graph connected on an empty batch
-        tb_dict.update({'loss_box': _f(loss), 'loss_box_xyzwhl': _f(loss_xyzwhl),
-                        'loss_box_bin': _f(loss_bin), 'loss_box_res': _f(loss_res)})
+        if may_be_true(n_pos == 0):   # keep the graph connected on an empty batch (adding +0.0 changes nothing)
+            loss = loss + L.zero_with_graph(r['center_box_preds'])
+        tb_dict.update({'loss_box': host_item(loss), 'loss_box_xyzwhl': host_item(loss_xyzwhl),
+                        'loss_box_bin': host_item(loss_bin), 'loss_box_res': host_item(loss_res)})
         return loss, tb_dict
 
     def get_corner_loss(self, tb_dict):
         r = self.forward_ret_dict
         lc = self.model_cfg.LOSS_CONFIG
         _, pos = self._center_labels()
-        if not bool(pos.any()):
+        if values_known(pos) and not bool(pos.any()):   # (fake tensors take the general path: same shape)
             loss = L.zero_with_graph(r['center_box_preds'])
         else:
             gt = r['center_gt_boxes'].reshape(-1, 8)[pos]
@@ -329,5 +330,5 @@ class IASSD_Head(nn.Module):
             pred = self.box_coder.decode_torch(r['center_box_preds'][pos], xyz, anchor_cls)
             loss = L.corner_loss(pred, gt[:, :7]).mean()
         loss = loss * lc.LOSS_WEIGHTS.corner_weight
-        tb_dict['loss_corner'] = _f(loss)
+        tb_dict['loss_corner'] = host_item(loss)
         return loss, tb_dict

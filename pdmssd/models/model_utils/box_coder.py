@@ -13,12 +13,18 @@ in half-bin units.
 import math
 
 import torch
+import torch.nn as nn
+
+from pdmssd.models.model_utils.host import values_known
 
 MEAN_SIZE_KITTI = [[3.9, 1.6, 1.56], [0.8, 0.6, 1.73], [1.76, 0.6, 1.73]]
 
 
-class PointResidualBinOriCoder:
+class PointResidualBinOriCoder(nn.Module):
     """Encode/decode LiDAR boxes (x, y, z, dx, dy, dz, heading) relative to points.
+
+    A module only to hold the mean sizes as a (non-persistent) buffer: they move with the model (``.to(device)``,
+    ``functional_call``) instead of being copied from the host at every call.
 
     Args:
         num_bins: number of heading bins (12 in IA-SSD).
@@ -27,6 +33,7 @@ class PointResidualBinOriCoder:
     """
 
     def __init__(self, num_bins=12, use_mean_size=True, mean_size=None):
+        super().__init__()
         if num_bins < 1:
             raise ValueError(f'PointResidualBinOriCoder: num_bins must be >= 1, got {num_bins}')
         self.num_bins = int(num_bins)
@@ -39,9 +46,9 @@ class PointResidualBinOriCoder:
             if ms.dim() != 2 or ms.shape[1] != 3 or not bool((ms > 0).all()):
                 raise ValueError(f'PointResidualBinOriCoder: mean_size must be a (num_class, 3) list of positive '
                                  f'sizes, got {mean_size}')
-            self.mean_size = ms
         else:
-            self.mean_size = None
+            ms = None
+        self.register_buffer('mean_size', ms, persistent=False)
 
     def _anchors(self, classes, like):
         """(N,) 1-based class ids -> (N, 3) mean sizes and (N,) BEV diagonals, on ``like``'s device/dtype."""
@@ -49,8 +56,9 @@ class PointResidualBinOriCoder:
             ones = like.new_ones((classes.shape[0], 3))
             return ones, ones[:, 0]
         ms = self.mean_size.to(device=like.device, dtype=like.dtype)
-        # (not while exporting: a traced graph cannot read values; at inference the ids come from an arg-max + 1)
-        if not torch.compiler.is_exporting() and classes.numel() \
+        # (only where there are values to read: not in an exported graph, not on fake tensors; at inference the ids
+        # come from an arg-max + 1)
+        if values_known(classes) and classes.numel() \
                 and (int(classes.min()) < 1 or int(classes.max()) > ms.shape[0]):
             raise ValueError(f'PointResidualBinOriCoder: class ids must lie in [1, {ms.shape[0]}] (one mean size per '
                              f'class), got [{int(classes.min())}, {int(classes.max())}]')

@@ -6,6 +6,7 @@ a step with no positive point is still a valid step).
 import torch
 import torch.nn.functional as F
 
+from pdmssd.models.model_utils.host import values_known
 from pdmssd.utils.box_utils import boxes3d_to_corners3d
 
 
@@ -47,20 +48,24 @@ def soft_class_targets(labels, num_class, soft=None):
     return one_hot
 
 
-def vote_loss(seeds, offsets, targets, labels):
+def vote_loss(seeds, offsets, targets, labels, num_class=None):
     """Contextual vote loss: per class, mean smooth-L1 (beta = 1) of ``seeds + offsets - targets`` over that class's
     positive seeds and the 3 coordinates; then the mean over the classes present.
 
     Args:
         seeds, offsets (raw, unclamped), targets: (K, 3); labels: (K,) long, > 0 = positive.
+        num_class: the classes 1..num_class that may be present; only used for tensors without values (fake
+            tensors), whose classes cannot be read: the same ops then run for every class.
     Returns:
         scalar; 0 (connected to ``offsets``) when no seed is positive.
     """
     pos = labels > 0
-    if not bool(pos.any()):
+    known = values_known(labels)
+    if known and not bool(pos.any()):
         return zero_with_graph(offsets)
     err = smooth_l1(seeds + offsets - targets, beta=1.0).mean(dim=1)
-    per_class = [err[labels == c].mean() for c in torch.unique(labels[pos]).tolist()]
+    classes = torch.unique(labels[pos]).tolist() if known else range(1, (num_class or 1) + 1)
+    per_class = [err[labels == c].mean() for c in classes]
     return torch.stack(per_class).mean()
 
 

@@ -6,6 +6,7 @@ from torch.fx.experimental.symbolic_shapes import guard_or_false
 
 from pdmssd import ops
 from pdmssd.config import Key
+from pdmssd.models.model_utils.host import values_known
 
 NMS_CONFIG_KEYS = {
     'MULTI_CLASSES_NMS': Key(False, 'run NMS per predicted class (True) or once over all classes (False, IA-SSD)'),
@@ -101,8 +102,9 @@ def post_process(batch_box_preds, batch_cls_preds, post_cfg, frame_valid=None, g
     pred_dicts, recall_dict = [], {}
     for b in range(batch_box_preds.shape[0]):
         boxes, logits = batch_box_preds[b], batch_cls_preds[b]
-        # (an exported frame is valid: tools/export.py requires >= 1 point, and a graph cannot branch on values)
-        if frame_valid is not None and not torch.compiler.is_exporting() and not bool(frame_valid[b]):
+        # (an exported frame is valid: tools/export.py requires >= 1 point; without values to read (export, fake
+        # tensors) the frame takes the general path, which handles any validity)
+        if frame_valid is not None and values_known(frame_valid) and not bool(frame_valid[b]):
             boxes, logits = boxes[:0], logits[:0]
         probs = logits if cls_normalized else torch.sigmoid(logits)
         if nms_cfg.MULTI_CLASSES_NMS:

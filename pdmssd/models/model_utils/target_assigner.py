@@ -15,6 +15,7 @@ Assignment rule of :func:`assign_points_to_boxes`:
 import torch
 
 from pdmssd import ops
+from pdmssd.models.model_utils.host import may_be_true
 
 _FAR = 1.0e5  # padded GT rows are moved here (zero size) so that no point can fall inside them
 
@@ -36,7 +37,7 @@ def _clean_boxes(gt_boxes):
     """Padded rows become zero-size boxes far away, so the point-in-box op never matches them."""
     boxes = gt_boxes[..., :7].clone()
     pad = ~valid_box_mask(gt_boxes)
-    if bool(pad.any()):
+    if may_be_true(pad):
         far = boxes.new_tensor([_FAR, _FAR, _FAR, 0.0, 0.0, 0.0, 0.0])
         boxes[pad] = far
     return boxes
@@ -116,12 +117,12 @@ def assign_points_to_boxes(points, gt_boxes, extend_width=None, ignore_width=Non
     out = {'point_cls_labels': labels, 'fg_mask': fg, 'gt_of_points': gt_of_points}
     if box_coder is not None:
         box_labels = points.new_zeros((B, N, 8))
-        if bool(fg.any()):
+        if may_be_true(fg):   # (the masked writes below write nothing for an empty mask)
             box_labels[fg] = box_coder.encode_torch(gt_of_points[fg][:, :7], points[fg], gt_of_points[fg][:, 7].long())
         out['point_box_labels'] = box_labels
     if with_centerness:
         ctr = points.new_zeros((B, N))
-        if bool(fg.any()):
+        if may_be_true(fg):
             ctr[fg] = centerness(points[fg], gt_of_points[fg][:, :7])
         out['centerness'] = ctr
     return out

@@ -9,6 +9,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from pdmssd.models.model_utils.host import values_known
 from pdmssd.models.model_utils.pointwise import conv2d_stack
 
 
@@ -98,14 +99,14 @@ def draw_heatmap_targets(gt_boxes, num_class, grid_shape, pc_range, cell_size, m
     cx = torch.floor((boxes[..., 0] - pc_range[0]) / cell_size[0]).long()
     cy = torch.floor((boxes[..., 1] - pc_range[1]) / cell_size[1]).long()
     keep = (cls >= 1) & (cls <= num_class) & (cx >= 0) & (cx < W) & (cy >= 0) & (cy < H)
-    if not bool(keep.any()):
+    if values_known(keep) and not bool(keep.any()):   # (fake tensors take the general path: same result shape)
         return heat.view(B, num_class, H, W)
     boxes, cls, b_idx, cx, cy = boxes[keep], cls[keep], b_idx[keep], cx[keep], cy[keep]
     w_cells = boxes[:, 3] / cell_size[0]
     h_cells = boxes[:, 4] / cell_size[1]
     radius = gaussian_radius(h_cells, w_cells, min_overlap).floor().long().clamp_min(int(min_radius))
     sigma = (2 * radius + 1).float() / 6.0
-    rmax = int(radius.max())
+    rmax = radius.max().item()   # int; a symbolic size for fake tensors
     d = torch.arange(-rmax, rmax + 1, device=device)
     dy, dx = torch.meshgrid(d, d, indexing='ij')
     dx, dy = dx.reshape(-1), dy.reshape(-1)                                     # (S,)

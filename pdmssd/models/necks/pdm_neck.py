@@ -21,6 +21,7 @@ import torch
 import torch.nn as nn
 
 from pdmssd.config import Key, resolve_keys
+from pdmssd.models.model_utils.host import host_item, may_be_true
 from pdmssd.models.necks.feature_filling import FUSIONS, SCALE_TYPES, FeatureFilling
 from pdmssd.models.necks.heatmap_branch import HeatmapBranch, centernet_focal_loss, draw_heatmap_targets
 from pdmssd.models.necks.point_dilation import (BEVGrid, dilate_cells, occupancy_map, project_points,
@@ -183,12 +184,12 @@ class PDMNeck(nn.Module):
         target = self.heatmap_targets(batch_dict)
         region = batch_dict['pdm_bev_mask'] if hm.LOSS_REGION == 'occupied' else None
         valid = batch_dict.get('frame_valid', None)
-        if valid is not None and not bool(valid.all()):
+        if valid is not None and may_be_true(~valid):
             # frames without points (padded by the backbone) neither carry targets nor enter the loss
             frames = valid[:, None, None].expand_as(batch_dict['pdm_bev_mask'])
             region = frames if region is None else region & frames
         loss, num_pos = centernet_focal_loss(batch_dict['pdm_heatmap'], target, region=region,
                                              alpha=hm.FOCAL_ALPHA, beta=hm.FOCAL_BETA)
         loss = loss * hm.LOSS_WEIGHT
-        tb_dict.update({'loss_heatmap': loss.item(), 'heatmap_num_peaks': num_pos.item()})
+        tb_dict.update({'loss_heatmap': host_item(loss), 'heatmap_num_peaks': host_item(num_pos)})
         return loss, tb_dict
