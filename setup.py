@@ -94,7 +94,8 @@ setup(
     packages=find_packages(include=['pdmssd', 'pdmssd.*']),
     python_requires='>=3.9',
     install_requires=REQUIRES,
-    extras_require={'open3d': ['open3d'], 'test': ['pytest']},
+    # ninja: tests JIT-compile the CUDA emulation and the fake CUDA runtime of tests/cuda_emu.py
+    extras_require={'open3d': ['open3d'], 'test': ['pytest', 'ninja']},
     ext_modules=ext_modules,
     cmdclass=cmdclass,
     zip_safe=False,

@@ -4,7 +4,8 @@ Fake tensors (``torch._subclasses.fake_tensor.FakeTensorMode``) carry shape, dty
 model code runs as on a GPU up to every point that needs a value. For every shipped config (cfgs/kitti_models and
 model_zoo) the cases are: inference on the ``Detector`` path (the dataset's test-time processing, collate, the host
 side of ``load_data_to_device``), fused and unfused; and one training step (forward, backward, the configured
-optimizer's step) in float32 and under CUDA autocast float16 and bfloat16. Parameters, buffers and inputs are fake
+optimizer's step) in float32, for the full-size configs also under CUDA autocast float16 and bfloat16 (see CASES
+below). Parameters, buffers and inputs are fake
 'cuda' tensors, and real tensors are refused in the fake mode, so a CPU tensor made inside a module (a device
 mismatch), a host tensor copied to the device at every call, a ``.item()`` / ``int(t)`` / ``.numpy()`` on the
 model's path or an AMP dtype mismatch fails a case. Every ``pdmssd::`` op must be reached on fake CUDA tensors,
@@ -186,7 +187,6 @@ def run_inference(path, fuse, recorder):
     for p in preds:
         check_on_device('predictions', p)
         assert p['pred_boxes'].shape[1] == 7 and p['pred_labels'].dtype == torch.long
-    return {}
 
 
 def run_train_step(path, kitti_root, amp, recorder):
@@ -215,7 +215,7 @@ def run_train_step(path, kitti_root, amp, recorder):
         check_on_device('parameters after the step', [p for _, p in params])
         check_on_device('optimizer state', [s for st in optimizer.state.values() for s in st.values()
                                             if isinstance(s, torch.Tensor) and s.dim() > 0])
-    return {'tb_keys': sorted(tb_dict)}
+    assert 'loss' in tb_dict
 
 
 def run_ops_directly(recorder):
@@ -236,10 +236,9 @@ def run_ops_directly(recorder):
                    ops.boxes_iou_bev(boxes, boxes), ops.boxes_iou3d(boxes, boxes),
                    ops.nms_bev(boxes, torch.empty(6, device=DEVICE), 0.1)]
         check_on_device('op outputs', results)
-    return {}
 
 
-def run_planted_cpu_tensor(kitti_root, recorder):
+def run_planted_cpu_tensor(recorder):
     """The harness itself: a module that makes a CPU tensor inside forward (the classic first-GPU-run failure)
     must fail the inference case."""
     from pdmssd.models.backbones.vote_layer import VoteLayer
@@ -253,7 +252,6 @@ def run_planted_cpu_tensor(kitti_root, recorder):
         run_inference(CONFIGS[0], True, recorder)
     finally:
         VoteLayer.forward = forward
-    return {}
 
 
 def run_case(case, kitti_root):
@@ -261,17 +259,17 @@ def run_case(case, kitti_root):
     target, kind = case.rsplit(':', 1)
     try:
         if target == 'ops':
-            extra = run_ops_directly(recorder)
+            run_ops_directly(recorder)
         elif target == 'planted':
-            extra = run_planted_cpu_tensor(kitti_root, recorder)
+            run_planted_cpu_tensor(recorder)
         elif kind.startswith('infer'):
-            extra = run_inference(os.path.join(REPO, target), kind == 'infer_fused', recorder)
+            run_inference(os.path.join(REPO, target), kind == 'infer_fused', recorder)
         else:
             from pdmssd.models.model_utils import pointwise
             amp = {'fp32': None, 'fp16': torch.float16, 'bf16': torch.bfloat16}[kind.split('_')[1]]
             with pointwise.use_layout('channels_first' if kind == CHANNELS_FIRST else 'auto'):
-                extra = run_train_step(os.path.join(REPO, target), kitti_root, amp, recorder)
-        result = {'ok': True, **extra}
+                run_train_step(os.path.join(REPO, target), kitti_root, amp, recorder)
+        result = {'ok': True}
     except Exception as err:  # noqa: BLE001 - the test on the pytest side shows it
         tb = traceback.extract_tb(err.__traceback__)
         where = [f'{os.path.relpath(f.filename, REPO)}:{f.lineno}' for f in tb
@@ -306,14 +304,14 @@ def results(kitti_frame_root, tmp_path_factory):
     parts[0].append('ops:direct')
     parts[1].append('planted:cpu_tensor')
     for i, part in enumerate(parts):
-        out = out_dir / f'part{i}.json'
+        out, log = out_dir / f'part{i}.json', out_dir / f'part{i}.log'
         cmd = [sys.executable, __file__, '--out', str(out), '--kitti-root', kitti_frame_root, *part]
-        procs.append((out, subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                            text=True)))
+        with open(log, 'w') as f:   # a file, not a pipe: a full pipe would stall a worker while the other runs
+            procs.append((out, log, subprocess.Popen(cmd, env=env, stdout=f, stderr=subprocess.STDOUT)))
     merged = {}
-    for out, proc in procs:
-        log, _ = proc.communicate(timeout=900)
-        assert proc.returncode == 0 and out.is_file(), f'fake-CUDA worker failed:\n{log[-4000:]}'
+    for out, log, proc in procs:
+        proc.wait(timeout=900)
+        assert proc.returncode == 0 and out.is_file(), f'fake-CUDA worker failed:\n{log.read_text()[-4000:]}'
         merged.update(json.loads(out.read_text()))
     return merged
 
