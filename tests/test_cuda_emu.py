@@ -215,7 +215,8 @@ def test_points_in_boxes(emu, schedule, B, N, M, dtype):
     boxes = torch.cat([centres, sizes, heading], -1)
     boxes[:, -1] = torch.tensor([1e5, 1e5, 1e5, 0, 0, 0, 0], dtype=torch.float64)
     pts = torch.rand(B, N, 3, generator=g, dtype=torch.float64) * torch.tensor([8.0, 8.0, 2.0], dtype=torch.float64)
-    pts[:, ::5, :3] = boxes[:, :1, :3] + boxes[:, :1, 3:6] * torch.tensor([0.0, 0.0, 0.5], dtype=torch.float64)  # on a face
+    # every fifth point on the top face of box 0
+    pts[:, ::5, :3] = boxes[:, :1, :3] + boxes[:, :1, 3:6] * torch.tensor([0.0, 0.0, 0.5], dtype=torch.float64)
     pts, boxes = pts.to(dtype).contiguous(), boxes.to(dtype).contiguous()
     ref, got = on_both(emu, lambda: ops.points_in_boxes(pts, boxes))
     assert torch.equal(got, ref)

@@ -137,7 +137,8 @@ def test_cuda_kernel_list_matches_the_cuda_sources():
     """CUDA_KERNELS is what a CUDA build's cuda_ops() returns (csrc/bindings.cpp), and each has its entry point in
     csrc/cuda (declared in ops.h, defined in a .cu file)."""
     bindings = open(os.path.join(REPO_ROOT, 'csrc', 'bindings.cpp')).read()
-    listed = re.search(r'std::vector<std::string> cuda_ops\(\) \{\n#ifdef PDMSSD_WITH_CUDA\n\s*return \{([^}]*)\}', bindings)
+    listed = re.search(r'std::vector<std::string> cuda_ops\(\) \{\n#ifdef PDMSSD_WITH_CUDA\n\s*return \{([^}]*)\}',
+                       bindings)
     assert listed and sorted(re.findall(r'"(\w+)"', listed.group(1))) == sorted(_backend.CUDA_KERNELS)
     declared = set(re.findall(r'(\w+)_cuda\(', open(os.path.join(REPO_ROOT, 'csrc', 'ops.h')).read()))
     sources = ''.join(open(os.path.join(REPO_ROOT, 'csrc', 'cuda', f)).read()

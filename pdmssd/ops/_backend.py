@@ -146,7 +146,8 @@ def use_ext(op, tensor):
         if op not in ext.cuda_ops():
             if op in CUDA_KERNELS:   # the build lacks a kernel it should have: never a silent fallback
                 _warn_once('missing:' + op, f'pdmssd.ops.{op}: the extension was built without its CUDA kernel; '
-                                            'CUDA tensors use the pure-torch op (slower). Rebuild with `pip install -e .`')
+                                            'CUDA tensors use the pure-torch op (slower). Rebuild with '
+                                            '`pip install -e .`')
             elif _first_time('info:' + op):   # by design (small ops): torch on the GPU is the implementation
                 logger.info('pdmssd.ops.%s: no CUDA kernel by design, using the torch op on the GPU', op)
             return False
