@@ -39,8 +39,9 @@ def _load(name, sources, **kwargs):
 def emu_ext():
     """The emulated CUDA kernels as a module with the names of ``pdmssd.ops._ext`` (CPU tensors in and out)."""
     # -x c++: the .cu files are host C++ here; PDMSSD_CUDA_EMU selects the emulated kernel launch; the shim
-    # folder shadows the CUDA-only headers the .cu files include (c10/cuda/*, ATen/cuda/Atomic.cuh).
-    flags = ['-O2', '-std=c++20', '-ffp-contract=off', '-x', 'c++', '-DPDMSSD_CUDA_EMU', '-DPDMSSD_WITH_CUDA']
+    # folder shadows the CUDA-only headers the .cu files include (c10/cuda/*, ATen/cuda/Atomic.cuh). -O1: the
+    # emulated kernels' time goes to switching fibers, -O2 only lengthens the build.
+    flags = ['-O1', '-std=c++20', '-ffp-contract=off', '-x', 'c++', '-DPDMSSD_CUDA_EMU', '-DPDMSSD_WITH_CUDA']
     return _load('pdmssd_cuda_emu', KERNEL_SOURCES + [os.path.join(EMU, 'cuda_emu.cpp'),
                                                       os.path.join(EMU, 'emu_bindings.cpp')],
                  extra_cflags=flags, extra_include_paths=[os.path.join(EMU, 'shim'), EMU, CSRC], with_cuda=False)

@@ -1,6 +1,6 @@
 // Python bindings of the emulated CUDA kernels (tests only, tests/cuda_emu.py): the CUDA entry points of
 // csrc/cuda under the names pdmssd.ops._ext gives them, on host tensors, plus the emulation's controls.
-#include <torch/extension.h>
+#include <torch/csrc/utils/pybind.h>  // pybind11 with the at::Tensor casters (not all of torch/extension.h)
 #include <pybind11/stl.h>
 
 #include "cuda_emu.h"
