@@ -59,9 +59,10 @@ copy_sources() {  # the sources only: no compiled objects of the working tree
 copy_sources "$WORK"
 # The GPU-readiness suites run on the CPU from a copy of their own (the build below writes into $WORK meanwhile);
 # they import the ops without the compiled extension there and compare the emulated kernels with the torch ops.
+# Time limits: suites 280 s alongside build 210 s + op tests 90 s, then models 150 s: 7.5 min at the very worst.
 copy_sources "$WORK/suites"
 t_suites=$SECONDS
-(cd "$WORK/suites" && PYTHONPATH="$WORK/suites" exec timeout 300 "$PY" -m pytest -q -p no:cacheprovider \
+(cd "$WORK/suites" && PYTHONPATH="$WORK/suites" exec timeout 280 "$PY" -m pytest -q -p no:cacheprovider \
    tests/test_fake_cuda.py tests/test_cuda_emu.py -rs > "$WORK/suites.log" 2>&1) &
 SUITES_PID=$!
 
@@ -69,7 +70,7 @@ say "python $PY; torch $("$PY" -c 'import torch; print(torch.__version__, "CUDA"
 say "building with FORCE_CUDA=1 TORCH_CUDA_ARCH_LIST=\"$ARCHS\" in $WORK (CUDA_HOME=${CUDA_HOME:-torch default})"
 t0=$SECONDS
 if (cd "$WORK" && FORCE_CUDA=1 TORCH_CUDA_ARCH_LIST="$ARCHS" MAX_JOBS=${MAX_JOBS:-8} \
-      timeout 240 "$PY" setup.py -q build_ext --inplace -j "${MAX_JOBS:-8}") > "$WORK/build.log" 2>&1; then
+      timeout 210 "$PY" setup.py -q build_ext --inplace -j "${MAX_JOBS:-8}") > "$WORK/build.log" 2>&1; then
   row "CUDA build" "ok" "archs $ARCHS, $((SECONDS - t0)) s"
 else
   tail -n 40 "$WORK/build.log"
