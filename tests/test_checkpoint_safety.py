@@ -144,6 +144,9 @@ def importing_ckpt(tmp_path, monkeypatch):
     marker = tmp_path / 'module_ran'
     (tmp_path / f'{MARKER_MODULE}.py').write_text(f'open({str(marker)!r}, "w").close()\n')
     monkeypatch.chdir(tmp_path)
+    # import_custom_modules appends the working directory to sys.path: each test gets its own copy of sys.path,
+    # so an earlier test's folder (with a module of the same name) cannot serve this one's import
+    monkeypatch.setattr(sys, 'path', list(sys.path))
     yield str(path), marker
     sys.modules.pop(MARKER_MODULE, None)
 

@@ -352,15 +352,20 @@ def _points(counts, seed=0):
 
 
 def test_load_data_to_device_checks_points_on_the_host_naming_the_frame():
+    """The layout and the NaN/Inf rows are read on the host; the IA-SSD backbone refuses NaN/Inf naming the frame
+    (another detector may leave them to the NaN guard, so load_data_to_device itself only records them)."""
     from pdmssd.models import load_data_to_device
     pts = _points([50, 40])
     batch = load_data_to_device({'points': pts, 'batch_size': 2, 'frame_id': np.array(['a', 'b'])}, 'cpu')
     layout = batch['point_layout']
     assert layout.counts.tolist() == [50, 40] and layout.frames_sorted and isinstance(batch['points'], torch.Tensor)
+    assert layout.nonfinite is None
     bad = pts.copy()
     bad[60, 3] = np.nan
-    with pytest.raises(ValueError, match=r"load_data_to_device: frame 'b' \(batch index 1\) has 1 points with NaN"):
-        load_data_to_device({'points': bad, 'batch_size': 2, 'frame_id': np.array(['a', 'b'])}, 'cpu')
+    batch = load_data_to_device({'points': bad, 'batch_size': 2, 'frame_id': np.array(['a', 'b'])}, 'cpu')
+    assert batch['point_layout'].nonfinite == (1, 1)
+    with pytest.raises(ValueError, match=r"IASSD_Backbone: frame 'b' \(batch index 1\) has 1 points with NaN"):
+        _model()(batch)
     with pytest.raises(ValueError, match=r'frame indices in points\[:, 0\] span \[0, 1\] but batch_size is 1'):
         load_data_to_device({'points': torch.from_numpy(pts), 'batch_size': 1}, 'cpu')
 

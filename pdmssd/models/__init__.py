@@ -31,15 +31,17 @@ def load_data_to_device(batch_dict, device='cpu'):
     """In place: numpy arrays (except the host-side keys) -> tensors on ``device`` (float arrays as float32, integer
     arrays as int64); tensors are moved. Returns the batch_dict.
 
-    ``points`` still on the host (numpy or a CPU tensor) are checked here, where reading them costs nothing: frame
-    indices in [0, batch_size) and finite values, else a ValueError naming the frame. Their layout (points per frame)
-    goes to ``batch_dict['point_layout']`` (:class:`pdmssd.models.model_utils.host.PointLayout`), so the model
-    never reads it back from the device."""
+    ``points`` still on the host (numpy or a CPU tensor) are read here, where reading them costs nothing: frame
+    indices in [0, batch_size) (else a ValueError naming the range) and NaN/Inf rows, recorded for the model (the
+    IA-SSD backbone refuses them naming the frame; a detector may instead leave them to the NaN guard). Their
+    layout (points per frame) goes to ``batch_dict['point_layout']``
+    (:class:`pdmssd.models.model_utils.host.PointLayout`), so the model never reads it back from the device."""
     device = torch.device(device)
     pts = batch_dict.get('points', None)
     on_host = isinstance(pts, np.ndarray) or (isinstance(pts, torch.Tensor) and pts.device.type == 'cpu')
     if on_host and pts.ndim == 2 and pts.shape[1] >= 4 and 'batch_size' in batch_dict:  # (else the model says why)
-        batch_dict['point_layout'] = point_layout(pts, batch_dict['batch_size'], batch_dict.get('frame_id', None))
+        batch_dict['point_layout'] = point_layout(pts, batch_dict['batch_size'], batch_dict.get('frame_id', None),
+                                                  finite=False)
     for key, val in batch_dict.items():
         if key in _KEEP_ON_HOST:
             continue

@@ -27,7 +27,7 @@ import torch
 import torch.nn as nn
 
 from pdmssd.config import REQUIRED, ConfigError, Key, resolve_keys
-from pdmssd.models.model_utils.host import point_layout, values_known
+from pdmssd.models.model_utils.host import check_finite, point_layout, values_known
 from pdmssd.models.backbones.sa_layer import SAMPLE_METHODS, SAModuleMSG
 from pdmssd.models.backbones.vote_layer import VoteLayer
 from pdmssd.registry import BACKBONES
@@ -227,6 +227,7 @@ class IASSD_Backbone(nn.Module):
             return xyz, feats, valid, None
         data = points[:, 1:4 + self.in_feature_channels]
         layout = self._layout(batch_dict, points[:, :4 + self.in_feature_channels], B)
+        check_finite(layout, batch_dict.get('frame_id', None), where='IASSD_Backbone')
         counts = layout.counts
         n_valid = None
         if layout.frames_sorted and B > 0 and counts.min() == counts.max() > 0:

@@ -45,13 +45,14 @@ class PointLayout(NamedTuple):
     """How the rows of ``batch_dict['points']`` split into frames (read on the host)."""
     counts: np.ndarray      # (B,) int64 points per frame
     frames_sorted: bool     # rows are ordered by frame index (as collate_batch writes them)
+    nonfinite: tuple = None  # (batch index of the first frame with NaN/Inf rows, such rows in it) or None
 
     @property
     def rows(self):
         return int(self.counts.sum())
 
 
-def point_layout(points, batch_size, frame_ids=None, where='load_data_to_device'):
+def point_layout(points, batch_size, frame_ids=None, where='load_data_to_device', finite=True):
     """Check the frame column and values of (sum N, 1 + C) host points and return their :class:`PointLayout`.
 
     Args:
@@ -59,8 +60,10 @@ def point_layout(points, batch_size, frame_ids=None, where='load_data_to_device'
         batch_size: B; every frame index must lie in [0, B).
         frame_ids: optional (B,) frame names for the error messages.
         where: who checks (the prefix of the messages).
+        finite: raise for NaN/Inf rows; False records them in ``nonfinite`` for the model to judge
+            (``load_data_to_device``: a detector may let its NaN guard handle them).
     Raises:
-        ValueError: a frame index outside [0, B), or NaN/Inf in a row (naming the first such frame).
+        ValueError: a frame index outside [0, B), or (``finite``) NaN/Inf in a row, naming the first such frame.
     """
     pts = points.detach().cpu().numpy() if isinstance(points, torch.Tensor) else np.asarray(points)
     B = int(batch_size)
@@ -69,10 +72,21 @@ def point_layout(points, batch_size, frame_ids=None, where='load_data_to_device'
         raise ValueError(f'{where}: frame indices in points[:, 0] span [{bidx.min()}, {bidx.max()}] but batch_size '
                          f'is {B}')
     bad = ~np.isfinite(pts[:, 1:]).all(axis=1)
+    nonfinite = None
     if bad.any():
         b = int(bidx[bad][0])
-        name = str(frame_ids[b]) if frame_ids is not None else str(b)
-        raise ValueError(f'{where}: frame {name!r} (batch index {b}) has {int(bad.sum())} points with NaN/Inf '
-                         f'coordinates or features')
+        nonfinite = (b, int((bad & (bidx == b)).sum()))
     counts = np.bincount(bidx, minlength=B).astype(np.int64)
-    return PointLayout(counts, bool(len(bidx) < 2 or (bidx[1:] >= bidx[:-1]).all()))
+    layout = PointLayout(counts, bool(len(bidx) < 2 or (bidx[1:] >= bidx[:-1]).all()), nonfinite)
+    if finite:
+        check_finite(layout, frame_ids, where)
+    return layout
+
+
+def check_finite(layout, frame_ids=None, where='load_data_to_device'):
+    """ValueError naming the first frame of ``layout`` with NaN/Inf rows (``layout.nonfinite``), if any."""
+    if layout.nonfinite is not None:
+        b, n = layout.nonfinite
+        name = str(frame_ids[b]) if frame_ids is not None else str(b)
+        raise ValueError(f'{where}: frame {name!r} (batch index {b}) has {n} points with NaN/Inf coordinates or '
+                         f'features')
