@@ -28,6 +28,10 @@ DATA_CONFIG:
       LIMIT_WHOLE_SCENE: true
       USE_ROAD_PLANE: true
       POINT_CACHE_MB: 256
+    - NAME: object_size_normalization
+      SIZE_DELTA: {}
+    - NAME: random_object_scaling
+      SCALE_UNIFORM_NOISE: [0.9, 1.1]
     - NAME: random_world_flip
       ALONG_AXIS_LIST: [x]
       PROBABILITY: 0.5
@@ -35,6 +39,11 @@ DATA_CONFIG:
       WORLD_ROT_ANGLE: [-0.78539816, 0.78539816]
     - NAME: random_world_scaling
       WORLD_SCALE_RANGE: [0.95, 1.05]
+    - NAME: random_world_translation
+      NOISE_TRANSLATE_STD: [0.0, 0.0, 0.05]
+    - NAME: random_intensity_drop
+      DROP_SHARE: [0.0, 0.2]
+      FEATURE_INDEX: 3
   DATA_PROCESSOR:
   - {NAME: mask_points_and_boxes_outside_range, REMOVE_OUTSIDE_BOXES: true, USE_CENTER_TO_FILTER: false,
     MIN_NUM_CORNERS: 1, CORNERS_USE_Z: true, FILTER_Z: false}
