@@ -12,9 +12,10 @@ medians are reported):
   * machine: fp32 ``matmul`` 2048 x 2048 rate at each thread count, timed as one more interleaved variant of
     the inference runs (so it sees the same load);
   * inference, batch 1: the reference path (unfused model, channels-first shared MLPs = the code before the
-    inference path) and the inference path (``fuse_for_inference``: BatchNorm folded, rows layout, fused
-    linear+ReLU); latency, latency / FLOP floor (floor = the model's dense FLOPs / matmul rate) and max |delta|
-    of boxes and scores between the two;
+    inference path) and the inference path (``fuse_for_inference``: BatchNorm folded, rows layout, compact rows
+    in sparse balls); latency, latency / FLOP floor (floor = the model's dense FLOPs / matmul rate) and max
+    |delta| of boxes and scores between the two; and the inference path on the bundled real frame 000008 (field
+    of view, 16384 of its points), whose dense neighbourhoods leave less to skip than the synthetic frames;
   * per-stage latency of the inference path (forward hooks);
   * throughput at batch 4, and latency versus input size (4096 / 16384 / 65536 points);
   * training step (forward + backward + AdamW step) frames/s: the reference code, channels first, the rows layout
@@ -37,6 +38,7 @@ import time
 
 import numpy as np
 import torch
+from torch.profiler import record_function
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
@@ -45,8 +47,9 @@ from pdmssd.config import load_config  # noqa: E402
 import pdmssd.models as M  # noqa: E402
 from pdmssd.models.model_utils import pointwise  # noqa: E402
 from pdmssd.models.model_utils.fuse import fuse_for_inference  # noqa: E402
-from model_bench_inputs import build, cfg_path, make_batch  # noqa: E402
+from model_bench_inputs import build, cfg_path, make_batch, real_frame_batch  # noqa: E402
 from model_bench_report import fmt_delta, machine_line, report  # noqa: E402
+from model_profile import PHASE, isolated_rates, profile_call  # noqa: E402
 
 SHIPPED = ['ia_ssd', 'pdm_ssd_aux', 'pdm_ssd']
 CPU_SIZED = ['ia_ssd_cpu', 'pdm_ssd_cpu']
@@ -237,23 +240,28 @@ def train_stepper(name, n_points, batch_size, variant, data=None):
     batches = training_batches(cfg, batch_size, *(data or ())) if variant == 'with_data' else None
 
     def step():
+        # the phases are what benchmarks/model_profile.py splits a profiled step into (free when not profiling)
         with pointwise.use_layout(layout):
-            if batches is None:
-                inputs = copy.copy(batch)
-            else:
-                inputs = next(batches)
-                M.load_data_to_device(inputs, torch.device('cpu'))
-            ret, _, _ = step_model(inputs)
-            opt.zero_grad(set_to_none=True)
-            ret['loss'].backward()
-            if variant == 'reference':
-                with torch.no_grad():   # the decoupled decay as a per-parameter loop, as before
-                    for group in opt.param_groups:
-                        for p in group['params'] if group.get('decoupled_wd') else ():
-                            p.mul_(1.0 - group['lr'] * group['decoupled_wd'])
-                torch.optim.Adam.step(opt) if isinstance(opt, torch.optim.Adam) else opt.step()
-            else:
-                opt.step()
+            with record_function(PHASE + 'data'):
+                if batches is None:
+                    inputs = copy.copy(batch)
+                else:
+                    inputs = next(batches)
+                    M.load_data_to_device(inputs, torch.device('cpu'))
+            with record_function(PHASE + 'forward'):
+                ret, _, _ = step_model(inputs)
+            with record_function(PHASE + 'backward'):
+                opt.zero_grad(set_to_none=True)
+                ret['loss'].backward()
+            with record_function(PHASE + 'optimizer'):
+                if variant == 'reference':
+                    with torch.no_grad():   # the decoupled decay as a per-parameter loop, as before
+                        for group in opt.param_groups:
+                            for p in group['params'] if group.get('decoupled_wd') else ():
+                                p.mul_(1.0 - group['lr'] * group['decoupled_wd'])
+                    torch.optim.Adam.step(opt) if isinstance(opt, torch.optim.Adam) else opt.step()
+                else:
+                    opt.step()
     if variant == 'compiled':
         t0 = time.perf_counter()
         step()
@@ -273,12 +281,16 @@ def bench_inference(configs, threads_list, points, repeats):
             model, cfg, n_feat = build(name)
             batch = make_batch(points, 1, n_feat)
             fused = fuse_for_inference(model)
+            real = real_frame_batch(points, n_feat)
             ref_run, new_run = predictor(model, batch, 'channels_first'), predictor(fused, batch, 'rows')
             db, ds = max_delta(ref_run(), new_run())
             meta[name] = dict(dense=dense_flops(model, batch, 'channels_first') / 1e9,
                               executed=dense_flops(fused, batch, 'rows') / 1e9, db=db, ds=ds,
-                              ops=ops_flops_estimate(fused, batch) / 1e9)
+                              ops=ops_flops_estimate(fused, batch) / 1e9,
+                              real_dense=dense_flops(model, real, 'channels_first') / 1e9,
+                              real_executed=dense_flops(fused, real, 'rows') / 1e9)
             fns[(name, 'ref')], fns[(name, 'new')] = ref_run, new_run
+            fns[(name, 'real')] = predictor(fused, real, 'rows')
         med = interleaved(fns, repeats)
         rate = 2 * MATMUL_N ** 3 / med['matmul'] / 1e9
         for name in configs:
@@ -288,6 +300,8 @@ def bench_inference(configs, threads_list, points, repeats):
                              ops=m['ops'],
                              ref_ms=med[(name, 'ref')] * 1e3, new_ms=med[(name, 'new')] * 1e3,
                              ref_x=med[(name, 'ref')] / floor, new_x=med[(name, 'new')] / floor,
+                             real_dense=m['real_dense'], real_executed=m['real_executed'],
+                             real_ms=med[(name, 'real')] * 1e3, real_x=med[(name, 'real')] / (m['real_dense'] / rate),
                              db=m['db'], ds=m['ds']))
     return rows
 
@@ -350,28 +364,26 @@ def bench_train(configs, threads_list, batch_size, steps, quick_points=None, dat
     return rows
 
 
-def profile_ops(fn, top=12):
-    """torch.profiler over one call of ``fn`` (after one warm-up call): [(op, self ms, share)] by self CPU time."""
-    from torch.profiler import ProfilerActivity, profile
-    fn()
-    with profile(activities=[ProfilerActivity.CPU]) as prof:
-        fn()
-    events = [(e.key, e.self_cpu_time_total / 1e3) for e in prof.key_averages()]
-    total = sum(ms for _, ms in events) or 1.0
-    events.sort(key=lambda e: -e[1])
-    return [(k, ms, ms / total) for k, ms in events[:top]], total
-
-
-def bench_profiles(train_config, infer_config, threads, points, batch_size):
-    """Where the time goes: one training step (the default, and channels first) and one fused inference forward."""
+def bench_profiles(train_configs, infer_configs, threads, points, batch_size, data, repeats):
+    """Where the time goes (benchmarks/model_profile.py): the fused inference forward of every inference config
+    (batch 1) and one ``tools/train.py``-default training step with its data (phases data / forward / backward /
+    optimizer) of every CPU-sized training config; each beside its unprofiled median wall time, and the top
+    matmul shapes of each re-timed alone beside the 2048^2 rate. Returns {title: profile}."""
     torch.set_num_threads(threads)
     out = {}
-    for variant in ('default', 'channels_first'):
-        out[f'train {train_config} ({variant})'] = profile_ops(train_stepper(
-            train_config, train_points(load_config(cfg_path(train_config))), batch_size, variant))
-    model, cfg, n_feat = build(infer_config)
-    out[f'inference {infer_config} (fused)'] = profile_ops(
-        predictor(fuse_for_inference(model), make_batch(points, 1, n_feat), 'rows'))
+    for name in infer_configs:
+        model, cfg, n_feat = build(name)
+        run = predictor(fuse_for_inference(model), make_batch(points, 1, n_feat), 'rows')
+        out[f'inference {name} (fused, batch 1)'] = (run, None)
+    for name in train_configs:
+        step = train_stepper(name, train_points(load_config(cfg_path(name))), batch_size, 'with_data', data)
+        out[f'training step {name} (default, batch {batch_size}, data in the main process)'] = (step, None)
+    wall = interleaved({k: fn for k, (fn, _) in out.items()}, repeats)
+    for title, (fn, _) in list(out.items()):
+        prof = profile_call(fn)
+        prof['wall_unprofiled_ms'] = wall[title] * 1e3
+        prof['rate_2048'], prof['isolated'] = isolated_rates(prof['all']['matmuls'])
+        out[title] = prof
     return out
 
 
@@ -408,7 +420,7 @@ def main(argv=None):
     for r in inf:
         print(f'  {r["config"]:<14} {r["threads"]} thr  matmul {r["rate"]:.0f} GFLOP/s  dense {r["dense"]:.2f} '
               f'GFLOP  reference {r["ref_ms"]:.0f} ms ({r["ref_x"]:.2f}x floor)  inference {r["new_ms"]:.0f} ms '
-              f'({r["new_x"]:.2f}x floor)  max|d| boxes {fmt_delta(r["db"])} scores {fmt_delta(r["ds"])}')
+              f'({r["new_x"]:.2f}x floor)  real frame {r["real_ms"]:.0f} ms ({r["real_x"]:.2f}x)  max|d| boxes {fmt_delta(r["db"])} scores {fmt_delta(r["ds"])}')
     torch.set_num_threads(top)
     stages = {}
     for name in configs:
@@ -424,7 +436,7 @@ def main(argv=None):
               'frames/s; ' + '  '.join(f'{v} {r[v + "_fps"]:.2f} ({r[v + "_fps"] / r["reference_fps"]:.2f}x)'
                                        for v in TRAIN_VARIANTS[1:] if r[v + '_fps'] is not None))
     cpu_sized = [c for c in train_configs if c in CPU_SIZED] or train_configs or configs
-    profiles = {} if args.quick else bench_profiles(cpu_sized[0], configs[0], top, args.points, args.train_batch)
+    profiles = bench_profiles(cpu_sized, configs, top, args.points, args.train_batch, data, 1 if args.quick else args.repeats)
     args.load = (load_start, os.getloadavg()[0] if hasattr(os, 'getloadavg') else 0.0)
     text = report(args, inf, batch, sizes, train, stages, profiles, CPU_SIZED)
     if args.out:

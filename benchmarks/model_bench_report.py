@@ -15,8 +15,48 @@ def machine_line():
             f'{ops.BACKEND}; python {platform.python_version()}')
 
 
+def num(v, spec):
+    """``v`` formatted with ``spec``, '-' for None."""
+    return '-' if v is None else format(v, spec)
+
+
 def fmt_delta(v):
     return 'count differs' if v is None else f'{v:.1e}'
+
+
+def profile_section(title, prof, threads, top_shapes=8):
+    """Markdown lines of one profile of benchmarks/model_profile.py: time per op kind (per phase where the call
+    marked phases) and the most expensive matmul shapes with their rates in the model and alone."""
+    from model_profile import KINDS, shape_text
+    phases = [k for k in prof if k not in ('all', 'wall_unprofiled_ms', 'rate_2048', 'isolated')]
+    cols = phases + ['all'] if phases else ['all']
+    whole = prof['all']
+    L = [f'### {title}, {threads} threads', '',
+         f'Unprofiled median {prof["wall_unprofiled_ms"]:.0f} ms; profiled {whole["wall_ms"]:.0f} ms, of which ops '
+         f'{whole["ops_ms"]:.0f} ms in {sum(c for _, c in whole["kinds"].values())} op calls.', '',
+         '| kind | ' + ' | '.join(f'{c} ms' for c in cols) + ' | share | calls |',
+         '|---|' + '---|' * (len(cols) + 2)]
+    for kind in KINDS + ('outside ops',):
+        def ms(c):
+            return prof[c]['outside_ms'] if kind == 'outside ops' else prof[c]['kinds'][kind][0]
+        calls = '-' if kind == 'outside ops' else str(whole['kinds'][kind][1])
+        L.append(f'| {kind} | ' + ' | '.join(f'{ms(c):.1f}' for c in cols) +
+                 f' | {ms("all") / whole["wall_ms"] * 100:.0f} % | {calls} |')
+    L.append('| wall (profiled) | ' + ' | '.join(f'{prof[c]["wall_ms"]:.1f}' for c in cols) + ' | 100 % | |')
+    mm = whole['matmuls'][:top_shapes]
+    if mm:
+        flop = sum(r['gflop'] or 0.0 for r in whole['matmuls'])
+        mm_ms = whole['kinds']['matmul'][0]
+        L += ['', f'Matmuls: {flop:.2f} GFLOP in {mm_ms:.0f} ms ({flop / max(mm_ms, 1e-9) * 1e3:.0f} GFLOP/s; '
+              f'the 2048^2 matmul ran at {prof["rate_2048"]:.0f} GFLOP/s beside the shapes below, so the matmul floor '
+              f'of this call is {flop / prof["rate_2048"] * 1e3:.0f} ms). Most expensive shapes:', '',
+              '| op | input shapes | calls | ms | GFLOP | GFLOP/s in the model | GFLOP/s alone |',
+              '|---|---|---|---|---|---|---|']
+        for r, alone in zip(mm, prof['isolated']):
+            L.append(f'| `{r["op"]}` | {shape_text(r)} | {r["calls"]} | {r["ms"]:.1f} | {num(r["gflop"], ".2f")} | '
+                     f'{num(r["rate"], ".0f")} | {num(alone, ".0f")} |')
+    L.append('')
+    return L
 
 
 def report(args, inf, batch, sizes, train, stages, profiles, cpu_sized):
@@ -34,28 +74,36 @@ def report(args, inf, batch, sizes, train, stages, profiles, cpu_sized):
          f'{args.repeats} timed runs per variant (median), variants interleaved', '',
          '## Inference, batch 1', '',
          '*reference* = unfused model, channels-first shared MLPs (the code before the inference path); '
-         '*inference* = `fuse_for_inference` (BatchNorm folded, rows layout, fused linear+ReLU), what '
-         '`tools/test.py`, the API and the demo run. Floor = dense GFLOPs / measured matmul rate.', '',
-         'The inference path folds every BatchNorm into the conv / linear layer before it, runs the shared MLPs as '
-         'matmuls on a (rows, channels) layout where each grouped neighbour is one row (the first layer of each '
-         'scale is applied to the N source points before grouping, so the grouping gathers what the next matmul '
-         'reads), fuses bias + ReLU into the matmul / 3x3 conv (oneDNN, CPU; plain addmm + in-place ReLU '
-         'elsewhere) and max-pools contiguous blocks of K rows. `--no_fuse` (tools/test.py, tools/demo.py) or '
-         '`Detector(..., fuse=False)` turns it off. torch.compile is not used: the model\'s point ops and '
-         'data-dependent shapes break its graphs, and what remains is already at the matmul rate.', '',
+         '*inference* = `fuse_for_inference` (BatchNorm folded, rows layout, compact rows), what `tools/test.py`, '
+         'the API and the demo run; *real frame* = the inference path on the bundled real KITTI frame 000008 (its '
+         'points in the camera field of view, 16384 drawn at random). Floor = dense GFLOPs / measured matmul rate: '
+         'what the model\'s matmuls cost at the 2048^2 rate. *executed* = the GFLOPs the inference path runs.', '',
+         'The inference path folds every BatchNorm into the conv / linear layer before it and runs the shared MLPs '
+         'as matmuls (addmm, bias in the product, in-place ReLU) on a (rows, channels) layout where each grouped '
+         'neighbour is one row: the first layer of each scale is applied to the N source points before grouping, '
+         'so the grouping gathers what the next matmul reads, and the max-pool reduces contiguous blocks of K '
+         'rows. A ball with fewer than K points repeats its first neighbour in the empty slots; where at most 70 % '
+         'of a scale\'s slots hold distinct neighbours, only those rows are computed and a segment max pools them '
+         '(the same maxima; the synthetic frames\' uniform far-range ground leaves most slots repeated, a real '
+         'frame far fewer). `--no_fuse` (tools/test.py, tools/demo.py) or `Detector(..., fuse=False)` turns the '
+         'folding off. torch.compile is not used: the model\'s point ops and data-dependent shapes break its '
+         'graphs.', '',
          '| config | threads | matmul GFLOP/s | dense GFLOPs | executed GFLOPs | point-op GFLOPs (est.) | '
-         'reference ms | inference ms | '
-         'reference / floor | inference / floor | speed-up | max abs delta boxes | scores |',
-         '|---|---|---|---|---|---|---|---|---|---|---|---|---|']
+         'reference ms | inference ms | reference / floor | inference / floor | speed-up | real frame: dense / '
+         'executed GFLOPs | real frame ms | real frame / floor | max abs delta boxes | scores |',
+         '|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|']
     for r in inf:
         L.append(f'| {r["config"]} | {r["threads"]} | {r["rate"]:.0f} | {r["dense"]:.2f} | {r["executed"]:.2f} | '
                  f'{r["ops"]:.2f} | '
                  f'{r["ref_ms"]:.0f} | {r["new_ms"]:.0f} | {r["ref_x"]:.2f}x | {r["new_x"]:.2f}x | '
-                 f'{r["ref_ms"] / r["new_ms"]:.2f}x | {fmt_delta(r["db"])} | {fmt_delta(r["ds"])} |')
+                 f'{r["ref_ms"] / r["new_ms"]:.2f}x | {r["real_dense"]:.2f} / {r["real_executed"]:.2f} | '
+                 f'{r["real_ms"]:.0f} | {r["real_x"]:.2f}x | {fmt_delta(r["db"])} | {fmt_delta(r["ds"])} |')
     top = max(r['threads'] for r in inf)
     checks = [r for r in inf if r['threads'] == top]
-    L += ['', f'Target (inference / floor <= 1.5x at {top} threads): ' + ', '.join(
-        f'{r["config"]} {r["new_x"]:.2f}x {"met" if r["new_x"] <= 1.5 else "NOT met"}' for r in checks), '']
+    L += ['', f'Target (inference / floor <= 1.3x at {top} threads): synthetic frames ' + ', '.join(
+        f'{r["config"]} {r["new_x"]:.2f}x {"met" if r["new_x"] <= 1.3 else "NOT met"}' for r in checks) +
+        '; real frame ' + ', '.join(
+        f'{r["config"]} {r["real_x"]:.2f}x {"met" if r["real_x"] <= 1.3 else "NOT met"}' for r in checks), '']
     if stages:
         names = list(stages)
         keys = []
@@ -116,9 +164,6 @@ def report(args, inf, batch, sizes, train, stages, profiles, cpu_sized):
                             (f', compiled {ratio(r, "compiled"):.2f}x' if r['compiled_fps'] is not None else '')
                             for r in train if r['config'] in cpu_sized)]
         L.append('')
-    for title, (ops_, total) in profiles.items():
-        L += [f'## Profile: {title}, {top} threads ({total:.0f} ms of op time)', '',
-              '| op | self ms | share |', '|---|---|---|']
-        L += [f'| `{k}` | {ms:.1f} | {share * 100:.0f} % |' for k, ms, share in ops_]
-        L.append('')
+    for title, prof in profiles.items():
+        L += profile_section(title, prof, top)
     return '\n'.join(L) + '\n'

@@ -79,7 +79,6 @@ def test_without_onednn_fused_kernels_predictions_are_the_same(monkeypatch):
     model, batch = _model_and_batch('pdm_ssd_cpu')
     fused = fuse_for_inference(model)
     ref = _predict(fused, batch, 'rows')
-    monkeypatch.setattr(pointwise, '_fused_linear_relu', [False])
     monkeypatch.setattr(pointwise, '_fused_conv_relu', [False])
     _assert_same_predictions(ref, _predict(fused, batch, 'rows'))
 
@@ -112,18 +111,38 @@ def test_layout_policy():
         pointwise.set_layout('nhwc')
 
 
-def test_rows_training_is_the_same_maths_as_channels_first():
-    """float64, so that summation order does not matter: same loss, gradients and BatchNorm statistics."""
+def _spy_compact(monkeypatch, fill):
+    """Force the SA layers' dense (fill -1) or compact (fill 1) rows; returns the list of compact calls taken."""
+    monkeypatch.setattr(SAModuleMSG, 'COMPACT_FILL', fill)
+    taken, orig = [], SAModuleMSG._compact_slots
+
+    def spy(self, nb, count):
+        out = orig(self, nb, count)
+        if out is not None:
+            taken.append(len(out[0]) / nb.numel())
+        return out
+    monkeypatch.setattr(SAModuleMSG, '_compact_slots', spy)
+    return taken
+
+
+@pytest.mark.parametrize('fill', [-1.0, 1.0], ids=['dense_rows', 'compact_rows'])
+def test_rows_training_is_the_same_maths_as_channels_first(monkeypatch, fill):
+    """float64, so that summation order does not matter: same loss, gradients and BatchNorm statistics, whether the
+    rows layout runs every ball's K slots (dense) or only its distinct neighbours with weighted BatchNorm
+    statistics (compact)."""
     model, cfg, n_feat = mb.build('pdm_ssd_cpu')
     batch = mb.make_batch(2048, 2, n_feat, with_boxes=True)
     batch['points'], batch['gt_boxes'] = batch['points'].double(), batch['gt_boxes'].double()
     out = {}
     for layout in ('channels_first', 'rows'):
+        taken = _spy_compact(monkeypatch, fill if layout == 'rows' else -1.0)
         m = copy.deepcopy(model).double().train()
         with pointwise.use_layout(layout):
             ret, tb, _ = m(copy.copy(batch))
             ret['loss'].backward()
         out[layout] = (ret['loss'].detach(), m)
+        # each of the 4 SA stages with balls: 2 scales; this sparse batch leaves most slots repeated
+        assert len(taken) == (8 if fill > 0 and layout == 'rows' else 0) and all(t < 0.8 for t in taken)
     (la, ma), (lb, mb_) = out['channels_first'], out['rows']
     torch.testing.assert_close(lb, la, rtol=1e-10, atol=1e-10)
     for (n, p), (_, q) in zip(ma.named_parameters(), mb_.named_parameters()):
@@ -135,7 +154,8 @@ def test_rows_training_is_the_same_maths_as_channels_first():
         torch.testing.assert_close(sb[k], sa[k], rtol=1e-10, atol=1e-12, msg=k)
 
 
-def test_rows_layout_empty_ball_sees_zero_input():
+@pytest.mark.parametrize('fill', [-1.0, 1.0], ids=['dense_rows', 'compact_rows'])
+def test_rows_layout_empty_ball_sees_zero_input(monkeypatch, fill):
     """A centre with no neighbour in its ball: both layouts feed zeros to the MLP (not point 0's data)."""
     torch.manual_seed(0)
     layer = SAModuleMSG(2, -1, 'D-FPS', [0.5, 1.0], [4, 8], [[8, 16], [8, 8]], [12], [6], 3).double()
@@ -147,9 +167,11 @@ def test_rows_layout_empty_ball_sees_zero_input():
     feats = torch.randn(2, 2, 40, dtype=torch.float64)
     centres = torch.cat([xyz[:, :5], torch.full((2, 2, 3), 50.0, dtype=torch.float64)], 1)   # 2 far away
     res = {}
+    taken = _spy_compact(monkeypatch, fill)
     for layout in ('channels_first', 'rows'):
         with torch.no_grad(), pointwise.use_layout(layout):
             res[layout] = layer(xyz, feats, ctr_xyz=centres)
+    assert len(taken) == (2 if fill > 0 else 0)
     for a, b in zip(res['channels_first'][1:], res['rows'][1:]):
         torch.testing.assert_close(b, a, rtol=1e-10, atol=1e-10)
 
@@ -161,3 +183,46 @@ def test_detector_predicts_with_the_fused_model_unless_told_not_to():
         fused, plain = Detector(cfg), Detector(cfg, fuse=False)
     assert is_fused(fused.inference_model) and not is_fused(fused.model)
     assert plain.inference_model is plain.model
+
+
+def test_weighted_batchnorm_equals_batchnorm_over_the_expanded_rows():
+    """Row r with weight w_r behaves as w_r identical rows: output, running statistics and gradients (the sum over
+    the copies) equal nn.BatchNorm1d over the expanded rows, in float64."""
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(9, 5, generator=g, dtype=torch.float64, requires_grad=True)
+    w = torch.tensor([3, 1, 1, 4, 1, 2, 1, 1, 5], dtype=torch.float64)
+    rows = torch.repeat_interleave(torch.arange(9), w.long())
+    ge = torch.randn(len(rows), 5, generator=g, dtype=torch.float64)    # a gradient for every copy
+    gy = torch.zeros(9, 5, dtype=torch.float64).index_add_(0, rows, ge)  # a row gets the sum of its copies'
+    bn_a, bn_b = nn.BatchNorm1d(5).double(), nn.BatchNorm1d(5).double()
+    with torch.no_grad():
+        for bn in (bn_a, bn_b):
+            bn.weight.copy_(torch.linspace(0.5, 1.5, 5))
+            bn.bias.copy_(torch.linspace(-0.2, 0.3, 5))
+    y = pointwise.batchnorm_rows(bn_a, x, row_weight=w)
+    (y * gy).sum().backward()
+    xe = x.detach().repeat_interleave(w.long(), 0).requires_grad_(True)
+    ye = bn_b(xe)
+    (ye * ge).sum().backward()
+    torch.testing.assert_close(y.repeat_interleave(w.long(), 0), ye, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(x.grad, torch.zeros_like(x).index_add_(0, rows, xe.grad), rtol=1e-10, atol=1e-12)
+    for name in ('weight', 'bias'):
+        torch.testing.assert_close(getattr(bn_a, name).grad, getattr(bn_b, name).grad, rtol=1e-10, atol=1e-12)
+    for name in ('running_mean', 'running_var', 'num_batches_tracked'):
+        torch.testing.assert_close(getattr(bn_a, name), getattr(bn_b, name), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize('name', ['ia_ssd_cpu', 'pdm_ssd_cpu'])
+def test_compact_rows_predict_exactly_what_the_dense_rows_predict(monkeypatch, name):
+    """Leaving out a ball's repeated slots leaves every max-pool over the same rows: bitwise the same predictions
+    (fused inference path, batch of 2 sparse frames)."""
+    model, batch = _model_and_batch(name)
+    fused = fuse_for_inference(model)
+    out = {}
+    for fill in (-1.0, 1.0):
+        taken = _spy_compact(monkeypatch, fill)
+        out[fill] = _predict(fused, batch, 'rows')
+        assert len(taken) == (8 if fill > 0 else 0)
+    for a, b in zip(out[-1.0], out[1.0]):
+        for k in ('pred_boxes', 'pred_scores', 'pred_labels'):
+            assert torch.equal(a[k], b[k]), k

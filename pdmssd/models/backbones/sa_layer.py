@@ -11,7 +11,7 @@ import torch.nn.functional as F
 
 from pdmssd import ops
 from pdmssd.models.model_utils import pointwise
-from pdmssd.models.model_utils.host import may_be_true
+from pdmssd.models.model_utils.host import may_be_true, values_known
 
 SAMPLE_METHODS = ('D-FPS', 'ctr_aware')
 
@@ -151,10 +151,11 @@ class SAModuleMSG(nn.Module):
 
     # Inference runs each scale in blocks of about this many grouped rows, so that a block's activations stay in
     # cache from one layer to the next (the layers are memory-bound at the small widths of the first stages).
-    BLOCK_ROWS = 32768
+    # 8192 rows ran IA-SSD on a real frame 6 % faster than 32768 (2 threads, docs/performance.md's machine).
+    BLOCK_ROWS = 8192
 
     @staticmethod
-    def _first_layer_rows(layer, xyz_rows, point_part, ctr, flat, empty):
+    def _first_layer_rows(layer, xyz_rows, point_part, ctr, flat, empty, centre=None):
         """First MLP layer of one scale for L centres: (L*K, W1) pre-activations.
 
         W [x_j - c; f_j] + b is split as (W_f f_j + b) + W_x (x_j - c): the feature part ``point_part`` is computed
@@ -165,11 +166,17 @@ class SAModuleMSG(nn.Module):
             xyz_rows: (B*N, 3) source xyz; point_part: (B*N, W1) W_f f_j + b of every source point, or None when
                 the sources have no features; ctr: (L, 3) centres; flat: (L, K) neighbour rows into the B*N
                 sources; empty: (L,) balls without any neighbour.
+            centre: None, or (R,) long: then ``flat`` is (R, 1), one row per listed neighbour, and row r belongs to
+                centre ``centre[r]`` of ``ctr`` / ``empty`` (the compact rows of :meth:`_scale_rows`).
         """
         L, K = flat.shape
         w_xyz = layer.weight.reshape(layer.weight.shape[0], -1)[:, :3]
         idx = flat.reshape(-1)
-        rel = (xyz_rows.index_select(0, idx).view(L, K, 3) - ctr.view(L, 1, 3)).view(-1, 3)
+        if centre is None:
+            rel = (xyz_rows.index_select(0, idx).view(L, K, 3) - ctr.view(L, 1, 3)).view(-1, 3)
+        else:
+            rel = xyz_rows.index_select(0, idx) - ctr.index_select(0, centre)
+            empty = empty.index_select(0, centre)
         if point_part is None:
             pre = F.linear(rel, w_xyz, layer.bias)
         else:
@@ -178,8 +185,35 @@ class SAModuleMSG(nn.Module):
         # values to test (a traced graph, fake tensors) the where is always applied.
         if may_be_true(empty):
             fill = layer.bias if layer.bias is not None else pre.new_zeros(pre.shape[1])
-            pre = torch.where(empty.view(L, 1, 1), fill.to(pre.dtype), pre.view(L, K, -1)).view(-1, pre.shape[1])
+            rows = pre.view(len(empty), -1, pre.shape[1])
+            pre = torch.where(empty.view(-1, 1, 1), fill.to(pre.dtype), rows).view(-1, pre.shape[1])
         return pre
+
+    # A ball with fewer than K points repeats its first neighbour in the empty slots (the ball query's rule), so
+    # those rows equal the ball's first row and cannot change its max. On the CPU, where at most this share of the
+    # slots holds distinct neighbours (sparse scenes, the far range), each scale's MLP runs on the distinct rows
+    # only and a segment max pools them: the same maxima of the same rows with fewer matmul rows. In training each
+    # ball's first row carries the weight of its copies in the BatchNorm statistics (pointwise.batchnorm_rows), so
+    # the statistics, the losses and the gradients are those of the dense rows up to float rounding. Denser inputs
+    # keep the dense path, whose fixed-size max-pool is cheaper than a segment max.
+    COMPACT_FILL = 0.7
+
+    def _compact_slots(self, nb, count):
+        """(slots (R,) long into the B*M*K grouped rows, lengths (B*M,) long, weights (R,) float: copies each
+        row stands for) of the distinct neighbours when :attr:`COMPACT_FILL` says the scale should skip the
+        repeated slots; None for the dense path (also on other devices, where reading the counts would wait for
+        the device, and under torch.compile / export)."""
+        if nb.device.type != 'cpu' or torch.compiler.is_compiling() or not values_known(count):
+            return None
+        K = nb.shape[-1]
+        lengths = count.reshape(-1).clamp(1, K).long()     # an empty ball keeps its slot 0 (zero input)
+        if int(lengths.sum()) > self.COMPACT_FILL * lengths.numel() * K:
+            return None
+        slots = torch.arange(K, device=nb.device).expand(lengths.numel(), K) < lengths[:, None]
+        slots = slots.reshape(-1).nonzero().squeeze(1)
+        first = slots % K == 0
+        weights = torch.where(first, (K + 1 - lengths).index_select(0, slots // K), 1).float()
+        return slots, lengths, weights
 
     def _scale_rows(self, mlp, xyz_rows, feat_rows, new_xyz, nb, count):
         """One scale on the rows layout: (B*M, C_out) max-pooled features (in blocks of centres at inference)."""
@@ -190,6 +224,13 @@ class SAModuleMSG(nn.Module):
         n = xyz_rows.shape[0] // B
         flat = (nb.long() + torch.arange(B, device=nb.device).view(B, 1, 1) * n).view(B * M, K)
         ctr, empty = new_xyz.reshape(B * M, 3), (count == 0).view(B * M)
+        compact = self._compact_slots(nb, count)
+        if compact is not None:
+            slots, lengths, weights = compact
+            rows = self._first_layer_rows(first, xyz_rows, point_part, ctr, flat.view(-1)[slots].view(-1, 1),
+                                          empty, slots // K)
+            rows = pointwise.mlp_rows(mlp, rows, start=1, row_weight=weights)
+            return torch.segment_reduce(rows, 'max', lengths=lengths, axis=0)
 
         def block(sl):
             rows = self._first_layer_rows(first, xyz_rows, point_part, ctr[sl], flat[sl], empty[sl])

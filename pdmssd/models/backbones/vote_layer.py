@@ -4,6 +4,7 @@ import torch
 import torch.nn as nn
 
 from pdmssd.models.backbones.sa_layer import shared_mlp
+from pdmssd.models.model_utils import pointwise
 
 
 class VoteLayer(nn.Module):
@@ -34,7 +35,11 @@ class VoteLayer(nn.Module):
         Returns:
             votes (B, N, 3) and raw (unclamped) offsets (B, N, 3).
         """
-        offsets = self.ctr_reg(self.mlp_modules(features)).transpose(1, 2)
+        if pointwise.current_layout(self.training) == 'rows':   # the same maths as matmuls on (B*N, C) rows
+            rows = pointwise.mlp_rows(self.mlp_modules, pointwise.channels_first_to_rows(features))
+            offsets = pointwise.linear_rows(self.ctr_reg, rows).view(xyz.shape)
+        else:
+            offsets = self.ctr_reg(self.mlp_modules(features)).transpose(1, 2)
         m = self.max_translate.to(offsets.dtype)
         # min/max rather than clamp with tensors: zero gradient where the limit is active, as the reference.
         clamped = torch.maximum(torch.minimum(offsets, m), -m)

@@ -2,9 +2,8 @@
 
 A 1x1 convolution over (B, C, M, K) is a matrix product over the B*M*K positions. On the NCHW layout torch runs
 it at about half the machine's matmul rate (at 1 thread and batch < 16 through its unblocked slow path); on rows
-it is one ``addmm`` per layer, BatchNorm sees channels-last data, ReLU runs in place (or inside the matmul: oneDNN's
-fused linear + bias + ReLU, for the BatchNorm-folded model) and the neighbour max-pool reduces contiguous blocks of
-K rows. The maths is the same; only the summation order inside the products differs.
+it is one ``addmm`` per layer, BatchNorm sees channels-last data (or is folded away, for inference), ReLU runs in
+place and the neighbour max-pool reduces contiguous blocks of K rows. The maths is the same; only the summation order inside the products differs.
 
 The modules are the usual ``nn.Sequential`` of Conv1d/Conv2d (1x1) / Linear, BatchNorm1d/2d and ReLU, so
 parameters, state-dict names and BatchNorm running statistics stay exactly those of the channels-first code.
@@ -67,31 +66,92 @@ def linear_rows(layer, x):
     return F.linear(x, w, layer.bias)
 
 
-def batchnorm_rows(bn, x):
+def batchnorm_rows(bn, x, row_weight=None):
     """BatchNorm1d/2d on rows x (L, C), statistics over all L rows (as over B*M*K positions channels first).
 
     The 2-D (L, C) input takes torch's vectorised channels-last kernels, forward and backward. The running-statistics
     bookkeeping is the one of ``nn.BatchNorm*.forward`` (``num_batches_tracked``, momentum None = cumulative
-    average), so a state dict trained here equals one trained channels first up to float rounding."""
+    average), so a state dict trained here equals one trained channels first up to float rounding.
+
+    ``row_weight`` (L,) float: row l stands for ``row_weight[l]`` identical rows (the compact rows of the SA layers,
+    which leave out a ball's repeated slots); batch statistics are then those of the expanded rows
+    (:class:`_WeightedBatchNorm`). Without batch statistics (eval mode) the weights change nothing."""
     factor = 0.0 if bn.momentum is None else bn.momentum
     if bn.training and bn.track_running_stats and bn.num_batches_tracked is not None:
         bn.num_batches_tracked.add_(1)
         factor = 1.0 / float(bn.num_batches_tracked) if bn.momentum is None else bn.momentum
     use_batch_stats = bn.training or (bn.running_mean is None and bn.running_var is None)
     keep_stats = not bn.training or bn.track_running_stats
+    if row_weight is not None and use_batch_stats:
+        y, mean, var = _WeightedBatchNorm.apply(x, row_weight, bn.weight, bn.bias, bn.eps)
+        if keep_stats and bn.running_mean is not None:
+            with torch.no_grad():
+                n = float(row_weight.sum())
+                bn.running_mean.lerp_(mean.to(bn.running_mean.dtype), factor)
+                bn.running_var.lerp_((var * (n / max(n - 1.0, 1.0))).to(bn.running_var.dtype), factor)
+        return y
     return F.batch_norm(x, bn.running_mean if keep_stats else None, bn.running_var if keep_stats else None,
                         bn.weight, bn.bias, use_batch_stats, factor, bn.eps)
 
 
+def _at_least_fp32(t):
+    return t if t.dtype in (torch.float32, torch.float64) else t.float()
+
+
+class _WeightedBatchNorm(torch.autograd.Function):
+    """Training-mode BatchNorm of rows x (R, C) where row r stands for ``weight[r]`` identical rows: the output,
+    mean and biased variance of BatchNorm over the W = sum(weight) expanded rows, and its backward, where the
+    gradient of row r is the sum of its copies' gradients:
+
+        dx_r = gamma * rstd * (g_r - weight_r / W * (sum_s g_s + xhat_r * sum_s g_s xhat_s)).
+
+    Computed in float32 or wider (as BatchNorm under autocast). Returns (y (R, C), mean (C,), var (C,))."""
+
+    @staticmethod
+    def forward(ctx, x, weight, gamma, beta, eps):
+        with torch.autocast(x.device.type, enabled=False):
+            return _WeightedBatchNorm._forward(ctx, _at_least_fp32(x), weight, gamma, beta, eps)
+
+    @staticmethod
+    def _forward(ctx, x, weight, gamma, beta, eps):
+        w = (weight / weight.sum()).to(x.dtype)
+        mean = w @ x
+        xhat = x - mean
+        var = w @ (xhat * xhat)
+        rstd = torch.rsqrt(var + eps)
+        xhat.mul_(rstd)
+        y = xhat * gamma if gamma is not None else xhat.clone()
+        if beta is not None:
+            y.add_(beta)
+        ctx.save_for_backward(xhat, w, rstd, gamma)
+        ctx.mark_non_differentiable(mean, var)
+        return y, mean, var
+
+    @staticmethod
+    def backward(ctx, gy, _gmean, _gvar):
+        with torch.autocast(gy.device.type, enabled=False):
+            return _WeightedBatchNorm._backward(ctx, _at_least_fp32(gy))
+
+    @staticmethod
+    def _backward(ctx, gy):
+        xhat, w, rstd, gamma = ctx.saved_tensors
+        gbeta = gy.sum(0)
+        ggamma = (gy * xhat).sum(0)
+        scale = rstd * gamma if gamma is not None else rstd
+        gx = torch.addcmul(gbeta, xhat, ggamma)       # sum g + xhat * sum g xhat
+        gx = torch.addcmul(gy, w[:, None], gx, value=-1.0).mul_(scale)
+        return (gx, None, ggamma if gamma is not None and ctx.needs_input_grad[2] else None,
+                gbeta if ctx.needs_input_grad[3] else None, None)
+
+
 _onednn_enabled = [True]
-_fused_linear_relu = [None]   # None: not probed yet; then whether this torch build has the kernel
-_fused_conv_relu = [None]
+_fused_conv_relu = [None]   # None: not probed yet; then whether this torch build has the kernel
 
 
 @contextlib.contextmanager
 def onednn_fusion(enabled):
-    """Allow (default) or forbid the oneDNN fused linear/conv + ReLU kernels inside the block (the unfused ops
-    give the same result; e.g. FLOP counters only see aten matmuls)."""
+    """Allow (default) or forbid the oneDNN fused conv + ReLU kernel inside the block (the unfused ops give the
+    same result; e.g. FLOP counters only see aten convolutions)."""
     old = _onednn_enabled[0]
     _onednn_enabled[0] = bool(enabled)
     try:
@@ -100,40 +160,23 @@ def onednn_fusion(enabled):
         _onednn_enabled[0] = old
 
 
-def _onednn_linear_relu_ok(x):
-    """Whether oneDNN's fused linear + bias + ReLU kernel may run on ``x``: CPU float32, no autograd (the
-    kernel has no backward), and the op exists in this torch build (checked once; any failure falls back)."""
-    if not _onednn_enabled[0] or x.device.type != 'cpu' or x.dtype != torch.float32 \
-            or (torch.is_grad_enabled() and x.requires_grad):
-        return False
-    if _fused_linear_relu[0] is None:
-        try:
-            a, w = torch.randn(4, 3), torch.randn(2, 3)
-            out = torch.ops.mkldnn._linear_pointwise(a, w, None, 'relu', [], '')
-            _fused_linear_relu[0] = bool(torch.allclose(out, torch.relu(a @ w.t()), atol=1e-5))
-        except (AttributeError, RuntimeError, NotImplementedError):
-            _fused_linear_relu[0] = False
-    return _fused_linear_relu[0]
-
-
-
 def linear_relu_rows(layer, x):
-    """ReLU(linear_rows(layer, x)) in one pass when oneDNN's fused kernel can run, else addmm + in-place ReLU."""
-    if _onednn_linear_relu_ok(x) and not layer.weight.requires_grad:
-        w = layer.weight.reshape(layer.weight.shape[0], -1)
-        return torch.ops.mkldnn._linear_pointwise(x.contiguous(), w, layer.bias, 'relu', [], '')
+    """ReLU(linear_rows(layer, x)): one addmm (bias in the product) and an in-place ReLU.
+
+    Not oneDNN's fused linear + bias + ReLU kernel: on the 2-core AMD EPYC of docs/performance.md the
+    addmm (MKL) runs the model's shapes 5-10 % faster than it although the ReLU costs one more pass over the
+    output (the 2048^2 product: 158 against 132 GFLOP/s), and the whole inference path ran 4-9 % faster."""
     return torch.relu_(linear_rows(layer, x))
 
 
-def mlp_rows(seq, x, start=0):
+def mlp_rows(seq, x, start=0, row_weight=None):
     """Run the children ``seq[start:]`` of a shared MLP on rows x (L, C) -> (L, C_out).
 
     Children: pointwise Conv1d/Conv2d/Linear, BatchNorm1d/2d, ReLU, Identity (a BatchNorm folded away by
     ``fuse_for_inference``). ReLU is applied in place: no input of a later backward is overwritten (addmm and
-    BatchNorm do not keep their outputs). A linear layer directly followed by ReLU (the fused model) runs as one
-    kernel without autograd.
+    BatchNorm do not keep their outputs). ``row_weight``: see :func:`batchnorm_rows`.
     """
-    if start == 0 and all(isinstance(m, _ROWS_NATIVE) for m in seq) and not _onednn_linear_relu_ok(x):
+    if start == 0 and all(isinstance(m, _ROWS_NATIVE) for m in seq):
         return seq(x)   # Linear / BatchNorm1d take rows as they are: the module call (and its hooks) as before
     layers = [m for m in list(seq)[start:] if not isinstance(m, nn.Identity)]
     i = 0
@@ -146,7 +189,7 @@ def mlp_rows(seq, x, start=0):
         if isinstance(m, _LINEAR):
             x = linear_rows(m, x)
         elif isinstance(m, (nn.BatchNorm1d, nn.BatchNorm2d)):
-            x = batchnorm_rows(m, x)
+            x = batchnorm_rows(m, x, row_weight)
         elif isinstance(m, nn.ReLU):
             x = torch.relu_(x)
         else:
@@ -156,7 +199,8 @@ def mlp_rows(seq, x, start=0):
 
 
 def _onednn_conv_relu_ok(x, conv):
-    """Like :func:`_onednn_linear_relu_ok` for oneDNN's fused conv2d + bias + ReLU."""
+    """Whether oneDNN's fused conv2d + bias + ReLU kernel may run on ``x``: CPU float32, no autograd (the kernel
+    has no backward), and the op exists in this torch build (checked once; any failure falls back)."""
     if not _onednn_enabled[0] or x.device.type != 'cpu' or x.dtype != torch.float32 or torch.is_grad_enabled() \
             or conv.groups != 1 or not isinstance(conv.padding, tuple):
         return False
