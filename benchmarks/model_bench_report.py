@@ -59,6 +59,23 @@ def profile_section(title, prof, threads, top_shapes=8):
     return L
 
 
+def joint_cost_lines(stages, inf, threads, joint='pdm_ssd', aux='pdm_ssd_aux'):
+    """Where PDM-SSD(J)'s extra latency over PDM-SSD(A) goes, from the per-stage times: one paragraph."""
+    if joint not in stages or aux not in stages:
+        return []
+    lat = {r['config']: r['new_ms'] for r in inf if r['threads'] == threads}
+    extra = {k: stages[joint][k] - stages[aux].get(k, 0.0) for k in stages[joint]}
+    total = sum(stages[joint].values()) - sum(stages[aux].values())
+    top = sorted(extra.items(), key=lambda kv: -kv[1])[:3]
+    return [f'PDM-SSD(J) / PDM-SSD(A) latency: {lat[joint] / lat[aux]:.2f}x ({lat[joint]:.0f} / {lat[aux]:.0f} ms; '
+            f'the paper\'s 1.24x is on a GPU). Of the {total:.0f} ms that J\'s stages take beyond A\'s: ' +
+            ', '.join(f'{k} {v:+.0f} ms' for k, v in top) + '. In the joint mode the neck (point dilation, '
+            'feature filling, the 3x3 heatmap convolutions) runs at inference and its top heatmap cells '
+            '(MODEL.POINT_HEAD.NUM_PSEUDO_CENTERS: 256 in pdm_ssd.yaml) join the 256 votes as query centres of the '
+            'last SA layer, which so groups and runs its largest MLP for twice the centres; in the auxiliary mode the '
+            'neck is a training-only branch that inference skips.', '']
+
+
 def report(args, inf, batch, sizes, train, stages, profiles, cpu_sized):
     """docs/performance.md as text; ``cpu_sized``: the configs whose training speed-up has a target."""
     L = ['# Performance', '',
@@ -114,6 +131,7 @@ def report(args, inf, batch, sizes, train, stages, profiles, cpu_sized):
         for k in keys:
             L.append(f'| {k} | ' + ' | '.join(f'{stages[n][k]:.1f}' if k in stages[n] else '-' for n in names) + ' |')
         L.append('')
+        L += joint_cost_lines(stages, inf, top)
     if batch:
         bs = args.batch
         L += ['## Batch and threads (inference path)', '',
