@@ -33,7 +33,13 @@ def resize_objects(points, boxes, factors):
     new = boxes.copy()
     new[:, 3:6] *= factors
     new[:, 2] = boxes[:, 2] - boxes[:, 5] / 2 + new[:, 5] / 2
-    for k in range(len(boxes)):      # in order: the boxes before k as decided, those after it as they were
+    # Only a box whose circumscribed circle (at the larger of its two sizes) reaches another's can collide: the
+    # exact test below runs for those alone (the same answer; boxes_bev_overlap skips such pairs itself).
+    reach = np.maximum(np.hypot(new[:, 3], new[:, 4]), np.hypot(boxes[:, 3], boxes[:, 4])) / 2
+    dist = np.hypot(boxes[:, None, 0] - boxes[None, :, 0], boxes[:, None, 1] - boxes[None, :, 1])
+    near = ~(dist > reach[:, None] + reach[None, :] + 1e-5)
+    np.fill_diagonal(near, False)
+    for k in np.flatnonzero(near.any(axis=1)):   # in order: the boxes before k as decided, those after as they were
         if boxes_bev_overlap(new[k:k + 1], np.r_[new[:k], boxes[k + 1:]]).any():
             new[k] = boxes[k]
             factors[k] = 1.0
