@@ -420,7 +420,8 @@ def main(argv=None):
     for r in inf:
         print(f'  {r["config"]:<14} {r["threads"]} thr  matmul {r["rate"]:.0f} GFLOP/s  dense {r["dense"]:.2f} '
               f'GFLOP  reference {r["ref_ms"]:.0f} ms ({r["ref_x"]:.2f}x floor)  inference {r["new_ms"]:.0f} ms '
-              f'({r["new_x"]:.2f}x floor)  real frame {r["real_ms"]:.0f} ms ({r["real_x"]:.2f}x)  max|d| boxes {fmt_delta(r["db"])} scores {fmt_delta(r["ds"])}')
+              f'({r["new_x"]:.2f}x floor)  real frame {r["real_ms"]:.0f} ms ({r["real_x"]:.2f}x)  '
+              f'max|d| boxes {fmt_delta(r["db"])} scores {fmt_delta(r["ds"])}')
     torch.set_num_threads(top)
     stages = {}
     for name in configs:
@@ -436,7 +437,8 @@ def main(argv=None):
               'frames/s; ' + '  '.join(f'{v} {r[v + "_fps"]:.2f} ({r[v + "_fps"] / r["reference_fps"]:.2f}x)'
                                        for v in TRAIN_VARIANTS[1:] if r[v + '_fps'] is not None))
     cpu_sized = [c for c in train_configs if c in CPU_SIZED] or train_configs or configs
-    profiles = bench_profiles(cpu_sized, configs, top, args.points, args.train_batch, data, 1 if args.quick else args.repeats)
+    profiles = bench_profiles(cpu_sized, configs, top, args.points, args.train_batch, data,
+                              1 if args.quick else args.repeats)
     args.load = (load_start, os.getloadavg()[0] if hasattr(os, 'getloadavg') else 0.0)
     text = report(args, inf, batch, sizes, train, stages, profiles, CPU_SIZED)
     if args.out:

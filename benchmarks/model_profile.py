@@ -24,8 +24,8 @@ MOVES = ('index', 'gather', 'scatter', 'copy', 'cat', 'stack', 'empty', 'zeros',
          'reshape', 'expand', 'transpose', 'permute', 't', 'unsqueeze', 'squeeze', 'flatten', 'split', 'chunk',
          'unbind', 'repeat', 'masked_select', 'nonzero', 'arange', 'lift_fresh', 'alias', 'detach', 'set_',
          'new_zeros', 'new_empty', 'new_full', 'zero_', 'take', 'where', 'embedding')
-REDUCTIONS = ('segment_reduce', 'max', 'amax', 'min', 'amin', 'sum', 'mean', 'argmax', 'argmin', 'norm', 'any', 'all', 'cumsum',
-              'logsumexp', 'prod', 'var', 'std')
+REDUCTIONS = ('segment_reduce', 'max', 'amax', 'min', 'amin', 'sum', 'mean', 'argmax', 'argmin', 'norm', 'any',
+              'all', 'cumsum', 'logsumexp', 'prod', 'var', 'std')
 KINDS = ('matmul', 'point ops', 'gather / copy / alloc', 'batch norm', 'elementwise', 'reductions', 'other')
 
 

@@ -353,9 +353,9 @@ def doc_lines(exp, zoo_dir):
                      for c, a in next(iter(models.values()))['real_split'].items())
     L += ['', '## Real KITTI frames', '', f'The real validation split (tests/data/kitti_real, never used to train or '
           f'choose anything; `real_split.json` of each run), camera field of view, moderate AP_R40 in %. Moderate '
-          f'positives and the AP ceiling (n − 1)/40 they allow: {ceil}. All eleven frames, so that the previous zoo\'s '
-          f'rows compare like with like; two of them (000008, 000010) calibrated the generator\'s z conventions, so '
-          f'the AP that leaves them out, with the box-error table, is docs/sim_to_real.md\'s.', '']
+          f'positives and the AP ceiling (n − 1)/40 they allow: {ceil}. All eleven frames, so that the previous '
+          f'zoo\'s rows compare like with like; two of them (000008, 000010) calibrated the generator\'s z '
+          f'conventions, so the AP that leaves them out, with the box-error table, is docs/sim_to_real.md\'s.', '']
     L += md_table(['model'] + [h for _, _, h in REAL_COLS],
                   [[label] + [fmt1(m['real_split'].get(c, {}).get(k)) for c, k, _ in REAL_COLS]
                    for n, m0 in models.items()

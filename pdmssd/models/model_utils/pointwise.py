@@ -3,7 +3,8 @@
 A 1x1 convolution over (B, C, M, K) is a matrix product over the B*M*K positions. On the NCHW layout torch runs
 it at about half the machine's matmul rate (at 1 thread and batch < 16 through its unblocked slow path); on rows
 it is one ``addmm`` per layer, BatchNorm sees channels-last data (or is folded away, for inference), ReLU runs in
-place and the neighbour max-pool reduces contiguous blocks of K rows. The maths is the same; only the summation order inside the products differs.
+place and the neighbour max-pool reduces contiguous blocks of K rows. The maths is the same; only the summation
+order inside the products differs.
 
 The modules are the usual ``nn.Sequential`` of Conv1d/Conv2d (1x1) / Linear, BatchNorm1d/2d and ReLU, so
 parameters, state-dict names and BatchNorm running statistics stay exactly those of the channels-first code.
