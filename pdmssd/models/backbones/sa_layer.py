@@ -81,9 +81,10 @@ class SAModuleMSG(nn.Module):
         """Query-centre indices (B, npoint) into the source points.
 
         ``n_valid`` (B,) int numpy array (host values): real points per frame when the frames were padded to a
-        common N by cyclic repetition of their own points. D-FPS over such a padded frame picks its real points first (a repeat ties with its
-        original, which has the lower index), so only the entries past n_valid differ from an unpadded run; they are
-        reset to the cyclic rule (entry j repeats entry j % n_valid), which makes the result batch-independent."""
+        common N by cyclic repetition of their own points. D-FPS over such a padded frame picks its real points
+        first (a repeat ties with its original, which has the lower index), so only the entries past n_valid differ
+        from an unpadded run; they are reset to the cyclic rule (entry j repeats entry j % n_valid), which makes the
+        result batch-independent."""
         B, N, _ = xyz.shape
         if self.npoint == -1:
             return torch.arange(N, device=xyz.device).expand(B, N)
