@@ -370,20 +370,20 @@ def bench_profiles(train_configs, infer_configs, threads, points, batch_size, da
     optimizer) of every CPU-sized training config; each beside its unprofiled median wall time, and the top
     matmul shapes of each re-timed alone beside the 2048^2 rate. Returns {title: profile}."""
     torch.set_num_threads(threads)
-    out = {}
+    fns = {}
     for name in infer_configs:
         model, cfg, n_feat = build(name)
-        run = predictor(fuse_for_inference(model), make_batch(points, 1, n_feat), 'rows')
-        out[f'inference {name} (fused, batch 1)'] = (run, None)
+        fns[f'inference {name} (fused, batch 1)'] = predictor(fuse_for_inference(model),
+                                                              make_batch(points, 1, n_feat), 'rows')
     for name in train_configs:
-        step = train_stepper(name, train_points(load_config(cfg_path(name))), batch_size, 'with_data', data)
-        out[f'training step {name} (default, batch {batch_size}, data in the main process)'] = (step, None)
-    wall = interleaved({k: fn for k, (fn, _) in out.items()}, repeats)
-    for title, (fn, _) in list(out.items()):
+        fns[f'training step {name} (default, batch {batch_size}, data in the main process)'] = train_stepper(
+            name, train_points(load_config(cfg_path(name))), batch_size, 'with_data', data)
+    wall = interleaved(fns, repeats)
+    out = {}
+    for title, fn in fns.items():
         prof = profile_call(fn)
-        prof['wall_unprofiled_ms'] = wall[title] * 1e3
-        prof['rate_2048'], prof['isolated'] = isolated_rates(prof['all']['matmuls'])
-        out[title] = prof
+        rate, isolated = isolated_rates(prof['all']['matmuls'])
+        out[title] = dict(prof, wall_unprofiled_ms=wall[title] * 1e3, rate_2048=rate, isolated=isolated)
     return out
 
 

@@ -65,23 +65,23 @@ def make_batch(n_points, batch_size, n_feat, with_boxes=False):
 
 
 REAL_FRAME = os.path.join(ROOT, 'tests', 'data', 'kitti', 'training')   # the bundled real KITTI frame 000008
-KITTI_IMAGE_SHAPE = (375, 1242)   # (H, W) of KITTI's image_2 (frame 000008's image)
+POINT_CLOUD_RANGE = (0.0, -40.0, -3.0, 70.4, 40.0, 1.0)                  # the shipped configs' range
 
 
 def real_frame_batch(n_points, n_feat, frame='000008', seed=0):
     """batch_dict of one real KITTI scan as the test pipeline sees it: the points in the camera field of view and
-    the point cloud range, ``n_points`` of them drawn at random (without replacement where there are enough).
+    the point cloud range, ``n_points`` of them drawn at random (with replacement only where there are fewer).
 
     Real scans are much denser near the sensor than :func:`synthetic_scene`'s uniform ground, so the SA layers'
     balls hold more distinct neighbours: the latency of this input is the one to compare with a real frame's."""
     from pdmssd.datasets.kitti.calibration import Calibration
+    from pdmssd.datasets.kitti.kitti_readers import read_image_shape
+    from pdmssd.utils.box_utils import mask_points_in_range
     from pdmssd.utils.point_io import read_points_bin
     pts = read_points_bin(os.path.join(REAL_FRAME, 'velodyne', f'{frame}.bin'))
     calib = Calibration.from_file(os.path.join(REAL_FRAME, 'calib', f'{frame}.txt'))
-    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
-    keep = calib.fov_flag(pts[:, :3], KITTI_IMAGE_SHAPE) & (x >= 0) & (x < 70.4) & (np.abs(y) < 40) & (z >= -3) \
-        & (z < 1)
-    pts = pts[keep]
+    shape = read_image_shape(os.path.join(REAL_FRAME, 'image_2', f'{frame}.png'))
+    pts = pts[calib.fov_flag(pts[:, :3], shape) & mask_points_in_range(pts, POINT_CLOUD_RANGE, use_z=True)]
     rng = np.random.default_rng(seed)
     pts = pts[rng.choice(len(pts), n_points, replace=len(pts) < n_points)]
     points = np.concatenate([np.zeros((n_points, 1), np.float32), pts[:, :n_feat]], 1).astype(np.float32)

@@ -28,8 +28,8 @@ def profile_section(title, prof, threads, top_shapes=8):
     """Markdown lines of one profile of benchmarks/model_profile.py: time per op kind (per phase where the call
     marked phases) and the most expensive matmul shapes with their rates in the model and alone."""
     from model_profile import KINDS, shape_text
-    phases = [k for k in prof if k not in ('all', 'wall_unprofiled_ms', 'rate_2048', 'isolated')]
-    cols = phases + ['all'] if phases else ['all']
+    parts = dict(prof['phases'], all=prof['all'])     # the phases in time order, then the whole call
+    cols = list(parts)
     whole = prof['all']
     L = [f'### {title}, {threads} threads', '',
          f'Unprofiled median {prof["wall_unprofiled_ms"]:.0f} ms; profiled {whole["wall_ms"]:.0f} ms, of which ops '
@@ -38,11 +38,11 @@ def profile_section(title, prof, threads, top_shapes=8):
          '|---|' + '---|' * (len(cols) + 2)]
     for kind in KINDS + ('outside ops',):
         def ms(c):
-            return prof[c]['outside_ms'] if kind == 'outside ops' else prof[c]['kinds'][kind][0]
+            return parts[c]['outside_ms'] if kind == 'outside ops' else parts[c]['kinds'][kind][0]
         calls = '-' if kind == 'outside ops' else str(whole['kinds'][kind][1])
         L.append(f'| {kind} | ' + ' | '.join(f'{ms(c):.1f}' for c in cols) +
                  f' | {ms("all") / whole["wall_ms"] * 100:.0f} % | {calls} |')
-    L.append('| wall (profiled) | ' + ' | '.join(f'{prof[c]["wall_ms"]:.1f}' for c in cols) + ' | 100 % | |')
+    L.append('| wall (profiled) | ' + ' | '.join(f'{parts[c]["wall_ms"]:.1f}' for c in cols) + ' | 100 % | |')
     mm = whole['matmuls'][:top_shapes]
     if mm:
         flop = sum(r['gflop'] or 0.0 for r in whole['matmuls'])

@@ -107,10 +107,10 @@ def _summary(events, wall_ms):
 
 
 def profile_call(fn, warmup=1):
-    """Profile one call of ``fn`` (after ``warmup`` unprofiled calls). Returns {'all': summary} plus one summary
-    per phase that ``fn`` marks with ``record_function('phase:<name>')``; a summary is dict(wall_ms (profiled),
-    ops_ms, kinds {kind: [ms, calls]}, matmuls [dict(op, shape, calls, ms, gflop, rate)] slowest first,
-    outside_ms)."""
+    """Profile one call of ``fn`` (after ``warmup`` unprofiled calls). Returns dict(all=summary, phases={name:
+    summary}) with one summary per phase that ``fn`` marks with ``record_function('phase:<name>')``, in time
+    order; a summary is dict(wall_ms (profiled), ops_ms, kinds {kind: [ms, calls]}, matmuls [dict(op, shape,
+    calls, ms, gflop, rate)] slowest first, outside_ms)."""
     from torch.profiler import ProfilerActivity, profile
     for _ in range(warmup):
         fn()
@@ -119,10 +119,9 @@ def profile_call(fn, warmup=1):
         fn()
         wall = (time.perf_counter() - t0) * 1e3
     events, phases = _events(prof)
-    out = {'all': _summary(events, wall)}
-    for name, (a, b) in sorted(phases.items(), key=lambda kv: kv[1][0]):
-        out[name] = _summary([e for e in events if a <= e[3] < b], (b - a) / 1e3)
-    return out
+    return {'all': _summary(events, wall),
+            'phases': {name: _summary([e for e in events if a <= e[3] < b], (b - a) / 1e3)
+                       for name, (a, b) in sorted(phases.items(), key=lambda kv: kv[1][0])}}
 
 
 def _replay(rec):

@@ -242,7 +242,7 @@ class IASSD_Backbone(nn.Module):
                 if counts[b]:
                     rows = data[bidx == b]
                     per[b] = rows[torch.arange(n_max, device=rows.device) % int(counts[b])]
-            valid = torch.tensor((counts > 0).tolist(), dtype=torch.bool, device=points.device)
+            valid = torch.from_numpy(counts > 0).to(points.device)
         xyz = per[..., :3].contiguous()
         feats = per[..., 3:].transpose(1, 2).contiguous() if self.in_feature_channels > 0 else None
         return xyz, feats, valid, n_valid

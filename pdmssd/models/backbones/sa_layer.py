@@ -200,8 +200,8 @@ class SAModuleMSG(nn.Module):
     COMPACT_FILL = 0.7
 
     def _compact_slots(self, nb, count):
-        """(slots (R,) long into the B*M*K grouped rows, lengths (B*M,) long, weights (R,) float: copies each
-        row stands for) of the distinct neighbours when :attr:`COMPACT_FILL` says the scale should skip the
+        """(slots (R,) long into the B*M*K grouped rows, their centres (R,) long, lengths (B*M,) long, weights
+        (R,) float: copies each row stands for) of the distinct neighbours when :attr:`COMPACT_FILL` says the scale should skip the
         repeated slots; None for the dense path (also on other devices, where reading the counts would wait for
         the device, and under torch.compile / export)."""
         if nb.device.type != 'cpu' or torch.compiler.is_compiling() or not values_known(count):
@@ -212,9 +212,9 @@ class SAModuleMSG(nn.Module):
             return None
         slots = torch.arange(K, device=nb.device).expand(lengths.numel(), K) < lengths[:, None]
         slots = slots.reshape(-1).nonzero().squeeze(1)
-        first = slots % K == 0
-        weights = torch.where(first, (K + 1 - lengths).index_select(0, slots // K), 1).float()
-        return slots, lengths, weights
+        centre = slots // K
+        weights = torch.where(slots % K == 0, (K + 1 - lengths).index_select(0, centre), 1).float()
+        return slots, centre, lengths, weights
 
     def _scale_rows(self, mlp, xyz_rows, feat_rows, new_xyz, nb, count):
         """One scale on the rows layout: (B*M, C_out) max-pooled features (in blocks of centres at inference)."""
@@ -227,9 +227,9 @@ class SAModuleMSG(nn.Module):
         ctr, empty = new_xyz.reshape(B * M, 3), (count == 0).view(B * M)
         compact = self._compact_slots(nb, count)
         if compact is not None:
-            slots, lengths, weights = compact
+            slots, centre, lengths, weights = compact
             rows = self._first_layer_rows(first, xyz_rows, point_part, ctr, flat.view(-1)[slots].view(-1, 1),
-                                          empty, slots // K)
+                                          empty, centre)
             rows = pointwise.mlp_rows(mlp, rows, start=1, row_weight=weights)
             return torch.segment_reduce(rows, 'max', lengths=lengths, axis=0)
 
