@@ -43,6 +43,10 @@ RING = (0.3, 1.5)            # metres around a box footprint (BEV) whose ground 
 LOCAL_BAND = 0.08            # metres from a local ground plane that a point may lie to count as ground
 SENSOR_CORRIDOR = ((4.0, 15.0), 4.0)   # (x range, |y| limit) in metres of the road patch that gives the sensor height
 BOTTOM_RANGE = 30.0          # metres: Cars farther away have too few ground points around them
+TOP_BANDS = ((0.0, 12.0), (12.0, 20.0), (20.0, 30.0))   # metres (BEV distance of a Car) of the top-gap bands
+MIN_CAR_POINTS = 60          # points above its local ground inside a Car's footprint for the top gap and low share
+LOW_BAND = 0.20              # metres above a Car label's bottom of the low-share statistic
+CROWN_FRAMES = 60            # synthetic frames (seed 0) of the crown-only split that the top margin is read against
 CALIBRATION_BEGIN = '<!-- z conventions: written by benchmarks/realism.py --calibrate, do not edit by hand -->'
 CALIBRATION_END = '<!-- end of z conventions -->'
 
@@ -64,7 +68,12 @@ STATS = [   # (key, meaning, per: 'frame' = one value per frame, 'box' = one val
     ('road_slope', 'road slope along x (the same fit; rising ahead > 0)', 'frame'),
     ('car_bottom_above_ground', f'Car label bottom above the local ground (m, Cars within {BOTTOM_RANGE:g} m, '
                                 f'per box)', 'box'),
+    ('car_top_gap', f'Car label top above its highest point (m, Cars within {BOTTOM_RANGE:g} m, per box)', 'box'),
+    ('car_low_share', f'share of a Car\'s points in its lowest {LOW_BAND * 100:g} cm (Cars within '
+                      f'{BOTTOM_RANGE:g} m, per box)', 'box'),
 ]
+
+SIDE_KEYS = ('car_top_gap_dist',)   # per-box values that ride beside a row (the top gaps' distances), not rows
 
 
 def fit_ground_plane(points, band=GROUND_BAND, seed=0):
@@ -143,6 +152,25 @@ def bottom_above_ground(points, boxes):
                      for b in np.asarray(boxes, np.float64)])
 
 
+def car_fit(points, boxes):
+    """How each Car box (K, 7) sits on its points (N, 3+): ``(top_gap, low_share, n)``, each (K,): the label top
+    minus the highest point, and the share of the points within ``LOW_BAND`` of the label bottom, of the points
+    inside the box's footprint, below its top + 0.5 m and more than 5 cm above the :func:`local_ground` of its
+    ``RING`` (the car, not the road under it); NaN where fewer than ``MIN_CAR_POINTS`` remain. Read on a roof,
+    which the beams cross at a grazing angle, the 2 cm range noise moves a point's z by millimetres."""
+    p = np.asarray(points, np.float64)[:, :3]
+    out = np.full((3, len(boxes)), np.nan)
+    for k, b in enumerate(np.asarray(boxes, np.float64)):
+        c, s = np.cos(b[6]), np.sin(b[6])
+        d = p - b[:3]
+        lx, ly, lz = d[:, 0] * c + d[:, 1] * s, -d[:, 0] * s + d[:, 1] * c, d[:, 2] + b[5] / 2
+        ground = local_ground(p[ring_points(p, b)], b[:2]) - (b[2] - b[5] / 2)
+        m = (np.abs(lx) <= b[3] / 2) & (np.abs(ly) <= b[4] / 2) & (lz > ground + 0.05) & (lz < b[5] + 0.5)
+        if m.sum() >= MIN_CAR_POINTS:      # NaN ground: no point passes, so the box gets NaN
+            out[:, k] = b[5] - lz[m].max(), float((lz[m] < LOW_BAND).mean()), m.sum()
+    return out
+
+
 def ground_at_sensor(points):
     """(height under the sensor (m, LiDAR z), slope along x) of the road in ``SENSOR_CORRIDOR`` ahead of the
     sensor (the ego lane: road, seldom anything else), from :func:`local_ground`-style robust plane fits."""
@@ -169,6 +197,7 @@ def frame_stats(points, annos):
     car = (names == 'Car') & (dist >= CAR_BAND[0]) & (dist < CAR_BAND[1])
     near_car = (names == 'Car') & (dist < BOTTOM_RANGE)
     bottoms = bottom_above_ground(points, boxes[near_car]) if near_car.any() else np.zeros(0)
+    top_gap, low_share, _ = car_fit(points, boxes[near_car])
     sensor_z, slope = ground_at_sensor(points)
     return {
         'fov_points': base['fov_points'],
@@ -185,6 +214,9 @@ def frame_stats(points, annos):
         'ground_at_sensor': sensor_z,
         'road_slope': slope,
         'car_bottom_above_ground': [round(float(v), 4) for v in bottoms if np.isfinite(v)],
+        'car_top_gap': [round(float(v), 4) for v in top_gap if np.isfinite(v)],
+        'car_top_gap_dist': [round(float(v), 2) for v, g in zip(dist[near_car], top_gap) if np.isfinite(g)],
+        'car_low_share': [round(float(v), 4) for v in low_share if np.isfinite(v)],
     }
 
 
@@ -256,26 +288,62 @@ def write_table(doc, lines, begin=TABLE_BEGIN, end=TABLE_END):
     write_between_markers(doc, begin, end, lines)
 
 
+def top_gap_bands(stats):
+    """[(median car_top_gap, Cars)] per ``TOP_BANDS`` band of frame statistics (NaN for an empty band)."""
+    gaps, dist = values(stats, 'car_top_gap', 'box'), values(stats, 'car_top_gap_dist', 'box')
+    out = []
+    for lo, hi in TOP_BANDS:
+        g = gaps[(dist >= lo) & (dist < hi)]
+        out.append((float(np.median(g)) if len(g) else float('nan'), int(len(g))))
+    return out
+
+
+def crown_only_stats(frames=CROWN_FRAMES, seed=0):
+    """Frame statistics of a fresh synthetic val split whose Car labels touch their roofs' peaks
+    (``shapes.CAR_TOP_MARGIN`` set to 0 while it is generated): the top gap the roof's shape and the beams alone
+    leave, against which the real one gives the labels' margin."""
+    from pdmssd.datasets.synthetic import shapes
+    from pdmssd.datasets.synthetic.generate import generate_dataset
+    saved = shapes.CAR_TOP_MARGIN
+    shapes.CAR_TOP_MARGIN = (0.0, 0.0)
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            generate_dataset(tmp, 0, frames, seed=seed, workers=1, log=lambda *a: None)
+            return split_stats(tmp, 'val')
+    finally:
+        shapes.CAR_TOP_MARGIN = saved
+
+
 def calibrate(real_root=REAL_SPLIT, frames=CALIBRATION_FRAMES):
     """The z conventions measured on the calibration frames, metres: per frame ``ground_at_sensor`` and
     ``road_slope`` (:func:`ground_at_sensor`), per Car within ``BOTTOM_RANGE`` ``bottoms``
     (:func:`bottom_above_ground`); ``mount_height`` (minus the median road height under the sensor),
     ``slope_mean`` (the generator's mean road slope), ``bottom_median`` and ``bottom_spread`` (1.4826 x the median
-    absolute deviation: the standard deviation of a normal law of the same spread), rounded to 1 mm / 0.001."""
+    absolute deviation: the standard deviation of a normal law of the same spread), rounded to 1 mm / 0.001;
+    ``top_gap_real`` and ``top_gap_crown``, [(median, Cars)] per ``TOP_BANDS`` band (:func:`top_gap_bands`) of the
+    calibration frames and of :func:`crown_only_stats`, and ``top_margin``, their mean difference to 5 mm: how far
+    above the roof's peak KITTI's annotators put a Car's top."""
     stats = split_stats(real_root, ids=list(frames))
     ground = [s['ground_at_sensor'] for s in stats]
     slope = [s['road_slope'] for s in stats]
     bottoms = np.array([v for s in stats for v in s['car_bottom_above_ground']])
     med = float(np.median(bottoms))
+    real_top, crown_top = top_gap_bands(stats), top_gap_bands(crown_only_stats())
+    diff = [r - c for (r, _), (c, _) in zip(real_top, crown_top) if np.isfinite(r) and np.isfinite(c)]
     return {'frames': list(frames), 'ground_at_sensor': [round(g, 4) for g in ground],
             'road_slope': [round(v, 4) for v in slope], 'bottoms': [round(float(v), 4) for v in bottoms],
             'mount_height': round(-float(np.median(ground)), 3), 'slope_mean': round(float(np.mean(slope)), 3),
-            'bottom_median': round(med, 3), 'bottom_spread': round(1.4826 * float(np.median(np.abs(bottoms - med))), 3)}
+            'bottom_median': round(med, 3), 'bottom_spread': round(1.4826 * float(np.median(np.abs(bottoms - med))), 3),
+            'top_gap_real': [(round(g, 4), n) for g, n in real_top],
+            'top_gap_crown': [(round(g, 4), n) for g, n in crown_top],
+            'top_margin': round(float(np.mean(diff)) * 200) / 200}     # to 5 mm
 
 
 def calibration_lines(cal):
     """Markdown lines of :func:`calibrate`'s result."""
     per = lambda key, fmt: ', '.join(f'{f}: {v:{fmt}}' for f, v in zip(cal['frames'], cal[key]))  # noqa: E731
+    top = lambda key: ' · '.join(f'{g:+.3f} ({n})' for g, n in cal[key])  # noqa: E731
+    bands = ' · '.join(f'{lo:g}–{hi:g}' for lo, hi in TOP_BANDS)
     return [f"Measured on the calibration frames {', '.join(cal['frames'])} of `tests/data/kitti_real`, camera-FOV "
             f"points (`python benchmarks/realism.py --calibrate`), metres:", '',
             '| quantity | measured | summary |', '|---|---|---|',
@@ -284,7 +352,10 @@ def calibration_lines(cal):
             f"| road slope along x (rising ahead > 0) | {per('road_slope', '+.4f')} | mean {cal['slope_mean']:+.3f} |",
             f"| Car label bottom above the local ground ({len(cal['bottoms'])} Cars within {BOTTOM_RANGE:g} m) | "
             f"{' '.join(f'{v:+.3f}' for v in sorted(cal['bottoms']))} | median {cal['bottom_median']:+.3f}, spread "
-            f"(1.4826 MAD) {cal['bottom_spread']:.3f} |"]
+            f"(1.4826 MAD) {cal['bottom_spread']:.3f} |",
+            f"| Car label top above its highest point, Cars {bands} m: calibration frames / a synthetic split whose "
+            f"labels touch the roof ({CROWN_FRAMES} frames, seed 0) | {top('top_gap_real')} / {top('top_gap_crown')} "
+            f"| the labels' top margin: {cal['top_margin']:.3f} (mean difference) |"]
 
 
 def generator_version():

@@ -78,7 +78,7 @@ def test_ground_plane_fit_recovers_the_tilted_road_beside_a_wall_and_objects():
 def test_frame_stats_equal_the_counts_the_scene_was_built_with():
     points, annos, t = _hand_made_scene()
     st = realism.frame_stats(points, annos)
-    assert set(st) == {k for k, _, _ in realism.STATS}
+    assert set(st) == {k for k, _, _ in realism.STATS} | set(realism.SIDE_KEYS)
     assert st['fov_points'] == t['n']
     assert np.isclose(st['reflectance_zero'], t['zeros'] / t['n'])
     assert np.isclose(st['reflectance_median'], t['median'])
@@ -225,9 +225,10 @@ def test_a_frame_without_points_in_the_fov_is_an_error_naming_it(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------- z conventions
-def _sloped_scene(slope=0.015, height=1.70, bottom=0.05, noise=0.02):
+def _sloped_scene(slope=0.015, height=1.70, bottom=0.05, noise=0.02, body_z=(0.3, 1.5)):
     """Road ``z = slope x - height`` with range noise, a car box whose bottom is ``bottom`` above the road under
-    its centre, points on its sides, a wall beside it. Returns (points (N, 3), box (7,))."""
+    its centre, points on its sides from ``body_z`` above its bottom, a wall beside it. Returns (points (N, 3),
+    box (7,))."""
     rng = np.random.default_rng(4)
     gx, gy = np.meshgrid(np.arange(3.0, 40.0, 0.2), np.arange(-8.0, 8.0, 0.2))
     road = np.c_[gx.ravel(), gy.ravel(), slope * gx.ravel() - height + rng.normal(0, noise, gx.size)]
@@ -235,7 +236,7 @@ def _sloped_scene(slope=0.015, height=1.70, bottom=0.05, noise=0.02):
     box[2] = slope * 20.0 - height + bottom + box[5] / 2
     from pdmssd.utils.box_utils import points_in_boxes_mask
     road = road[~points_in_boxes_mask(road, box[None], margin=0.0)[0] | (road[:, 2] < box[2] - box[5] / 2)]
-    body = np.c_[rng.uniform(-2, 2, 500), rng.uniform(-0.85, 0.85, 500), rng.uniform(0.3, 1.5, 500)]
+    body = np.c_[rng.uniform(-2, 2, 500), rng.uniform(-0.85, 0.85, 500), rng.uniform(*body_z, 500)]
     c, s = np.cos(box[6]), np.sin(box[6])
     body = np.c_[box[0] + body[:, 0] * c - body[:, 1] * s, box[1] + body[:, 0] * s + body[:, 1] * c,
                  box[2] - box[5] / 2 + body[:, 2]]
@@ -252,11 +253,23 @@ def test_local_ground_and_the_bottom_offset_are_not_biased_by_noise_or_slope():
     assert np.isnan(realism.bottom_above_ground(points[:3], box[None])[0])   # too few points around the box
 
 
+def test_car_fit_reads_the_top_gap_and_the_low_share_of_the_car_points_only():
+    points, box = _sloped_scene(bottom=0.0, body_z=(0.12, 1.43))
+    body = points[-900:-400]                               # the car's 500 points (the wall's 400 come last)
+    z = body[:, 2] - (box[2] - box[5] / 2)
+    top_gap, low_share, n = realism.car_fit(points, box[None])[:, 0]
+    assert n == 500 and top_gap == pytest.approx(box[5] - z.max(), abs=1e-6)   # the road under it is left out
+    assert low_share == pytest.approx((z < realism.LOW_BAND).mean(), abs=1e-6) and 0.05 < low_share < 0.1
+    few = np.r_[points[:-900], body[:realism.MIN_CAR_POINTS - 1]]
+    assert np.isnan(realism.car_fit(few, box[None])).all()
+
+
 def test_the_generator_uses_the_z_conventions_the_calibration_frames_measure():
     """A fresh measurement on the calibration frames: the generator's mean road slope is the measured mean, the
-    published 1.73 m mounting height lies within the measurement's few centimetres, and the label bottoms sit on
-    the ground within twice the standard error of their median (so the generator adds no offset)."""
-    from pdmssd.datasets.synthetic import scene
+    published 1.73 m mounting height lies within the measurement's few centimetres, the label bottoms sit on
+    the ground within twice the standard error of their median (so the generator adds no offset), and the Car
+    labels' top margin above the roof is the measured one."""
+    from pdmssd.datasets.synthetic import scene, shapes
     from pdmssd.datasets.synthetic.sensor import LidarModel
     cal = realism.calibrate()
     assert cal['frames'] == list(realism.CALIBRATION_FRAMES) == ['000008', '000010']
@@ -264,5 +277,12 @@ def test_the_generator_uses_the_z_conventions_the_calibration_frames_measure():
     assert abs(LidarModel().mount_height - cal['mount_height']) < 0.05
     se = cal['bottom_spread'] / np.sqrt(len(cal['bottoms']))
     assert abs(cal['bottom_median']) < 2 * se
+    # the Car labels' top margin above the roof: the generator's is the measured one, and the real top gap grows
+    # with distance as the crowned roof's does (the beams cross it ever farther from its peak)
+    assert shapes.CAR_TOP_MARGIN[0] == pytest.approx(cal['top_margin'], abs=1e-9) and 0.02 <= cal['top_margin'] <= 0.06
+    assert [n for _, n in cal['top_gap_real']] == [4, 3, 2] and min(n for _, n in cal['top_gap_crown']) >= 20
+    for key in ('top_gap_real', 'top_gap_crown'):
+        gaps = [g for g, _ in cal[key]]
+        assert gaps == sorted(gaps)
     doc = open(realism.DOC).read()                          # the doc's table is this measurement
     assert '\n'.join(realism.calibration_lines(cal)) in doc

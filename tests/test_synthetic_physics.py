@@ -308,8 +308,8 @@ def test_generated_folder_is_stamped_and_accepted(tmp_path):
     out = tmp_path / 'synth'
     generate_dataset(str(out), 1, 0, seed=3)
     stamp = json.loads((out / STAMP_FILE).read_text())
-    assert stamp['generator_version'] == GENERATOR_VERSION == 4 and stamp['seed'] == 3
-    assert dataset_generator_version(str(out)) == 4 and stale_reason(str(out)) is None
+    assert stamp['generator_version'] == GENERATOR_VERSION == 5 and stamp['seed'] == 3
+    assert dataset_generator_version(str(out)) == 5 and stale_reason(str(out)) is None
     check_generator_version(str(out))
 
 

@@ -116,8 +116,9 @@ def test_ground_near_sensor_in_random_scenes():
     for i in range(3):
         fr = generate_frame(11, i)
         p = fr.scan.points[fr.scan.group == -1]
-        near = np.hypot(p[:, 0], p[:, 1]) < 6
-        assert near.sum() > 500
+        # the ego lane around the sensor is road (a narrow street's raised sidewalks begin 2-3 m to the side)
+        near = (np.abs(p[:, 0]) < 6) & (np.abs(p[:, 1]) < 1.5)
+        assert near.sum() > 200
         assert abs(np.median(p[near, 2]) + H) < 0.08
 
 

@@ -132,6 +132,18 @@ def _plates(pr, l, y_half, z, paint):
         pr.box((-l / 2, lo_y, z + 0.12), (-l / 2 + 0.03, hi_y, z + 0.27), LIGHT)
 
 
+CAR_CLEARANCE = (0.13, 0.19)   # metres from the road up to a car body's lower edge (sills, bumpers), drawn per car
+ROOF_CROWN = (0.08, 0.14)   # metres from a car roof's edge at the glass up to its peak, drawn per car
+CAR_TOP_MARGIN = (0.040, 0.015)   # metres from a car's roof peak up to its label's top: (mean, sd), see docs/synthetic.md
+
+
+def _top_margin(rng):
+    """A car label's top above the car's highest point (m, >= 0): KITTI's annotators leave a few centimetres above
+    the roof, measured on the calibration frames (docs/synthetic.md, "Z conventions")."""
+    mean, sd = CAR_TOP_MARGIN
+    return float(np.clip(rng.normal(mean, sd), 0.0, 2 * mean))
+
+
 def make_car(l, w, h, rng):
     """Car: lower body, glass cabin with a painted roof, four wheels, plates and rear lights."""
     pr = Primitives()
@@ -140,13 +152,17 @@ def make_car(l, w, h, rng):
     paint = (float(rng.uniform(0.15, 0.8)), float(rng.uniform(0.02, 0.35)), float(rng.uniform(1.5, 5.0)))
     r = float(np.clip(0.21 * h, 0.27, 0.38))
     z_belt = float(rng.uniform(0.56, 0.64) * h)
-    pr.box((-l / 2 + 0.02, -w / 2 + 0.01, 0.65 * r), (l / 2 - 0.02, w / 2 - 0.01, z_belt), paint)
+    pr.box((-l / 2 + 0.02, -w / 2 + 0.01, float(rng.uniform(*CAR_CLEARANCE))), (l / 2 - 0.02, w / 2 - 0.01, z_belt),
+           paint)
     front = float(rng.uniform(0.10, 0.22)) * l
     back = float(rng.uniform(0.30, 0.42)) * l
     cw = 0.86 * w / 2
-    roof_t = 0.05
-    pr.box((-back, -cw, z_belt), (front, cw, h - roof_t), GLASS)
-    pr.box((-back + 0.1, -cw + 0.03, h - roof_t), (front - 0.15, cw - 0.03, h), paint)
+    peak = h - _top_margin(rng)
+    crown = float(rng.uniform(*ROOF_CROWN))
+    pr.box((-back, -cw, z_belt), (front, cw, peak - crown), GLASS)
+    # the roof is the upper half of an ellipsoid standing on the cabin's glass: cambered across and curving down
+    # into the windscreen and the rear window, so a ring crossing it far from its middle lands below the peak
+    pr.ellipsoid(((front - back) / 2, 0.0, peak - crown), ((front + back) / 2, cw, crown), paint)
     _wheels(pr, (-0.31 * l, 0.31 * l), w, r)
     _plates(pr, l, w / 2, 0.5 * z_belt + 0.3 * r, paint)
     return pr
