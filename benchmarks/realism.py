@@ -47,6 +47,9 @@ TOP_BANDS = ((0.0, 12.0), (12.0, 20.0), (20.0, 30.0))   # metres (BEV distance o
 MIN_CAR_POINTS = 60          # points above its local ground inside a Car's footprint for the top gap and low share
 LOW_BAND = 0.20              # metres above a Car label's bottom of the low-share statistic
 CROWN_FRAMES = 60            # synthetic frames (seed 0) of the crown-only split that the top margin is read against
+ZERO_BANDS = ((0.0, 10.0), (10.0, 20.0), (20.0, 30.0), (30.0, 45.0), (45.0, 80.0))   # metres (BEV range)
+ZERO_MATCH_BAND = 3          # the band (30-45 m) in which the real road's reflectance turns to 0: the one matched
+ZERO_FRAMES = 8              # synthetic frames (seed 0) per intensity floor tried
 CALIBRATION_BEGIN = '<!-- z conventions: written by benchmarks/realism.py --calibrate, do not edit by hand -->'
 CALIBRATION_END = '<!-- end of z conventions -->'
 
@@ -314,6 +317,54 @@ def crown_only_stats(frames=CROWN_FRAMES, seed=0):
         shapes.CAR_TOP_MARGIN = saved
 
 
+def zero_counts(points, boxes):
+    """(2, len(ZERO_BANDS), 2) [zeros, points] per ``ZERO_BANDS`` range band of the road (within ``GROUND_BAND``
+    of the :func:`fit_ground_plane` plane) and of the rest of the (N, 4) points, the points inside the (K, 7)
+    labelled boxes left out."""
+    from pdmssd.utils.box_utils import points_in_boxes_owner
+    p = np.asarray(points, np.float64)
+    free = points_in_boxes_owner(p, boxes) < 0 if len(boxes) else np.ones(len(p), bool)
+    road = plane_distance(p, fit_ground_plane(p)) < GROUND_BAND
+    r, zero = np.hypot(p[:, 0], p[:, 1]), p[:, 3] == 0
+    out = np.zeros((2, len(ZERO_BANDS), 2), np.int64)
+    for k, m in enumerate((free & road, free & ~road)):
+        for b, (lo, hi) in enumerate(ZERO_BANDS):
+            sel = m & (r >= lo) & (r < hi)
+            out[k, b] = zero[sel].sum(), sel.sum()
+    return out
+
+
+def shares(counts):
+    """Zero shares (2, bands) of :func:`zero_counts` totals (NaN for an empty band)."""
+    with np.errstate(invalid='ignore', divide='ignore'):
+        return counts[..., 0] / counts[..., 1]
+
+
+def synthetic_zero_counts(threshold, frames=ZERO_FRAMES, seed=0):
+    """:func:`zero_counts` summed over ``frames`` fresh synthetic frames (camera-FOV points) whose sensor reads 0
+    below the intensity floor ``threshold`` (``LidarModel.zero_threshold``)."""
+    from pdmssd.datasets.synthetic.generate import generate_frame
+    from pdmssd.datasets.synthetic.sensor import LidarModel
+    total = 0
+    for i in range(frames):
+        fr = generate_frame(seed, i, lidar=LidarModel(zero_threshold=threshold))
+        pts = fr.scan.points[fr.calib.fov_flag(fr.scan.points, fr.image_shape)]
+        total = total + zero_counts(pts, fr.boxes_lidar)
+    return total
+
+
+def calibrate_zero_threshold(real, lo=0.05, hi=2.0, steps=8):
+    """The intensity floor whose synthetic road turns to 0 with range as the real one does: bisection (``steps``
+    halvings of [lo, hi]) on the road's zero share in band ``ZERO_MATCH_BAND``, which grows with the floor, to match
+    ``real`` (:func:`zero_counts` totals). Returns (floor rounded to 0.01, the synthetic counts at it)."""
+    target = shares(real)[0, ZERO_MATCH_BAND]
+    for _ in range(steps):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if shares(synthetic_zero_counts(mid))[0, ZERO_MATCH_BAND] < target else (lo, mid)
+    floor = round((lo + hi) / 2, 2)
+    return floor, synthetic_zero_counts(floor)
+
+
 def calibrate(real_root=REAL_SPLIT, frames=CALIBRATION_FRAMES):
     """The z conventions measured on the calibration frames, metres: per frame ``ground_at_sensor`` and
     ``road_slope`` (:func:`ground_at_sensor`), per Car within ``BOTTOM_RANGE`` ``bottoms``
@@ -322,8 +373,15 @@ def calibrate(real_root=REAL_SPLIT, frames=CALIBRATION_FRAMES):
     absolute deviation: the standard deviation of a normal law of the same spread), rounded to 1 mm / 0.001;
     ``top_gap_real`` and ``top_gap_crown``, [(median, Cars)] per ``TOP_BANDS`` band (:func:`top_gap_bands`) of the
     calibration frames and of :func:`crown_only_stats`, and ``top_margin``, their mean difference to 5 mm: how far
-    above the roof's peak KITTI's annotators put a Car's top."""
+    above the roof's peak KITTI's annotators put a Car's top; ``zero_real`` / ``zero_synthetic``, the zero shares
+    (road, rest) x ``ZERO_BANDS`` (:func:`zero_counts`) of the calibration frames and of synthetic frames at
+    ``zero_threshold``, the intensity floor :func:`calibrate_zero_threshold` finds."""
     stats = split_stats(real_root, ids=list(frames))
+    real_zero = 0
+    for idx in frames:
+        pts, info, _, _ = sim_to_real.load_frame(real_root, idx)
+        real_zero = real_zero + zero_counts(pts, sim_to_real._objects(info['annos'])[1])
+    zero_threshold, synth_zero = calibrate_zero_threshold(real_zero)
     ground = [s['ground_at_sensor'] for s in stats]
     slope = [s['road_slope'] for s in stats]
     bottoms = np.array([v for s in stats for v in s['car_bottom_above_ground']])
@@ -336,26 +394,37 @@ def calibrate(real_root=REAL_SPLIT, frames=CALIBRATION_FRAMES):
             'bottom_median': round(med, 3), 'bottom_spread': round(1.4826 * float(np.median(np.abs(bottoms - med))), 3),
             'top_gap_real': [(round(g, 4), n) for g, n in real_top],
             'top_gap_crown': [(round(g, 4), n) for g, n in crown_top],
-            'top_margin': round(float(np.mean(diff)) * 200) / 200}     # to 5 mm
+            'top_margin': round(float(np.mean(diff)) * 200) / 200,     # to 5 mm
+            'zero_real': np.round(shares(real_zero), 3).tolist(), 'zero_points': real_zero[..., 1].tolist(),
+            'zero_synthetic': np.round(shares(synth_zero), 3).tolist(), 'zero_threshold': zero_threshold}
 
 
 def calibration_lines(cal):
     """Markdown lines of :func:`calibrate`'s result."""
     per = lambda key, fmt: ', '.join(f'{f}: {v:{fmt}}' for f, v in zip(cal['frames'], cal[key]))  # noqa: E731
     top = lambda key: ' · '.join(f'{g:+.3f} ({n})' for g, n in cal[key])  # noqa: E731
-    bands = ' · '.join(f'{lo:g}–{hi:g}' for lo, hi in TOP_BANDS)
-    return [f"Measured on the calibration frames {', '.join(cal['frames'])} of `tests/data/kitti_real`, camera-FOV "
-            f"points (`python benchmarks/realism.py --calibrate`), metres:", '',
-            '| quantity | measured | summary |', '|---|---|---|',
-            f"| road height under the sensor (LiDAR z) | {per('ground_at_sensor', '+.3f')} | the origin "
-            f"{cal['mount_height']:.3f} above the road (median) |",
-            f"| road slope along x (rising ahead > 0) | {per('road_slope', '+.4f')} | mean {cal['slope_mean']:+.3f} |",
-            f"| Car label bottom above the local ground ({len(cal['bottoms'])} Cars within {BOTTOM_RANGE:g} m) | "
-            f"{' '.join(f'{v:+.3f}' for v in sorted(cal['bottoms']))} | median {cal['bottom_median']:+.3f}, spread "
-            f"(1.4826 MAD) {cal['bottom_spread']:.3f} |",
-            f"| Car label top above its highest point, Cars {bands} m: calibration frames / a synthetic split whose "
-            f"labels touch the roof ({CROWN_FRAMES} frames, seed 0) | {top('top_gap_real')} / {top('top_gap_crown')} "
-            f"| the labels' top margin: {cal['top_margin']:.3f} (mean difference) |"]
+    top_bands = ' · '.join(f'{lo:g}–{hi:g}' for lo, hi in TOP_BANDS)
+    L = [f"Measured on the calibration frames {', '.join(cal['frames'])} of `tests/data/kitti_real`, camera-FOV "
+         f"points (`python benchmarks/realism.py --calibrate`), metres:", '',
+         '| quantity | measured | summary |', '|---|---|---|',
+         f"| road height under the sensor (LiDAR z) | {per('ground_at_sensor', '+.3f')} | the origin "
+         f"{cal['mount_height']:.3f} above the road (median) |",
+         f"| road slope along x (rising ahead > 0) | {per('road_slope', '+.4f')} | mean {cal['slope_mean']:+.3f} |",
+         f"| Car label bottom above the local ground ({len(cal['bottoms'])} Cars within {BOTTOM_RANGE:g} m) | "
+         f"{' '.join(f'{v:+.3f}' for v in sorted(cal['bottoms']))} | median {cal['bottom_median']:+.3f}, spread "
+         f"(1.4826 MAD) {cal['bottom_spread']:.3f} |",
+         f"| Car label top above its highest point, Cars {top_bands} m: calibration frames / a synthetic split "
+         f"whose labels touch the roof ({CROWN_FRAMES} frames, seed 0) | {top('top_gap_real')} / "
+         f"{top('top_gap_crown')} | the labels' top margin: {cal['top_margin']:.3f} (mean difference) |"]
+    bands = ' · '.join(f'{lo:g}–{hi:g}' for lo, hi in ZERO_BANDS)
+    match = '{:g}–{:g}'.format(*ZERO_BANDS[ZERO_MATCH_BAND])
+    summary = (f"intensity floor {cal['zero_threshold']:.2f} (matches the road's {match} m share)", 'not fitted')
+    for k, what in enumerate(('the road', 'the rest (neither road nor labelled)')):
+        real, synth = (' · '.join(f'{v:.3f}' for v in cal[key][k]) for key in ('zero_real', 'zero_synthetic'))
+        points = ' · '.join(str(n) for n in cal['zero_points'][k])
+        L.append(f"| share of reflectance 0 on {what}, {bands} m (points: {points}): calibration frames / "
+                 f"{ZERO_FRAMES} synthetic frames at that floor | {real} / {synth} | {summary[k]} |")
+    return L
 
 
 def generator_version():

@@ -51,6 +51,43 @@ def test_bev_overlap_agrees_with_rotated_iou():
     assert not box_utils.boxes_bev_overlap(touching[:1], touching[1:])[0, 0]
 
 
+def test_bev_overlap_of_a_nan_box_is_every_near_box():
+    boxes = np.array([[0, 0, 0, 2, 2, 1, 0], [1, 0, 0, 2, 2, 1, 0], [30, 0, 0, 2, 2, 1, 0]], float)
+    for col in (0, 3, 4, 6):     # a NaN in what the footprint reads: kept as overlapping every box it may reach
+        bad = boxes[:1].copy()
+        bad[0, col] = np.nan     # a NaN centre or size reaches every box; a NaN heading only those near it
+        assert box_utils.boxes_bev_overlap(bad, boxes)[0].tolist() == [True, True, col != 6]
+    bad = boxes[:1].copy()
+    bad[0, 2] = np.nan                       # z is not part of the footprint
+    assert box_utils.boxes_bev_overlap(bad, boxes)[0].tolist() == [True, True, False]
+
+
+def test_points_in_boxes_mask_equals_the_brute_force_rule():
+    rng = np.random.default_rng(5)
+    boxes = random_boxes(rng, 30, 8)
+    pts = np.c_[rng.uniform(-12, 12, (20000, 2)), rng.uniform(-3, 3, 20000)]
+    pts[:2000] = np.concatenate([points_in(rng, b, 67) for b in boxes])[:2000]
+    # points exactly on faces, edges and at the margin: the strict / non-strict comparisons decide
+    b0, c, s = boxes[0], np.cos(boxes[0, 6]), np.sin(boxes[0, 6])
+    local = np.array([[b0[3] / 2, 0, 0], [0, b0[4] / 2 + 0.01, 0], [0, 0, b0[5] / 2], [b0[3] / 2 + 0.01, 0, 0]])
+    pts[2000:2004] = np.c_[local[:, 0] * c - local[:, 1] * s + b0[0], local[:, 0] * s + local[:, 1] * c + b0[1],
+                           local[:, 2] + b0[2]]
+    for margin in (0.01, 0.0, 0.3):
+        d = pts[None, :, :] - boxes[:, None, :3]
+        c, s = np.cos(boxes[:, 6])[:, None], np.sin(boxes[:, 6])[:, None]
+        lx, ly = d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c
+        ref = ((np.abs(d[..., 2]) <= boxes[:, 5:6] / 2) & (np.abs(lx) < boxes[:, 3:4] / 2 + margin)
+               & (np.abs(ly) < boxes[:, 4:5] / 2 + margin))
+        got = box_utils.points_in_boxes_mask(pts, boxes, margin=margin)
+        assert got.shape == (30, 20000) and got[:, :2000].any(0).all() and (got.sum(0) > 1).any()
+        np.testing.assert_array_equal(got, ref)
+        np.testing.assert_array_equal(box_utils.points_in_boxes_owner(pts, boxes, margin=margin),
+                                      np.where(ref.any(0), ref.argmax(0), -1))
+    assert box_utils.points_in_boxes_mask(pts[:0], boxes).shape == (30, 0)
+    assert box_utils.points_in_boxes_mask(pts, boxes[:0]).shape == (0, 20000)
+    assert (box_utils.points_in_boxes_owner(pts, boxes[:0]) == -1).all()
+
+
 @pytest.mark.parametrize('flip', [flip_along_x, flip_along_y])
 def test_flip_twice_is_identity(flip):
     rng = np.random.default_rng(1)

@@ -264,11 +264,12 @@ def test_car_fit_reads_the_top_gap_and_the_low_share_of_the_car_points_only():
     assert np.isnan(realism.car_fit(few, box[None])).all()
 
 
+@pytest.mark.slow
 def test_the_generator_uses_the_z_conventions_the_calibration_frames_measure():
     """A fresh measurement on the calibration frames: the generator's mean road slope is the measured mean, the
     published 1.73 m mounting height lies within the measurement's few centimetres, the label bottoms sit on
-    the ground within twice the standard error of their median (so the generator adds no offset), and the Car
-    labels' top margin above the roof is the measured one."""
+    the ground within twice the standard error of their median (so the generator adds no offset), the Car
+    labels' top margin above the roof and the intensity floor are the measured ones."""
     from pdmssd.datasets.synthetic import scene, shapes
     from pdmssd.datasets.synthetic.sensor import LidarModel
     cal = realism.calibrate()
@@ -281,6 +282,10 @@ def test_the_generator_uses_the_z_conventions_the_calibration_frames_measure():
     # with distance as the crowned roof's does (the beams cross it ever farther from its peak)
     assert shapes.CAR_TOP_MARGIN[0] == pytest.approx(cal['top_margin'], abs=1e-9) and 0.02 <= cal['top_margin'] <= 0.06
     assert [n for _, n in cal['top_gap_real']] == [4, 3, 2] and min(n for _, n in cal['top_gap_crown']) >= 20
+    # the intensity floor: the generator's is the measured one, and at it the synthetic road's zero share follows
+    # the real one in every range band, not only in the band that was matched
+    assert LidarModel().zero_threshold == pytest.approx(cal['zero_threshold'], abs=1e-9)
+    np.testing.assert_allclose(cal['zero_synthetic'][0], cal['zero_real'][0], atol=0.06)
     for key in ('top_gap_real', 'top_gap_crown'):
         gaps = [g for g, _ in cal[key]]
         assert gaps == sorted(gaps)

@@ -9,6 +9,7 @@ Conventions (OpenPCDet):
 import math
 
 import numpy as np
+from numba import njit
 
 try:
     import torch
@@ -17,7 +18,7 @@ except ImportError:  # pragma: no cover - torch is a hard dependency of the pack
 
 __all__ = ['limit_period', 'boxes3d_kitti_camera_to_lidar', 'boxes3d_lidar_to_kitti_camera',
            'boxes3d_to_corners3d', 'boxes3d_to_corners3d_kitti_camera', 'boxes3d_kitti_camera_to_imageboxes',
-           'points_in_boxes_mask', 'points_in_boxes_hull_count', 'mask_boxes_outside_range',
+           'points_in_boxes_mask', 'points_in_boxes_owner', 'points_in_boxes_hull_count', 'mask_boxes_outside_range',
            'enlarge_box3d', 'boxes_bev_overlap', 'rotate_points_along_z', 'check_boxes']
 
 
@@ -145,33 +146,51 @@ def points_in_boxes_mask(points, boxes, margin=0.01):
     ``|local y| < dy/2 + margin`` (1 cm BEV margin by default).
     Args: points (N,3+), boxes (M,7+). Returns bool (M,N).
     """
+    return _points_in_boxes(points, boxes, margin, 'points_in_boxes_mask', every=True)[0]
+
+
+def points_in_boxes_owner(points, boxes, margin=0.01):
+    """(N,) int64: the first box of (M,7+) ``boxes`` that holds each of the (N,3+) ``points`` under the
+    :func:`points_in_boxes_mask` rule, -1 for a point in none; ``where(mask.any(0), mask.argmax(0), -1)`` without
+    the (M, N) mask."""
+    return _points_in_boxes(points, boxes, margin, 'points_in_boxes_owner', every=False)[1]
+
+
+def _points_in_boxes(points, boxes, margin, where, every):
     p = np.asarray(points)
-    b = check_boxes(boxes, 'points_in_boxes_mask')
-    out = np.zeros((len(b), len(p)), dtype=bool)
+    b = check_boxes(boxes, where)
+    mask = np.zeros((len(b), len(p)) if every else (0, 0), dtype=bool)
+    owner = np.full(len(p), -1, dtype=np.int64)
     if len(b) == 0 or len(p) == 0:
-        return out
-    xyz = np.asarray(p[:, :3], dtype=np.float64)
+        return mask, owner
     bb = np.asarray(b[:, :7], dtype=np.float64)
-    # per box: a cheap axis-aligned pre-filter (half diagonal + margin), then the exact test on the few candidates;
-    # the points sorted by x once, each box scans only its x window (slightly wider than the pre-filter's)
-    reach = np.hypot(bb[:, 3] / 2 + margin, bb[:, 4] / 2 + margin) + 1e-6
-    order = np.argsort(xyz[:, 0], kind='stable')
-    xs = xyz[order, 0]
-    lo = np.searchsorted(xs, bb[:, 0] - reach - 1e-6, side='left')
-    hi = np.searchsorted(xs, bb[:, 0] + reach + 1e-6, side='right')
-    for i, box in enumerate(bb):
-        win = order[lo[i]:hi[i]]
-        sub = xyz[win]
-        cand = win[(np.abs(sub[:, 0] - box[0]) <= reach[i]) & (np.abs(sub[:, 1] - box[1]) <= reach[i])
-                   & (np.abs(sub[:, 2] - box[2]) <= box[5] / 2)]
-        if len(cand) == 0:
-            continue
-        d = xyz[cand] - box[:3]
-        c, s_ = np.cos(box[6]), np.sin(box[6])
-        lx = d[:, 0] * c + d[:, 1] * s_
-        ly = -d[:, 0] * s_ + d[:, 1] * c
-        out[i, cand] = (np.abs(lx) < box[3] / 2 + margin) & (np.abs(ly) < box[4] / 2 + margin)
-    return out
+    # per box: centre, half sizes (x, y with the margin), heading's cos / sin, and the half diagonal of an
+    # axis-aligned pre-filter that only skips points the exact test would refuse
+    prm = np.stack([bb[:, 0], bb[:, 1], bb[:, 2], bb[:, 5] / 2, bb[:, 3] / 2 + margin, bb[:, 4] / 2 + margin,
+                    np.cos(bb[:, 6]), np.sin(bb[:, 6]),
+                    np.hypot(bb[:, 3] / 2 + margin, bb[:, 4] / 2 + margin) + 1e-6], axis=1)
+    _points_in_boxes_kernel(np.ascontiguousarray(p[:, :3], dtype=np.float64), prm, every, mask, owner)
+    return mask, owner
+
+
+@njit(cache=True)
+def _points_in_boxes_kernel(xyz, prm, every, mask, owner):
+    """For point j (float64 xyz (N, 3)) inside box i (``prm`` rows of _points_in_boxes): owner[j] = the first
+    such i and, when ``every``, mask[i, j] = True."""
+    for j in range(xyz.shape[0]):
+        x, y, z = xyz[j, 0], xyz[j, 1], xyz[j, 2]
+        for i in range(prm.shape[0]):
+            dx, dy = x - prm[i, 0], y - prm[i, 1]
+            if abs(dx) > prm[i, 8] or abs(dy) > prm[i, 8] or abs(z - prm[i, 2]) > prm[i, 3]:
+                continue
+            lx = dx * prm[i, 6] + dy * prm[i, 7]
+            ly = -dx * prm[i, 7] + dy * prm[i, 6]
+            if abs(lx) < prm[i, 4] and abs(ly) < prm[i, 5]:
+                if owner[j] < 0:
+                    owner[j] = i
+                if not every:
+                    break
+                mask[i, j] = True
 
 
 def points_in_boxes_hull_count(points, boxes):
@@ -246,25 +265,51 @@ def boxes_bev_overlap(boxes_a, boxes_b, eps=1e-9):
     """
     a = check_boxes(boxes_a, 'boxes_bev_overlap(a)')
     b = check_boxes(boxes_b, 'boxes_bev_overlap(b)')
-    if len(a) == 0 or len(b) == 0:
-        return np.zeros((len(a), len(b)), dtype=bool)
-    a64, b64 = np.asarray(a[:, :7], np.float64), np.asarray(b[:, :7], np.float64)
-    # Rectangles whose circumscribed circles are apart cannot overlap: only the few near pairs (a sampler
-    # draw against a scene) take the exact test.
-    ra, rb = np.hypot(a64[:, 3], a64[:, 4]) / 2, np.hypot(b64[:, 3], b64[:, 4]) / 2
-    dist = np.hypot(a64[:, None, 0] - b64[None, :, 0], a64[:, None, 1] - b64[None, :, 1])
-    ia, ib = np.nonzero(~(dist > ra[:, None] + rb[None, :] + 1e-6))                # NaN stays a candidate
     overlap = np.zeros((len(a), len(b)), dtype=bool)
-    if len(ia) == 0:
+    if len(a) == 0 or len(b) == 0:
         return overlap
-    # bottom-face corners in BEV (float64 in, so no cast back to float32), pair by pair
-    ca = boxes3d_to_corners3d(a64)[:, :4, :2][ia]                                   # (P,4,2)
-    cb = boxes3d_to_corners3d(b64)[:, :4, :2][ib]                                   # (P,4,2)
-    separated = np.zeros(len(ia), dtype=bool)
-    for h in (a64[ia, 6], b64[ib, 6]):
-        for ax in (np.stack([np.cos(h), np.sin(h)], 1), np.stack([-np.sin(h), np.cos(h)], 1)):   # (P,2)
-            pa = np.einsum('pcd,pd->pc', ca, ax)
-            pb = np.einsum('pcd,pd->pc', cb, ax)
-            separated |= (pa.max(-1) <= pb.min(-1) + eps) | (pb.max(-1) <= pa.min(-1) + eps)
-    overlap[ia, ib] = ~separated
+    a64, b64 = np.asarray(a[:, :7], np.float64), np.asarray(b[:, :7], np.float64)
+    # the headings' cos / sin from numpy, as boxes3d_to_corners3d takes them, so the corners are the same
+    _bev_overlap_kernel(a64, b64, np.cos(a64[:, 6]), np.sin(a64[:, 6]), np.cos(b64[:, 6]), np.sin(b64[:, 6]),
+                        eps, overlap)
     return overlap
+
+
+@njit(cache=True)
+def _bev_corners(box, c, s):
+    """(4, 2) bottom-face BEV corners of a LiDAR box, computed as :func:`boxes3d_to_corners3d` computes them."""
+    out = np.empty((4, 2))
+    for k, (sx, sy) in enumerate(((0.5, 0.5), (0.5, -0.5), (-0.5, -0.5), (-0.5, 0.5))):
+        lx, ly = box[3] * sx, box[4] * sy
+        out[k, 0] = (lx * c - ly * s) + box[0]
+        out[k, 1] = (lx * s + ly * c) + box[1]
+    return out
+
+
+@njit(cache=True)
+def _bev_overlap_kernel(a, b, ca, sa, cb, sb, eps, overlap):
+    """Sets overlap[i, j] where rectangles a[i] and b[j] overlap (separating-axis test on the 4 edge normals)."""
+    ra = np.hypot(a[:, 3], a[:, 4]) / 2
+    rb = np.hypot(b[:, 3], b[:, 4]) / 2
+    corners_b = [_bev_corners(b[j], cb[j], sb[j]) for j in range(len(b))]
+    for i in range(len(a)):
+        pa_c = _bev_corners(a[i], ca[i], sa[i])
+        for j in range(len(b)):
+            # rectangles whose circumscribed circles are apart cannot overlap (NaN stays a candidate)
+            if np.hypot(a[i, 0] - b[j, 0], a[i, 1] - b[j, 1]) > ra[i] + rb[j] + 1e-6:
+                continue
+            pb_c = corners_b[j]
+            separated = False
+            for ax0, ax1 in ((ca[i], sa[i]), (-sa[i], ca[i]), (cb[j], sb[j]), (-sb[j], cb[j])):
+                amin, amax, bmin, bmax, nan = np.inf, -np.inf, np.inf, -np.inf, False
+                for k in range(4):
+                    pa = pa_c[k, 0] * ax0 + pa_c[k, 1] * ax1
+                    pb = pb_c[k, 0] * ax0 + pb_c[k, 1] * ax1
+                    nan = nan or np.isnan(pa) or np.isnan(pb)
+                    amin, amax = min(amin, pa), max(amax, pa)
+                    bmin, bmax = min(bmin, pb), max(bmax, pb)
+                # an axis with a NaN projection separates nothing: a NaN box overlaps every box near it
+                if not nan and (amax <= bmin + eps or bmax <= amin + eps):
+                    separated = True
+                    break
+            overlap[i, j] = not separated

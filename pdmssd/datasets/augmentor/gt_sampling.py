@@ -215,7 +215,7 @@ class DataBaseSampler:
             obj_points.append(pts)
         obj_points = np.concatenate(obj_points, axis=0).astype(np.float32)
         big = box_utils.enlarge_box3d(boxes, self.extra_width)
-        inside = box_utils.points_in_boxes_mask(data_dict['points'], big).any(axis=0)
+        inside = box_utils.points_in_boxes_owner(data_dict['points'], big) >= 0
         data_dict['points'] = np.concatenate([obj_points, data_dict['points'][~inside]], axis=0)
         data_dict['gt_boxes'] = np.concatenate([gt_boxes, boxes.astype(np.float32)], axis=0)
         data_dict['gt_names'] = np.concatenate([gt_names, np.array([e['name'] for e in entries])], axis=0)

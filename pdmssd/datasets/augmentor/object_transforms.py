@@ -12,7 +12,7 @@ import numpy as np
 
 from pdmssd.config import Key
 from pdmssd.registry import AUGMENTORS
-from pdmssd.utils.box_utils import boxes_bev_overlap, points_in_boxes_mask
+from pdmssd.utils.box_utils import boxes_bev_overlap, points_in_boxes_owner
 
 __all__ = ['RandomObjectScaling', 'ObjectSizeNormalization', 'resize_objects']
 
@@ -28,8 +28,7 @@ def resize_objects(points, boxes, factors):
     factors = np.array(factors, np.float64).reshape(len(boxes), 3)
     if len(boxes) == 0 or len(points) == 0:
         return points, boxes.astype(np.float32)
-    inside = points_in_boxes_mask(points[:, :3], boxes)
-    owner = np.where(inside.any(axis=0), inside.argmax(axis=0), -1)
+    owner = points_in_boxes_owner(points[:, :3], boxes)
     new = boxes.copy()
     new[:, 3:6] *= factors
     new[:, 2] = boxes[:, 2] - boxes[:, 5] / 2 + new[:, 5] / 2
@@ -55,7 +54,7 @@ def resize_objects(points, boxes, factors):
     points[moved, 2] = bottom + (points[moved, 2] - bottom) * f[:, 2]
     grown = np.flatnonzero((factors > 1.0).any(axis=1))
     if len(grown):
-        hidden = points_in_boxes_mask(points[:, :3], new[grown]).any(axis=0) & (owner < 0)
+        hidden = (points_in_boxes_owner(points[:, :3], new[grown]) >= 0) & (owner < 0)
         points = points[~hidden]
     return points, new.astype(np.float32)
 

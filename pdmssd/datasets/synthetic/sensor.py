@@ -30,8 +30,10 @@ range noise, physically motivated dropout and a reflectance value:
   its dark level, ``albedo * cos(i)^e - 0.03 + N(0, 0.03)`` (e: the material's gloss exponent, 0.15 for the
   road, 0.3 for other diffuse surfaces, 1-5 for car paint and glass, so specular paint seen off-normal reads
   near 0), clipped to [0, 1] and quantised to 0.01 like the KITTI files. A weak return, whose diffuse
-  signal ``albedo * cos(i)^e * (R_ref / r)^2`` is below the intensity floor ``zero_threshold`` (0.2, the value
-  of version 2, kept), reads exactly 0: it was detected, but carries no intensity above the lowest code.
+  signal ``albedo * cos(i)^e * (R_ref / r)^2`` is below the intensity floor ``zero_threshold`` (0.45, measured
+  on the calibration frames: the floor at which the synthetic road turns to 0 with range as the real one does,
+  ``benchmarks/realism.py --calibrate``; versions 2-4 had 0.2), reads exactly 0: it was detected, but carries
+  no intensity above the lowest code.
   The intensity floor is a property of the intensity read-out, not of the detector, so it does not move with
   s_th: the detection floor lies below it, and every echo between the two is a detected point that reads 0.
   Dark paint, glass, specular surfaces seen off-normal and far surfaces therefore read 0;
@@ -117,7 +119,7 @@ class LidarModel:
     ref_range: float = 50.0
     grazing_floor: float = 0.18
     detect_threshold: float = None     # None: spec_threshold() of this mounting (about 0.055)
-    zero_threshold: float = 0.2
+    zero_threshold: float = 0.45     # the intensity floor (module docstring), measured on the calibration frames
     dark_level: float = 0.03
     intensity_noise: float = 0.03
 
