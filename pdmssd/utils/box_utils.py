@@ -18,8 +18,8 @@ except ImportError:  # pragma: no cover - torch is a hard dependency of the pack
 
 __all__ = ['limit_period', 'boxes3d_kitti_camera_to_lidar', 'boxes3d_lidar_to_kitti_camera',
            'boxes3d_to_corners3d', 'boxes3d_to_corners3d_kitti_camera', 'boxes3d_kitti_camera_to_imageboxes',
-           'points_in_boxes_mask', 'points_in_boxes_owner', 'points_in_boxes_hull_count', 'mask_boxes_outside_range',
-           'enlarge_box3d', 'boxes_bev_overlap', 'rotate_points_along_z', 'check_boxes']
+           'points_in_boxes_mask', 'points_in_boxes_owner', 'points_in_boxes_hull_count',
+           'mask_boxes_outside_range', 'enlarge_box3d', 'boxes_bev_overlap', 'rotate_points_along_z', 'check_boxes']
 
 
 def _is_torch(x):

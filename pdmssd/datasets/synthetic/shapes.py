@@ -132,9 +132,9 @@ def _plates(pr, l, y_half, z, paint):
         pr.box((-l / 2, lo_y, z + 0.12), (-l / 2 + 0.03, hi_y, z + 0.27), LIGHT)
 
 
-CAR_CLEARANCE = (0.13, 0.19)   # metres from the road up to a car body's lower edge (sills, bumpers), drawn per car
-ROOF_CROWN = (0.08, 0.14)   # metres from a car roof's edge at the glass up to its peak, drawn per car
-CAR_TOP_MARGIN = (0.040, 0.015)   # metres from a car's roof peak up to its label's top: (mean, sd), see docs/synthetic.md
+CAR_CLEARANCE = (0.13, 0.19)     # metres from the road up to a car body's lower edge (sills, bumpers), per car
+ROOF_CROWN = (0.08, 0.14)        # metres from a car roof's edge at the glass up to its peak, per car
+CAR_TOP_MARGIN = (0.040, 0.015)  # metres from a car's roof peak up to its label's top: (mean, sd), docs/synthetic.md
 
 
 def _top_margin(rng):
@@ -145,7 +145,7 @@ def _top_margin(rng):
 
 
 def make_car(l, w, h, rng):
-    """Car: lower body, glass cabin with a painted roof, four wheels, plates and rear lights."""
+    """Car: lower body, glass cabin under a crowned painted roof, four wheels, plates and rear lights."""
     pr = Primitives()
     # dark / metallic paints lose returns: up to 35 % extra dropout (real cars carry about half the
     # points their geometry allows)
