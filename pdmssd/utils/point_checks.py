@@ -115,8 +115,11 @@ def check_points_plausible(points, source, num_features, dtype='float32'):
     # element counts (no per-row reductions: those cost more than reading the file); NaN compares False
     n = len(points)
     xyz = points[:, :3]
-    lo, hi = xyz.min(), xyz.max()   # NaN propagates, so a clean cloud passes with two reductions and no copies
-    if -MAX_ABS_COORD <= lo and hi <= MAX_ABS_COORD and (num_features < 4 or points[:, 3].min() >= 0):
+    # NaN propagates, so a clean cloud passes with a few reductions and no copies: first over every value (a flat
+    # pass, ~20x faster than one over the strided x/y/z columns), which bounds x/y/z; the x/y/z alone only when
+    # another column is out of that range
+    in_range = lambda a: bool(-MAX_ABS_COORD <= a.min() and a.max() <= MAX_ABS_COORD)  # noqa: E731
+    if ((in_range(points) or in_range(xyz)) and (num_features < 4 or points[:, 3].min() >= 0)):
         return points
     huge = np.count_nonzero(np.abs(xyz) > MAX_ABS_COORD) / (3 * n)
     nonfinite = 1 - np.count_nonzero(np.isfinite(xyz)) / (3 * n)

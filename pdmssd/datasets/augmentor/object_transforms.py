@@ -42,16 +42,19 @@ def resize_objects(points, boxes, factors):
         if boxes_bev_overlap(new[k:k + 1], np.r_[new[:k], boxes[k + 1:]]).any():
             new[k] = boxes[k]
             factors[k] = 1.0
-    moved = owner >= 0
-    moved[moved] = (factors[owner[moved]] != 1.0).any(axis=1)
-    b, f = boxes[owner[moved]], factors[owner[moved]]
+    scaled = (factors != 1.0).any(axis=1)
+    moved = np.flatnonzero(owner >= 0)
+    moved = moved[scaled[owner[moved]]]                  # the points of the objects that change size
+    k = owner[moved]
+    b, f = boxes[k], factors[k]
     c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
-    dx, dy = points[moved, 0] - b[:, 0], points[moved, 1] - b[:, 1]
+    p = points[moved, :3]
+    dx, dy = p[:, 0] - b[:, 0], p[:, 1] - b[:, 1]
     lx, ly = (dx * c + dy * s) * f[:, 0], (-dx * s + dy * c) * f[:, 1]
     bottom = b[:, 2] - b[:, 5] / 2
     points[moved, 0] = b[:, 0] + lx * c - ly * s
     points[moved, 1] = b[:, 1] + lx * s + ly * c
-    points[moved, 2] = bottom + (points[moved, 2] - bottom) * f[:, 2]
+    points[moved, 2] = bottom + (p[:, 2] - bottom) * f[:, 2]
     grown = np.flatnonzero((factors > 1.0).any(axis=1))
     if len(grown):
         hidden = (points_in_boxes_owner(points[:, :3], new[grown]) >= 0) & (owner < 0)
