@@ -46,9 +46,10 @@ def step_times(log_text):
             if b[0] > a[0]]
 
 
-def run_train(root, args, out):
-    """Run ``root``'s tools/train.py once; return (fastest interval s/step, last logged loss)."""
-    env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), PYTHONPATH=root)
+def run_train(root, args, out, threads):
+    """Run ``root``'s tools/train.py once at ``threads`` threads; return (fastest interval s/step, last logged
+    loss)."""
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), PYTHONPATH=root)
     cmd = [sys.executable, os.path.join(root, 'tools', 'train.py'), '--cfg_file', args.cfg, '--workers', '0',
            '--batch_size', '2', '--data_path', args.data, '--output_dir', out, '--max_iters', str(args.steps),
            '--skip_eval']
@@ -66,18 +67,28 @@ def run_train(root, args, out):
 
 
 def table_lines(rounds, meta):
-    """Markdown lines of the comparison (``rounds``: {variant: [(s/step, loss)]})."""
+    """Markdown lines of the comparison (``rounds``: {(variant, threads): [(s/step, loss)]}, the baseline's label
+    in ``meta['baseline_label']``, the thread counts in ``meta['threads']``, the first being the reference)."""
     med = {k: statistics.median(t for t, _ in v) for k, v in rounds.items()}
+    threads = meta['threads']
     L = [f"`tools/train.py --cfg_file {meta['cfg']} --workers 0 --batch_size 2 --max_iters {meta['steps']}` on "
-         f"{meta['frames']}, {meta['threads']} threads, {meta['repeats']} interleaved rounds; per run its fastest "
-         f"{LOG_INTERVAL}-step interval (the first left out); {meta['machine']}; load average {meta['load']:.1f} "
-         f"before the runs.", '',
-         '| variant | s/step per round | median s/step | loss at the last logged step |', '|---|---|---|---|']
-    for k, v in rounds.items():
-        L.append(f"| {k} | {' · '.join(f'{t:.3f}' for t, _ in v)} | {med[k]:.3f} | "
+         f"{meta['frames']}, OMP_NUM_THREADS {' and '.join(map(str, threads))}, {meta['repeats']} interleaved "
+         f"rounds; per run its fastest {LOG_INTERVAL}-step interval (the first left out); {meta['machine']}; load "
+         f"average {meta['load']:.1f} before the runs.", '',
+         '| variant | threads | s/step per round | median s/step | loss at the last logged step |',
+         '|---|---|---|---|---|']
+    for (name, n), v in rounds.items():
+        L.append(f"| {name} | {n} | {' · '.join(f'{t:.3f}' for t, _ in v)} | {med[name, n]:.3f} | "
                  f"{' · '.join(f'{loss:.4g}' for _, loss in v)} |")
-    base, new = med[meta['baseline_label']], med['this tree']
-    L += ['', f"**{base / new:.2f}x** the baseline's speed per step ({base:.3f} s -> {new:.3f} s)."]
+    L.append('')
+    base = meta['baseline_label']
+    for n in threads:
+        L.append(f"- {n} thread{'s' if n > 1 else ''}: **{med[base, n] / med['this tree', n]:.2f}x** the baseline's "
+                 f"speed per step ({med[base, n]:.3f} s -> {med['this tree', n]:.3f} s).")
+    if len(threads) > 1:
+        best = min(threads, key=lambda n: med['this tree', n])
+        L.append(f"- this tree at its fastest thread count ({best}) against the baseline at {threads[0]}: "
+                 f"**{med[base, threads[0]] / med['this tree', best]:.2f}x**.")
     return L
 
 
@@ -91,7 +102,8 @@ def main(argv=None):
     p.add_argument('--frames', type=int, default=120, help='frames to generate (no --data, or --make-data)')
     p.add_argument('--steps', type=int, default=140, help='optimizer steps per run (a multiple of 20)')
     p.add_argument('--repeats', type=int, default=3, help='interleaved rounds (median)')
-    p.add_argument('--threads', type=int, default=2, help='OMP_NUM_THREADS of the runs')
+    p.add_argument('--threads', type=int, nargs='+', default=[2], help='OMP_NUM_THREADS of the runs; several: each '
+                   'variant runs at each, the first is the reference')
     p.add_argument('--doc', default=None, help='markdown file with the train-bench markers to write the table into')
     args = p.parse_args(argv)
     if args.steps < 3 * LOG_INTERVAL:
@@ -112,12 +124,12 @@ def main(argv=None):
     rev = subprocess.run(['git', '-C', REPO, 'rev-parse', '--short', args.baseline], capture_output=True,
                          text=True).stdout.strip()
     label = f'baseline ({rev})'
-    rounds = {label: [], 'this tree': []}
+    rounds = {(name, n): [] for name in (label, 'this tree') for n in args.threads}
     try:
         for r in range(args.repeats):
-            for name, root in ((label, base), ('this tree', REPO)):
-                out = os.path.join(tmp, f'run_{r}_{len(rounds[name])}_{name[:4]}')
-                rounds[name].append(run_train(root, args, out))
+            for (name, n), runs in rounds.items():
+                out = os.path.join(tmp, f'run_{r}_{n}_{name[:4]}')
+                runs.append(run_train(base if name == label else REPO, args, out, n))
                 shutil.rmtree(out, ignore_errors=True)
     finally:
         subprocess.run(['git', '-C', REPO, 'worktree', 'remove', '--force', base], capture_output=True)

@@ -26,14 +26,18 @@ def test_step_times_read_the_intervals_between_log_lines():
     assert train_bench.step_times('') == []
 
 
-def test_table_gives_every_round_the_medians_and_the_ratio():
-    rounds = {'baseline (abc)': [(0.30, 5.0), (0.20, 5.0), (0.25, 5.0)], 'this tree': [(0.10, 5.0), (0.2, 5.0),
-                                                                                       (0.125, 5.0)]}
-    meta = {'cfg': 'c.yaml', 'steps': 140, 'threads': 2, 'repeats': 3, 'frames': 'd', 'machine': 'm', 'load': 0.5,
-            'baseline_label': 'baseline (abc)'}
+def test_table_gives_every_round_the_medians_and_the_ratios():
+    rounds = {('baseline (abc)', 2): [(0.30, 5.0), (0.20, 5.0), (0.25, 5.0)],
+              ('baseline (abc)', 1): [(0.20, 5.0), (0.20, 5.0), (0.20, 5.0)],
+              ('this tree', 2): [(0.10, 5.0), (0.2, 5.0), (0.125, 5.0)],
+              ('this tree', 1): [(0.1, 5.0), (0.1, 5.0), (0.1, 5.0)]}
+    meta = {'cfg': 'c.yaml', 'steps': 140, 'threads': [2, 1], 'repeats': 3, 'frames': 'd', 'machine': 'm',
+            'load': 0.5, 'baseline_label': 'baseline (abc)'}
     text = '\n'.join(train_bench.table_lines(rounds, meta))
-    assert '| baseline (abc) | 0.300 · 0.200 · 0.250 | 0.250 |' in text
-    assert '| this tree | 0.100 · 0.200 · 0.125 | 0.125 |' in text and '**2.00x**' in text
+    assert '| baseline (abc) | 2 | 0.300 · 0.200 · 0.250 | 0.250 |' in text
+    assert '| this tree | 2 | 0.100 · 0.200 · 0.125 | 0.125 |' in text
+    assert '- 2 threads: **2.00x**' in text and '- 1 thread: **2.00x**' in text
+    assert 'fastest thread count (1) against the baseline at 2: **2.50x**' in text
 
 
 @pytest.mark.slow
