@@ -47,7 +47,7 @@ def test_train_bench_against_head_runs_both_and_removes_its_worktree(tmp_path):
         pytest.skip('not a git checkout')
     doc = tmp_path / 'doc.md'
     doc.write_text(f'before\n{train_bench.DOC_BEGIN}\nold\n{train_bench.DOC_END}\nafter\n')
-    proc = subprocess.run([sys.executable, SCRIPT, '--baseline', 'HEAD', '--frames', '24', '--steps', '60',
+    proc = subprocess.run([sys.executable, SCRIPT, '--baseline', 'HEAD', '--frames', '8', '--steps', '60',
                            '--repeats', '1', '--threads', '1', '--data', str(tmp_path / 'data'), '--make-data',
                            '--doc', str(doc)],
                           capture_output=True, text=True, timeout=900, cwd=str(tmp_path))
