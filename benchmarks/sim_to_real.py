@@ -254,8 +254,11 @@ def box_error_row(result, pair_iou=PAIR_BEV, tight=TIGHT):
     """Car box errors of an :func:`evaluate_split` result: every labelled Car paired with its predicted Car of
     highest BEV IoU, pairs with BEV IoU >= ``pair_iou``; medians over the pairs of the bottom offset (predicted
     bottom minus labelled, cm), the length / width / height errors (predicted minus labelled, cm) and the absolute
-    heading error (degrees, modulo 180: the IoU cannot tell a box from its flip); ``tight_bev`` pairs at BEV IoU
-    >= ``tight`` and ``loose_3d`` of them below ``tight`` in 3D; confident false positives per frame."""
+    heading error (degrees, modulo 180: the IoU cannot tell a box from its flip); ``length_slope``, the
+    least-squares slope of the predicted on the labelled length (1: the boxes follow the cars' lengths, 0: one
+    length for every car, which a median error near 0 can hide; None below 3 pairs or without spread);
+    ``tight_bev`` pairs at BEV IoU >= ``tight`` and ``loose_3d`` of them below ``tight`` in 3D; confident false
+    positives per frame."""
     from pdmssd.utils.box_utils import limit_period
     pairs = [o['pair'] for r in result['per_frame'] for o in r['objects']
              if o['name'] == 'Car' and o['pair'] is not None and o['pair']['iou_bev'] >= pair_iou]
@@ -273,7 +276,9 @@ def box_error_row(result, pair_iou=PAIR_BEV, tight=TIGHT):
     row.update({'bottom_cm': float(np.median(bottom) * 100), 'dl_cm': float(np.median(d[:, 3] - g[:, 3]) * 100),
                 'dw_cm': float(np.median(d[:, 4] - g[:, 4]) * 100), 'dh_cm': float(np.median(d[:, 5] - g[:, 5]) * 100),
                 'heading_deg': float(np.degrees(np.median(head))), 'tight_bev': int(tight_bev.sum()),
-                'loose_3d': int((tight_bev & loose).sum())})
+                'loose_3d': int((tight_bev & loose).sum()),
+                'length_slope': (float(np.polyfit(g[:, 3], d[:, 3], 1)[0])
+                                 if len(pairs) >= 3 and np.ptp(g[:, 3]) > 0 else None)})
     return row
 
 
@@ -306,16 +311,19 @@ def zoo_lines(rows, title):
     L += ['', f'Box errors: every labelled Car paired with the predicted Car of highest BEV IoU, pairs at BEV IoU ≥ '
               f'{PAIR_BEV:g}; medians over the pairs (predicted minus labelled); "BEV-tight, 3D-loose": pairs at BEV '
               f'IoU ≥ {TIGHT:g} that stay below {TIGHT:g} in 3D; confident false positives: detections with score '
-              f'≥ 0.3 that overlap no labelled object (BEV IoU < 0.1), per frame.', '',
-          '| model | pairs / Cars | bottom (cm) | length (cm) | width (cm) | height (cm) | heading (deg) | '
-          'BEV-tight, 3D-loose | confident FPs per frame |', '|---|---|---|---|---|---|---|---|---|']
+              f'≥ 0.3 that overlap no labelled object (BEV IoU < 0.1), per frame; length slope: the least-squares '
+              f'slope of the predicted on the labelled length over the pairs (1: the boxes follow the cars\' '
+              f'lengths; 0: one length for all).', '',
+          '| model | pairs / Cars | bottom (cm) | length (cm) | length slope | width (cm) | height (cm) | '
+          'heading (deg) | BEV-tight, 3D-loose | confident FPs per frame |', '|---|---|---|---|---|---|---|---|---|---|']
     for r in rows:
         e = r['errors']
         if not e['pairs']:
-            L.append(f"| {r['model']} | 0 / {e['cars']} | – | – | – | – | – | – | {e['fp_per_frame']:.1f} |")
+            L.append(f"| {r['model']} | 0 / {e['cars']} | – | – | – | – | – | – | – | {e['fp_per_frame']:.1f} |")
             continue
+        slope = '–' if e.get('length_slope') is None else f"{round(e['length_slope'], 2) + 0.0:.2f}"   # no -0.00
         L.append(f"| {r['model']} | {e['pairs']} / {e['cars']} | {e['bottom_cm']:+.1f} | {e['dl_cm']:+.1f} | "
-                 f"{e['dw_cm']:+.1f} | {e['dh_cm']:+.1f} | {e['heading_deg']:.1f} | {e['loose_3d']} of "
+                 f"{slope} | {e['dw_cm']:+.1f} | {e['dh_cm']:+.1f} | {e['heading_deg']:.1f} | {e['loose_3d']} of "
                  f"{e['tight_bev']} | {e['fp_per_frame']:.1f} |")
     return L
 

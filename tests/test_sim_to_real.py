@@ -132,3 +132,37 @@ def test_evaluate_split_with_the_labels_as_detections_reaches_the_ap_ceiling(mon
     assert fp['000002'] == 1 and sum(fp.values()) == 1
     text = '\n'.join(s2r.split_lines(out))
     assert f'ceiling (n-1)/40 = {100 * (n_car - 1) / 40:.1f}' in text and 'total 1' in text
+
+
+def _pair(gt, shift=(0.0, 0.0, 0.0), dl=0.0, dh=0.0, dyaw=0.0, iou_bev=0.8, iou3d=0.6):
+    pred = [gt[0] + shift[0], gt[1] + shift[1], gt[2] + shift[2] + dh / 2, gt[3] + dl, gt[4], gt[5] + dh,
+            gt[6] + dyaw]
+    return {'iou_bev': iou_bev, 'iou3d': iou3d, 'score': 0.9, 'gt_box': list(gt), 'pred_box': pred}
+
+
+def test_box_error_row_and_its_table_line():
+    """Medians of hand-made pairs; the length slope tells boxes of one length from boxes that follow the cars."""
+    lengths = [3.0, 3.5, 4.0, 4.5]
+    fixed = [_pair([10.0 + 5 * k, 2.0, -1.0, L, 1.6, 1.5, 0.1], dl=3.8 - L, dh=0.04, dyaw=np.radians(3.0) * (k + 1))
+             for k, L in enumerate(lengths)]                       # every prediction 3.8 m long
+    objects = [{'name': 'Car', 'pair': p} for p in fixed] + [{'name': 'Car', 'pair': None},
+                                                              {'name': 'Pedestrian', 'pair': None}]
+    result = {'per_frame': [{'objects': objects}], 'confident_false_positives': {'a': 2, 'b': 1}}
+    row = s2r.box_error_row(result)
+    assert row['pairs'] == 4 and row['cars'] == 5 and row['fp_per_frame'] == 1.5
+    assert row['length_slope'] == pytest.approx(0.0, abs=1e-9) and row['dl_cm'] == pytest.approx(5.0)   # 30, -20 cm
+    assert row['bottom_cm'] == pytest.approx(0.0, abs=1e-6) and row['dh_cm'] == pytest.approx(4.0)
+    assert row['heading_deg'] == pytest.approx(7.5) and (row['tight_bev'], row['loose_3d']) == (4, 4)
+    follow = [_pair(p['gt_box'], dl=0.1) for p in fixed]
+    row2 = s2r.box_error_row({'per_frame': [{'objects': [{'name': 'Car', 'pair': p} for p in follow]}],
+                              'confident_false_positives': {}})
+    assert row2['length_slope'] == pytest.approx(1.0) and row2['dl_cm'] == pytest.approx(10.0)
+    few = s2r.box_error_row({'per_frame': [{'objects': [{'name': 'Car', 'pair': p} for p in follow[:2]]}],
+                             'confident_false_positives': {}})
+    assert few['length_slope'] is None
+    ap = {'3D strict': 0.0, 'BEV strict': 1.0, '3D loose': 2.0, 'BEV loose': 3.0, 'moderate_positives': 5,
+          'ap_ceiling': 10.0}
+    lines = s2r.zoo_lines([{'model': 'M', 'frames': ['000001'], 'ap': ap, 'errors': row},
+                           {'model': 'N', 'frames': ['000001'], 'ap': ap, 'errors': few}], 'title')
+    assert '| M | 4 / 5 | +0.0 | +5.0 | 0.00 | +0.0 | +4.0 | 7.5 | 4 of 4 | 1.5 |' in lines
+    assert any(line.startswith('| N | 2 / 2 |') and '| – |' in line for line in lines)
