@@ -19,7 +19,7 @@ from setuptools import find_packages, setup
 
 ROOT = os.path.dirname(os.path.abspath(__file__))
 REQUIRES = ['torch>=2.1', 'numpy', 'scipy', 'pyyaml', 'easydict', 'numba', 'scikit-image', 'tensorboardX',
-            'tqdm', 'matplotlib']
+            'tqdm', 'matplotlib', 'threadpoolctl']
 
 
 def _want_cuda(torch, cuda_home):

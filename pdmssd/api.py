@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from pdmssd.config import ConfigError, apply_set_list, load_config, resolve_config
+from pdmssd.utils.common_utils import numpy_blas_limit
 from pdmssd.utils.point_io import check_input_cloud, read_points
 
 __all__ = ['Detector', 'empty_prediction', 'prediction_to_kitti_annos', 'lidar_only_calibration']
@@ -62,7 +63,8 @@ class _InferenceFrames:
             data['gt_boxes'] = np.asarray(gt_boxes, np.float32).reshape(-1, 7)
             data['gt_names'] = np.asarray(gt_names).astype(str)
         try:
-            return t.prepare_data(data, t.frame_rng(frame_id))
+            with numpy_blas_limit(1):   # as DatasetTemplate.__getitem__: numpy's BLAS threads would spin
+                return t.prepare_data(data, t.frame_rng(frame_id))
         except ValueError as err:
             if 'no point left' in str(err):
                 return None

@@ -188,3 +188,19 @@ def test_kitti_annos_lidar_only_and_with_calib(det, cloud):
     assert 0 <= x1 < x2 <= 1242 and 0 <= y1 < y2 <= 375
     line = annos_to_lines(real, with_score=True)[0].split()
     assert line[0] == 'Car' and len(line) == 16
+
+
+def test_frames_are_prepared_with_numpy_blas_on_one_thread(det, cloud, monkeypatch):
+    # as a dataset's frames (tests/test_data_pipeline.py): numpy's BLAS workers would spin against torch's threads
+    from threadpoolctl import threadpool_info, threadpool_limits
+    seen = []
+    prepare = det.frames.template.prepare_data
+
+    def spy(data, rng):
+        seen.extend(d['num_threads'] for d in threadpool_info() if d['user_api'] == 'blas')
+        return prepare(data, rng)
+    monkeypatch.setattr(det.frames.template, 'prepare_data', spy)
+    with threadpool_limits(2, user_api='blas'):
+        det.predict(cloud)
+        assert {d['num_threads'] for d in threadpool_info() if d['user_api'] == 'blas'} == {2}
+    assert seen and set(seen) == {1}

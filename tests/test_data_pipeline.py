@@ -317,3 +317,24 @@ def test_set_sample_seed_makes_items_pure(kitti_root):
     np.testing.assert_array_equal(a['points'], b['points'])
     np.testing.assert_array_equal(a['gt_boxes'], b['gt_boxes'])
     assert all(aug.stateless for aug in ds.data_augmentor.augmentors if hasattr(aug, 'stateless'))
+
+
+def _blas_threads():
+    from threadpoolctl import threadpool_info
+    return [d['num_threads'] for d in threadpool_info() if d['user_api'] == 'blas']
+
+
+def test_frames_load_with_numpy_blas_on_one_thread(kitti_root, monkeypatch):
+    # numpy's OpenBLAS workers spin after each call on the cores torch's threads need (numpy_blas_limit): a frame
+    # is read and prepared with one BLAS thread, and the caller's setting is back afterwards
+    from threadpoolctl import threadpool_limits
+    ds = KittiDataset(kitti_cfg(), CLASSES, training=True, root_path=kitti_root, seed=0)
+    seen = {}
+    read, prepare = ds.get_input_dict, ds.prepare_data
+    monkeypatch.setattr(ds, 'get_input_dict', lambda i: (seen.setdefault('read', _blas_threads()), read(i))[1])
+    monkeypatch.setattr(ds, 'prepare_data', lambda d, r: (seen.setdefault('prep', _blas_threads()), prepare(d, r))[1])
+    with threadpool_limits(2, user_api='blas'):
+        assert set(_blas_threads()) == {2}
+        ds[0]
+        assert set(_blas_threads()) == {2}
+    assert set(seen['read']) == {1} and set(seen['prep']) == {1}

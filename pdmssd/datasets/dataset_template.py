@@ -21,6 +21,7 @@ import torch.utils.data as torch_data
 
 from pdmssd.config import ConfigError, Key, resolve_keys
 from pdmssd.errors import did_you_mean
+from pdmssd.utils.common_utils import numpy_blas_limit
 from .augmentor import DATA_AUGMENTOR_KEYS, DataAugmentor
 from .collate import collate_batch
 from pdmssd.utils.point_io import NONFINITE_POLICIES
@@ -191,6 +192,10 @@ class DatasetTemplate(torch_data.Dataset):
         raise NotImplementedError
 
     def __getitem__(self, index):
+        with numpy_blas_limit(1):   # numpy's BLAS threads would spin against torch's (see numpy_blas_limit)
+            return self._load(index)
+
+    def _load(self, index):
         tried = 0
         while True:
             input_dict = self.get_input_dict(index)

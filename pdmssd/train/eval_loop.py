@@ -19,7 +19,7 @@ import torch
 
 from pdmssd.train import dist as dist_utils
 from pdmssd.train.checkpoint import unwrap_model
-from pdmssd.utils.common_utils import cpu_model_name
+from pdmssd.utils.common_utils import cpu_model_name, numpy_blas_limit
 
 
 def _sync(device):
@@ -79,7 +79,8 @@ def eval_one_epoch(model, loader, dataset, class_names, to_device, device, outpu
                 fv = float(v) if np.isscalar(v) or (torch.is_tensor(v) and v.numel() == 1) else None
                 if fv is not None:
                     recall[k] = recall.get(k, 0.0) + fv
-            annos = dataset.generate_prediction_dicts(batch, pred_dicts, class_names, output_path=txt_dir)
+            with numpy_blas_limit(1):   # the box conversions' numpy matmuls: see numpy_blas_limit
+                annos = dataset.generate_prediction_dicts(batch, pred_dicts, class_names, output_path=txt_dir)
             det_annos.extend(annos)
     elapsed = time.time() - t0
     if was_training:

@@ -31,6 +31,23 @@ def cpu_model_name():
     return platform.processor() or platform.machine()
 
 
+_BLAS = None   # the ThreadpoolController of numpy_blas_limit, made on first use
+
+
+def numpy_blas_limit(threads=1):
+    """Context manager: numpy's BLAS (the OpenBLAS numpy ships) runs on at most ``threads`` threads inside it.
+
+    The data pipeline's matmuls are small (points (N, 3) by a 3 x 3 rotation). More BLAS threads gain nothing
+    there, and after each call OpenBLAS's workers keep spinning for a while on the cores that torch's intra-op
+    threads need next: on 2 cores that made a training step of ia_ssd_cpu 1.45x slower (docs/training.md).
+    torch's own BLAS is not touched."""
+    global _BLAS
+    if _BLAS is None:
+        from threadpoolctl import ThreadpoolController
+        _BLAS = ThreadpoolController()
+    return _BLAS.limit(limits=threads, user_api='blas')
+
+
 def set_random_seed(seed):
     """Seed Python's ``random``, numpy's global RNG and torch (CPU and every CUDA device)."""
     seed = int(seed)
