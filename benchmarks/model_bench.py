@@ -50,6 +50,8 @@ from pdmssd.models.model_utils.fuse import fuse_for_inference  # noqa: E402
 from model_bench_inputs import build, cfg_path, make_batch, real_frame_batch  # noqa: E402
 from model_bench_report import fmt_delta, machine_line, report  # noqa: E402
 from model_profile import PHASE, isolated_rates, profile_call  # noqa: E402
+import malloc_bench  # noqa: E402
+from pdmssd.utils.common_utils import keep_freed_memory  # noqa: E402
 
 SHIPPED = ['ia_ssd', 'pdm_ssd_aux', 'pdm_ssd']
 CPU_SIZED = ['ia_ssd_cpu', 'pdm_ssd_cpu']
@@ -414,6 +416,7 @@ def main(argv=None):
         args.repeats, args.threads, args.sizes, args.train_steps = 1, args.threads[:1], [args.points], 1
         quick_points = args.points
     top = max(args.threads)
+    keep_freed_memory()   # as tools/test.py, tools/train.py and the API run (the allocator section of the report)
     load_start = os.getloadavg()[0] if hasattr(os, 'getloadavg') else 0.0
     print(f'model_bench: {machine_line()}; load average {load_start:.1f}')
     inf = bench_inference(configs, args.threads, args.points, args.repeats)
@@ -441,6 +444,7 @@ def main(argv=None):
                               1 if args.quick else args.repeats)
     args.load = (load_start, os.getloadavg()[0] if hasattr(os, 'getloadavg') else 0.0)
     text = report(args, inf, batch, sizes, train, stages, profiles, CPU_SIZED)
+    text += '\n'.join(malloc_bench.section_lines(args.out))
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         with open(args.out, 'w') as f:

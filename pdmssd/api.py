@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from pdmssd.config import ConfigError, apply_set_list, load_config, resolve_config
-from pdmssd.utils.common_utils import numpy_blas_limit
+from pdmssd.utils.common_utils import keep_freed_memory, numpy_blas_limit
 from pdmssd.utils.point_io import check_input_cloud, read_points
 
 __all__ = ['Detector', 'empty_prediction', 'prediction_to_kitti_annos', 'lidar_only_calibration']
@@ -74,6 +74,9 @@ class _InferenceFrames:
 class Detector:
     """A detector ready for inference.
 
+    Making one lets glibc's malloc keep freed memory in the process (``common_utils.keep_freed_memory``: faster
+    passes, the resident memory stays at its peak; ``PDMSSD_KEEP_FREED_MEMORY=0`` leaves malloc alone).
+
     Args:
         cfg_file: model YAML (``cfgs/kitti_models/*.yaml``). None: use the config stored in ``ckpt``.
         ckpt: checkpoint written by ``tools/train.py`` or by OpenPCDet (``model_state``; a bare state dict works
@@ -100,6 +103,7 @@ class Detector:
         from pdmssd.models import build_detector
         from pdmssd.models.model_utils.fuse import fuse_for_inference
         from pdmssd.train.checkpoint import load_checkpoint_file, load_model_state, model_state_of
+        keep_freed_memory()   # freed activations stay in the heap for the next frame (no page faults per frame)
         self.device = self._check_device(device)
         if score_thresh is not None and not 0.0 <= float(score_thresh) <= 1.0:   # also refuses nan
             raise ValueError(f'Detector: score_thresh {score_thresh!r} must be a number in [0, 1] (or None)')

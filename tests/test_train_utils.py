@@ -1,8 +1,13 @@
 """Seeding / RNG capture / logger (pdmssd.utils.common_utils) and the per-frame seeded data order."""
 import logging
+import os
+import platform
 import random
+import subprocess
+import sys
 
 import numpy as np
+import pytest
 import torch
 
 from test_train_standins import TOY_CLASSES, ToyTrainDataset, toy_cfg
@@ -94,3 +99,39 @@ def test_loader_does_not_consume_global_torch_rng():
     for _ in loader:
         pass
     assert torch.equal(torch.get_rng_state(), ref)
+
+
+_FAULTS = '''
+import os, platform, resource, sys
+import numpy as np
+import pytest
+if sys.argv[1] == 'keep':
+    from pdmssd.utils import common_utils as U
+    assert U.keep_freed_memory() and not U.keep_freed_memory()   # once: the second call changes nothing
+a = np.ones(1 << 23)   # 64 MiB, above glibc's largest adaptive mmap threshold
+del a
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+b = np.ones(1 << 23)
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+'''
+
+
+@pytest.mark.subprocess
+@pytest.mark.skipif(platform.libc_ver()[0] != 'glibc', reason='keep_freed_memory sets glibc malloc parameters')
+def test_keep_freed_memory_reuses_freed_pages():
+    """The default allocator hands a large freed block back and faults its pages in again on the next allocation;
+    with keep_freed_memory the heap keeps it (no new page faults). The opt-outs leave malloc alone."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith('MALLOC_') and k != 'GLIBC_TUNABLES'}
+    env.pop('PDMSSD_KEEP_FREED_MEMORY', None)
+
+    def faults(mode):
+        out = subprocess.run([sys.executable, '-c', _FAULTS, mode], env=env, capture_output=True, text=True,
+                             check=True)
+        return int(out.stdout.strip())
+    default, kept = faults('default'), faults('keep')
+    assert default >= 16 and kept <= default // 8, (default, kept)
+    code = 'from pdmssd.utils import common_utils as U; print(U.keep_freed_memory())'
+    for extra in ({'PDMSSD_KEEP_FREED_MEMORY': '0'}, {'MALLOC_MMAP_THRESHOLD_': '65536'}):
+        out = subprocess.run([sys.executable, '-c', code], env={**env, **extra}, capture_output=True, text=True,
+                             check=True)
+        assert out.stdout.strip() == 'False', extra

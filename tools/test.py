@@ -83,6 +83,8 @@ def main(argv=None):
     if not args.ckpt and not args.eval_all:
         raise SystemExit('give --ckpt PATH or --eval_all')
     import torch
+    from pdmssd.utils.common_utils import keep_freed_memory
+    keep_freed_memory()   # freed activations stay in the heap for the next frame (no page faults per frame)
     from pdmssd.config import load_config
     from pdmssd.train import checkpoint as ckpt_utils
     from pdmssd.train.checkpoint_compat import describe_checkpoint

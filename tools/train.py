@@ -179,6 +179,8 @@ def main(argv=None, stop_signals=None):
     while training; benchmarks/stopping.py)."""
     args = parse_args(argv)
     import torch
+    from pdmssd.utils.common_utils import keep_freed_memory
+    keep_freed_memory()   # freed activations stay in the heap for the next step (no page faults per step)
     from pdmssd.train import checkpoint as ckpt_utils
     from pdmssd.train import dist as dist_utils
     from pdmssd.datasets.dataloader import build_loader

@@ -48,6 +48,36 @@ def numpy_blas_limit(threads=1):
     return _BLAS.limit(limits=threads, user_api='blas')
 
 
+KEEP_FREED_BYTES = 1 << 30   # glibc's mmap and trim thresholds under keep_freed_memory
+_KEPT = [False]
+
+
+def keep_freed_memory():
+    """Let glibc's malloc keep freed memory for the next allocation instead of handing it back to the system.
+
+    By default glibc serves an allocation above its mmap threshold (adaptive, at most 32 MiB) with a fresh mapping
+    and unmaps it when it is freed, so every forward pass faults in the pages of its large activations again: one
+    page fault per 4 KiB, several milliseconds per pass for the (8192, 1024) output of the last SA layer's widest
+    matmul alone. With both thresholds at ``KEEP_FREED_BYTES`` the heap keeps the memory and the next pass reuses
+    it (``benchmarks/malloc_bench.py`` measures the gain, docs/performance.md). The cost: the process's resident
+    memory stays at its peak instead of shrinking between passes.
+
+    Process-wide, once; ``tools/train.py``, ``tools/test.py``, ``tools/demo.py`` and ``pdmssd.api.Detector`` call
+    it. Returns whether it changed the setting: not where the C library is not glibc, not when the environment
+    already sets ``MALLOC_MMAP_THRESHOLD_``, ``MALLOC_TRIM_THRESHOLD_`` or ``GLIBC_TUNABLES`` (the user's own
+    choice) and not with ``PDMSSD_KEEP_FREED_MEMORY=0``."""
+    if _KEPT[0] or os.environ.get('PDMSSD_KEEP_FREED_MEMORY', '1') == '0' or platform.libc_ver()[0] != 'glibc':
+        return False
+    if any(k in os.environ for k in ('MALLOC_MMAP_THRESHOLD_', 'MALLOC_TRIM_THRESHOLD_', 'GLIBC_TUNABLES')):
+        return False
+    import ctypes
+    libc = ctypes.CDLL(None)
+    m_trim_threshold, m_mmap_threshold = -1, -3   # mallopt parameter numbers of <malloc.h>
+    _KEPT[0] = bool(libc.mallopt(m_mmap_threshold, KEEP_FREED_BYTES)) and bool(
+        libc.mallopt(m_trim_threshold, KEEP_FREED_BYTES))
+    return _KEPT[0]
+
+
 def set_random_seed(seed):
     """Seed Python's ``random``, numpy's global RNG and torch (CPU and every CUDA device)."""
     seed = int(seed)
