@@ -6,8 +6,9 @@ The setting is process-wide and glibc's default (an adaptive mmap threshold) can
 each measurement runs in a fresh child process, with the default allocator or with ``keep_freed_memory()``, the
 two interleaved round by round. Per case the child times the inference path (``fuse_for_inference``, rows layout,
 batch 1, as benchmarks/model_bench.py) on the bundled real frame 000008 and on a synthetic frame of 16384 points,
-and a training step of the CPU-sized configs (batch 2 at their points per frame, one fixed synthetic batch); each child reports its median,
-the table the median over rounds. ``--doc`` writes the table between the markers of docs/performance.md.
+and a training step of the CPU-sized configs (batch 2 at their points per frame, one fixed synthetic batch); each
+child reports its median, the table the median over rounds. ``--doc`` writes the table between the markers of
+docs/performance.md.
 """
 import argparse
 import json
@@ -21,12 +22,11 @@ BENCH = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(BENCH)
 sys.path.insert(0, BENCH)
 sys.path.insert(0, REPO)
+from model_bench_report import MALLOC_BEGIN, MALLOC_END  # noqa: E402
 
 CASES = [('ia_ssd', 'real'), ('pdm_ssd_aux', 'real'), ('pdm_ssd', 'real'), ('ia_ssd', 'synthetic'),
          ('pdm_ssd', 'synthetic'), ('ia_ssd_cpu', 'train'), ('pdm_ssd_cpu', 'train')]
 MODES = ('default', 'keep')
-BEGIN = '<!-- malloc bench: written by benchmarks/malloc_bench.py --doc, do not edit by hand -->'
-END = '<!-- end of malloc bench -->'
 POINTS = 16384
 CALLS = 7            # timed calls per child (after 2 warm-up calls)
 
@@ -84,26 +84,6 @@ def table_lines(rows, meta):
     return L
 
 
-def section_lines(doc):
-    """The allocator section of docs/performance.md, for benchmarks/model_bench.py, which rewrites the whole file:
-    the heading, what it measures, and the table between the markers as ``doc`` has it now (or a placeholder)."""
-    table = ['Not measured yet: `python benchmarks/malloc_bench.py --doc docs/performance.md`.']
-    if doc and os.path.isfile(doc):
-        with open(doc) as f:
-            text = f.read()
-        i, j = text.find(BEGIN), text.find(END)
-        if 0 <= i < j:
-            table = text[i + len(BEGIN):j].strip('\n').split('\n')
-    return ['## Allocator: glibc keeps freed memory', '',
-            '`tools/train.py`, `tools/test.py`, `tools/demo.py` and `pdmssd.api.Detector` call '
-            '`common_utils.keep_freed_memory()`: glibc\'s malloc keeps freed memory in the heap instead of unmapping '
-            'every block above its mmap threshold, so a pass does not fault in the pages of its large activations '
-            'again (this benchmark runs in-process with it, as those tools do). The cost: the resident memory stays '
-            'at its peak. `PDMSSD_KEEP_FREED_MEMORY=0`, or a `MALLOC_*` / `GLIBC_TUNABLES` setting of your own, '
-            'leaves malloc alone. `benchmarks/malloc_bench.py` measures each case in fresh processes with and '
-            'without it:', '', BEGIN, *table, END, '']
-
-
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     p.add_argument('--threads', type=int, default=2)
@@ -131,7 +111,7 @@ def main(argv=None):
     print('\n'.join(lines))
     if args.doc:
         from doc_tables import write_between_markers
-        write_between_markers(args.doc, BEGIN, END, lines)
+        write_between_markers(args.doc, MALLOC_BEGIN, MALLOC_END, lines)
     return rows
 
 

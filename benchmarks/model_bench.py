@@ -48,9 +48,8 @@ import pdmssd.models as M  # noqa: E402
 from pdmssd.models.model_utils import pointwise  # noqa: E402
 from pdmssd.models.model_utils.fuse import fuse_for_inference  # noqa: E402
 from model_bench_inputs import build, cfg_path, make_batch, real_frame_batch  # noqa: E402
-from model_bench_report import fmt_delta, machine_line, report  # noqa: E402
+from model_bench_report import allocator_section, fmt_delta, machine_line, report  # noqa: E402
 from model_profile import PHASE, isolated_rates, profile_call  # noqa: E402
-import malloc_bench  # noqa: E402
 from pdmssd.utils.common_utils import keep_freed_memory  # noqa: E402
 
 SHIPPED = ['ia_ssd', 'pdm_ssd_aux', 'pdm_ssd']
@@ -444,7 +443,7 @@ def main(argv=None):
                               1 if args.quick else args.repeats)
     args.load = (load_start, os.getloadavg()[0] if hasattr(os, 'getloadavg') else 0.0)
     text = report(args, inf, batch, sizes, train, stages, profiles, CPU_SIZED)
-    text += '\n'.join(malloc_bench.section_lines(args.out))
+    text += '\n'.join(allocator_section(args.out))
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         with open(args.out, 'w') as f:

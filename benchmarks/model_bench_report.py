@@ -76,6 +76,31 @@ def joint_cost_lines(stages, inf, threads, joint='pdm_ssd', aux='pdm_ssd_aux'):
             'neck is a training-only branch that inference skips.', '']
 
 
+MALLOC_BEGIN = '<!-- malloc bench: written by benchmarks/malloc_bench.py --doc, do not edit by hand -->'
+MALLOC_END = '<!-- end of malloc bench -->'
+
+
+def allocator_section(doc):
+    """The allocator section of docs/performance.md, which benchmarks/model_bench.py appends when it rewrites the
+    whole file: the heading, what it measures, and the table of benchmarks/malloc_bench.py between the markers as
+    ``doc`` has it now (or a placeholder)."""
+    table = ['Not measured yet: `python benchmarks/malloc_bench.py --doc docs/performance.md`.']
+    if doc and os.path.isfile(doc):
+        with open(doc) as f:
+            text = f.read()
+        i, j = text.find(MALLOC_BEGIN), text.find(MALLOC_END)
+        if 0 <= i < j:
+            table = text[i + len(MALLOC_BEGIN):j].strip('\n').split('\n')
+    return ['## Allocator: glibc keeps freed memory', '',
+            '`tools/train.py`, `tools/test.py`, `tools/demo.py` and `pdmssd.api.Detector` call '
+            '`common_utils.keep_freed_memory()`: glibc\'s malloc keeps freed memory in the heap instead of unmapping '
+            'every block above its mmap threshold, so a pass does not fault in the pages of its large activations '
+            'again (this benchmark runs in-process with it, as those tools do). The cost: the resident memory stays '
+            'at its peak. `PDMSSD_KEEP_FREED_MEMORY=0`, or a `MALLOC_*` / `GLIBC_TUNABLES` setting of your own, '
+            'leaves malloc alone. `benchmarks/malloc_bench.py` measures each case in fresh processes with and '
+            'without it:', '', MALLOC_BEGIN, *table, MALLOC_END, '']
+
+
 def report(args, inf, batch, sizes, train, stages, profiles, cpu_sized):
     """docs/performance.md as text; ``cpu_sized``: the configs whose training speed-up has a target."""
     L = ['# Performance', '',

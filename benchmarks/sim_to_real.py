@@ -37,6 +37,10 @@ TIGHT = 0.7              # the Car threshold of the metric
 GROUND_CELL = 4.0        # metres: BEV cell whose lowest point is taken as the local ground height
 GROUND_BAND = 0.25       # metres above the local ground that still count as ground
 DIST_CUTS = (20.0, 40.0)
+SIDE_MARGIN = 1.0        # metres: the sensor this far outside a Car's side plane sees its side (length slope)
+SIDE_RANGE = 25.0        # metres: ... and the Car nearer than this
+SYNTH_FRAMES = 40        # synthetic frames beside the real split in the zoo report's box errors
+SYNTH_SEED = 7           # their data seed: the zoo trained and chose nothing on it (it trained on seed 0)
 
 
 def load_frame(root, idx):
@@ -256,7 +260,9 @@ def box_error_row(result, pair_iou=PAIR_BEV, tight=TIGHT):
     bottom minus labelled, cm), the length / width / height errors (predicted minus labelled, cm) and the absolute
     heading error (degrees, modulo 180: the IoU cannot tell a box from its flip); ``length_slope``, the
     least-squares slope of the predicted on the labelled length (1: the boxes follow the cars' lengths, 0: one
-    length for every car, which a median error near 0 can hide; None below 3 pairs or without spread);
+    length for every car, which a median error near 0 can hide; None below 3 pairs or without spread) and
+    ``length_slope_side`` over the ``side_pairs`` pairs whose car shows its side to the sensor (which alone shows
+    the length) within ``SIDE_RANGE``;
     ``tight_bev`` pairs at BEV IoU >= ``tight`` and ``loose_3d`` of them below ``tight`` in 3D; confident false
     positives per frame."""
     from pdmssd.utils.box_utils import limit_period
@@ -271,30 +277,55 @@ def box_error_row(result, pair_iou=PAIR_BEV, tight=TIGHT):
     d = np.array([p['pred_box'] for p in pairs])
     bottom = (d[:, 2] - d[:, 5] / 2) - (g[:, 2] - g[:, 5] / 2)
     head = np.abs(limit_period(d[:, 6] - g[:, 6], 0.5, np.pi))
+    # the sensor (the origin) more than SIDE_MARGIN outside a side plane of the labelled box, within SIDE_RANGE:
+    # the car shows a side, whose extent gives its length (a car seen end-on shows none)
+    lateral = np.abs(g[:, 0] * np.sin(g[:, 6]) - g[:, 1] * np.cos(g[:, 6])) - g[:, 4] / 2
+    side = (lateral > SIDE_MARGIN) & (np.hypot(g[:, 0], g[:, 1]) < SIDE_RANGE)
     tight_bev = np.array([p['iou_bev'] >= tight for p in pairs])
     loose = np.array([p['iou3d'] < tight for p in pairs])
     row.update({'bottom_cm': float(np.median(bottom) * 100), 'dl_cm': float(np.median(d[:, 3] - g[:, 3]) * 100),
                 'dw_cm': float(np.median(d[:, 4] - g[:, 4]) * 100), 'dh_cm': float(np.median(d[:, 5] - g[:, 5]) * 100),
                 'heading_deg': float(np.degrees(np.median(head))), 'tight_bev': int(tight_bev.sum()),
                 'loose_3d': int((tight_bev & loose).sum()),
-                'length_slope': (float(np.polyfit(g[:, 3], d[:, 3], 1)[0])
-                                 if len(pairs) >= 3 and np.ptp(g[:, 3]) > 0 else None)})
+                'length_slope': length_slope(g, d),
+                'length_slope_side': length_slope(g[side], d[side]), 'side_pairs': int(side.sum())})
     return row
 
 
-def zoo_report(zoo_dir=ZOO_DIR, root=REAL_SPLIT, log=print):
+def length_slope(g, d):
+    """Least-squares slope of the predicted on the labelled length of (K, 7) box pairs; None below 3 pairs or
+    without spread."""
+    return float(np.polyfit(g[:, 3], d[:, 3], 1)[0]) if len(g) >= 3 and np.ptp(g[:, 3]) > 0 else None
+
+
+def zoo_report(zoo_dir=ZOO_DIR, root=REAL_SPLIT, log=print, synthetic_root=None):
     """Every zoo model (``ZOO_MODELS``) on the real split less ``CALIBRATION_FRAMES``: ``[{model, file, ap (Car
-    moderate AP_R40: 3D / BEV at 0.7 and 0.5, positives, ceiling), errors (:func:`box_error_row`)}]``."""
+    moderate AP_R40: 3D / BEV at 0.7 and 0.5, positives, ceiling), errors (:func:`box_error_row`)}]``; with
+    ``synthetic_root`` (a KITTI-layout synthetic val split) also ``synthetic_errors``, the same table there."""
+    from pdmssd.api import Detector
     from pdmssd.datasets.kitti.kitti_readers import read_split
     ids = [f for f in read_split(os.path.join(root, 'ImageSets', 'val.txt')) if f not in CALIBRATION_FRAMES]
     rows = []
     for model, name in ZOO_MODELS:
         ckpt, cfg = (os.path.join(zoo_dir, f'{name}.{ext}') for ext in ('pth', 'yaml'))
-        res = evaluate_split(ckpt, cfg_file=cfg, root=root, frames=ids)
+        det = Detector(cfg, ckpt=ckpt, device='cpu')
+        res = evaluate_split(None, root=root, frames=ids, detector=det)
         rows.append({'model': model, 'file': name, 'frames': ids, 'ap': res['ap']['Car'],
                      'errors': box_error_row(res)})
+        if synthetic_root is not None:
+            from pdmssd.datasets.synthetic.generate import dataset_generator_version
+            rows[-1].update(synthetic_errors=box_error_row(evaluate_split(None, root=synthetic_root, detector=det)),
+                            generator_version=dataset_generator_version(synthetic_root))
         log(f"{model}: Car 3D @0.7 {res['ap']['Car']['3D strict']:.1f}, BEV @0.5 {res['ap']['Car']['BEV loose']:.1f}")
     return rows
+
+
+def synthetic_split(out, frames=SYNTH_FRAMES, seed=SYNTH_SEED):
+    """``frames`` fresh synthetic val frames (the generator of this tree, data seed ``seed``) under ``out``, with
+    their infos: scenes the zoo never trained on (it trained on data seed 0). Returns ``out``."""
+    from pdmssd.datasets.synthetic.generate import generate_dataset
+    generate_dataset(out, 0, frames, seed=seed, workers=1, log=lambda *a: None)
+    return out
 
 
 def zoo_lines(rows, title):
@@ -313,18 +344,34 @@ def zoo_lines(rows, title):
               f'IoU ≥ {TIGHT:g} that stay below {TIGHT:g} in 3D; confident false positives: detections with score '
               f'≥ 0.3 that overlap no labelled object (BEV IoU < 0.1), per frame; length slope: the least-squares '
               f'slope of the predicted on the labelled length over the pairs (1: the boxes follow the cars\' '
-              f'lengths; 0: one length for all).', '',
-          '| model | pairs / Cars | bottom (cm) | length (cm) | length slope | width (cm) | height (cm) | '
-          'heading (deg) | BEV-tight, 3D-loose | confident FPs per frame |', '|---|---|---|---|---|---|---|---|---|---|']
+              f'lengths; 0: one length for all), over all pairs and over the pairs whose car shows a side to the '
+              f'sensor (the sensor more than {SIDE_MARGIN:g} m outside its side plane), which alone shows the '
+              f'length.', '',
+          *error_table(rows, 'errors')]
+    if 'synthetic_errors' in rows[0]:
+        L += ['', f'The same box errors on {SYNTH_FRAMES} synthetic val frames of this tree\'s generator (version '
+                  f'{rows[0]["generator_version"]}, data seed {SYNTH_SEED}, on which no zoo trained): how the boxes '
+                  'fit scans like those the zoo of that version trained on.', '',
+              *error_table(rows, 'synthetic_errors')]
+    return L
+
+
+def error_table(rows, key):
+    """The box-error table lines of ``rows[i][key]`` (:func:`box_error_row` results)."""
+    def fmt(v):
+        return '–' if v is None else f'{round(v, 2) + 0.0:.2f}'   # + 0.0: no -0.00
+    L = ['| model | pairs / Cars | bottom (cm) | length (cm) | length slope | length slope, side in view '
+         f'(< {SIDE_RANGE:g} m) | width (cm) | height (cm) | heading (deg) | BEV-tight, 3D-loose | confident FPs '
+         'per frame |', '|---|---|---|---|---|---|---|---|---|---|---|']
     for r in rows:
-        e = r['errors']
+        e = r[key]
         if not e['pairs']:
-            L.append(f"| {r['model']} | 0 / {e['cars']} | – | – | – | – | – | – | – | {e['fp_per_frame']:.1f} |")
+            L.append(f"| {r['model']} | 0 / {e['cars']} |" + ' – |' * 9 + f" {e['fp_per_frame']:.1f} |")
             continue
-        slope = '–' if e.get('length_slope') is None else f"{round(e['length_slope'], 2) + 0.0:.2f}"   # no -0.00
+        side = '–' if 'side_pairs' not in e else f"{fmt(e['length_slope_side'])} ({e['side_pairs']} pairs)"
         L.append(f"| {r['model']} | {e['pairs']} / {e['cars']} | {e['bottom_cm']:+.1f} | {e['dl_cm']:+.1f} | "
-                 f"{slope} | {e['dw_cm']:+.1f} | {e['dh_cm']:+.1f} | {e['heading_deg']:.1f} | {e['loose_3d']} of "
-                 f"{e['tight_bev']} | {e['fp_per_frame']:.1f} |")
+                 f"{fmt(e.get('length_slope'))} | {side} | {e['dw_cm']:+.1f} | {e['dh_cm']:+.1f} | "
+                 f"{e['heading_deg']:.1f} | {e['loose_3d']} of {e['tight_bev']} | {e['fp_per_frame']:.1f} |")
     return L
 
 
@@ -353,7 +400,9 @@ def zoo_main(args):
     -->`` ... ``<!-- end of sim-to-real: NAME -->``, written by this script only) and ``<out>/zoo_NAME.json``."""
     sys.path.insert(0, BENCH)
     from doc_tables import write_between_markers
-    rows = zoo_report(args.zoo_dir)
+    import tempfile
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = zoo_report(args.zoo_dir, synthetic_root=synthetic_split(tmp))
     lines = zoo_lines(rows, f'{args.title} (`{os.path.relpath(os.path.abspath(args.zoo_dir), REPO)}`, written by '
                             f'`python benchmarks/sim_to_real.py --zoo --section {args.section}`)')
     write_between_markers(args.doc, f'<!-- sim-to-real: {args.section} -->',

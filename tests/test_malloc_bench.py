@@ -10,6 +10,7 @@ from conftest import REPO_ROOT
 
 sys.path.insert(0, os.path.join(REPO_ROOT, 'benchmarks'))
 import malloc_bench  # noqa: E402
+from model_bench_report import MALLOC_BEGIN, MALLOC_END, allocator_section  # noqa: E402
 
 
 def test_table_has_each_case_with_its_ratio():
@@ -22,13 +23,13 @@ def test_table_has_each_case_with_its_ratio():
 
 def test_section_carries_the_table_of_the_document(tmp_path):
     doc = tmp_path / 'performance.md'
-    assert 'Not measured yet' in '\n'.join(malloc_bench.section_lines(str(doc)))   # no file yet
-    doc.write_text('# old\n\n' + '\n'.join(malloc_bench.section_lines(None)) + '\n')
+    assert 'Not measured yet' in '\n'.join(allocator_section(str(doc)))   # no file yet
+    doc.write_text('# old\n\n' + '\n'.join(allocator_section(None)) + '\n')
     from doc_tables import write_between_markers
-    write_between_markers(str(doc), malloc_bench.BEGIN, malloc_bench.END, ['| a | b |', '|---|---|'])
-    lines = malloc_bench.section_lines(str(doc))
-    i = lines.index(malloc_bench.BEGIN)
-    assert lines[i + 1:i + 3] == ['| a | b |', '|---|---|'] and lines[i + 3] == malloc_bench.END
+    write_between_markers(str(doc), MALLOC_BEGIN, MALLOC_END, ['| a | b |', '|---|---|'])
+    lines = allocator_section(str(doc))
+    i = lines.index(MALLOC_BEGIN)
+    assert lines[i + 1:i + 3] == ['| a | b |', '|---|---|'] and lines[i + 3] == MALLOC_END
 
 
 @pytest.mark.subprocess

@@ -11,7 +11,7 @@ import model_bench as mb  # noqa: E402
 def test_quick_run_writes_the_report(tmp_path):
     out = tmp_path / 'performance.md'
     # the allocator table of benchmarks/malloc_bench.py lives in the same file: a rewrite keeps it
-    out.write_text('\n'.join(mb.malloc_bench.section_lines(None)).replace('Not measured yet', '| kept table |'))
+    out.write_text('\n'.join(mb.allocator_section(None)).replace('Not measured yet', '| kept table |'))
     res = mb.main(['--quick', '--points', '1024', '--batch', '2', 'ia_ssd_cpu', '--out', str(out),
                    '--train-data', str(tmp_path / 'frames')])
     text = out.read_text()

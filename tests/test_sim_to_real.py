@@ -157,6 +157,13 @@ def test_box_error_row_and_its_table_line():
     row2 = s2r.box_error_row({'per_frame': [{'objects': [{'name': 'Car', 'pair': p} for p in follow]}],
                               'confident_false_positives': {}})
     assert row2['length_slope'] == pytest.approx(1.0) and row2['dl_cm'] == pytest.approx(10.0)
+    # the cars ahead show the sensor their ends only (within 1 m of their side planes); beside the road, 6 m to the
+    # left, they show a side: only those count for the side slope (and 30 m away is beyond its range)
+    assert row['side_pairs'] == 0 and row['length_slope_side'] is None
+    beside = [_pair([x, 6.0, -1.0, L, 1.6, 1.5, 0.0], dl=0.1) for x, L in zip((5.0, 10.0, 15.0, 30.0), lengths)]
+    row3 = s2r.box_error_row({'per_frame': [{'objects': [{'name': 'Car', 'pair': p} for p in fixed + beside]}],
+                              'confident_false_positives': {}})
+    assert row3['side_pairs'] == 3 and row3['length_slope_side'] == pytest.approx(1.0)
     few = s2r.box_error_row({'per_frame': [{'objects': [{'name': 'Car', 'pair': p} for p in follow[:2]]}],
                              'confident_false_positives': {}})
     assert few['length_slope'] is None
@@ -164,5 +171,10 @@ def test_box_error_row_and_its_table_line():
           'ap_ceiling': 10.0}
     lines = s2r.zoo_lines([{'model': 'M', 'frames': ['000001'], 'ap': ap, 'errors': row},
                            {'model': 'N', 'frames': ['000001'], 'ap': ap, 'errors': few}], 'title')
-    assert '| M | 4 / 5 | +0.0 | +5.0 | 0.00 | +0.0 | +4.0 | 7.5 | 4 of 4 | 1.5 |' in lines
+    assert '| M | 4 / 5 | +0.0 | +5.0 | 0.00 | – (0 pairs) | +0.0 | +4.0 | 7.5 | 4 of 4 | 1.5 |' in lines
     assert any(line.startswith('| N | 2 / 2 |') and '| – |' in line for line in lines)
+    assert not any('synthetic val frames' in line for line in lines)
+    both = s2r.zoo_lines([{'model': 'M', 'frames': ['000001'], 'ap': ap, 'errors': row, 'synthetic_errors': row2,
+                           'generator_version': 5}], 'title')
+    i = next(k for k, line in enumerate(both) if 'synthetic val frames of this tree\'s generator (version 5' in line)
+    assert both[i + 4].startswith('| M | 4 / 4 | +0.0 | +10.0 | 1.00 | – (0 pairs) |')   # the synthetic table's row
