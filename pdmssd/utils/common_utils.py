@@ -39,7 +39,7 @@ def numpy_blas_limit(threads=1):
 
     The data pipeline's matmuls are small (points (N, 3) by a 3 x 3 rotation). More BLAS threads gain nothing
     there, and after each call OpenBLAS's workers keep spinning for a while on the cores that torch's intra-op
-    threads need next: on 2 cores that made a training step of ia_ssd_cpu 1.45x slower (docs/training.md).
+    threads need next: on 2 cores that made a training step of ia_ssd_cpu 1.5x slower (docs/training.md).
     torch's own BLAS is not touched."""
     global _BLAS
     if _BLAS is None:
