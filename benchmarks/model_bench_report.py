@@ -198,11 +198,10 @@ def report(args, inf, batch, sizes, train, stages, profiles, cpu_sized):
             L.append(f'| {r["config"]} | {r["threads"]} | {r["points"]} | {fps} | {rat} | {comp} |')
         target = [r for r in train if r['config'] in cpu_sized and r['with_data_fps'] is not None]
         if target:
-            def verdict(r):
-                x = ratio(r, 'with_data')
-                return f'{r["config"]} {x:.2f}x ' + ('met' if x >= 1.5 else 'not met')
-            L += ['', 'Target (CPU-sized configs, batch 2, most threads, data included: >= 1.5x the reference): ' +
-                  ', '.join(verdict(r) for r in target) + '. Model only: ' +
+            L += ['', 'The training target (`tools/train.py` per step against the code of 68ccd08) is measured '
+                  'by `benchmarks/train_bench.py` (docs/training.md). Here, data included, against the reference '
+                  'on its fixed batch (so this ratio also pays for the data pipeline): ' +
+                  ', '.join(f'{r["config"]} {ratio(r, "with_data"):.2f}x' for r in target) + '. Model only: ' +
                   ', '.join(f'{r["config"]} {r["threads"]} thr default {ratio(r, "default"):.2f}x' +
                             (f', compiled {ratio(r, "compiled"):.2f}x' if r['compiled_fps'] is not None else '')
                             for r in train if r['config'] in cpu_sized)]

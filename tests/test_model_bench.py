@@ -16,7 +16,7 @@ def test_quick_run_writes_the_report(tmp_path):
                    '--train-data', str(tmp_path / 'frames')])
     text = out.read_text()
     for heading in ('# Performance', '## Inference, batch 1', '## Batch and threads', '## Input size',
-                    '## Training step', 'Target (inference / floor', 'Target (CPU-sized configs'):
+                    '## Training step', 'Target (inference / floor', 'The training target'):
         assert heading in text, heading
     assert '## Allocator: glibc keeps freed memory' in text and '| kept table |' in text
     assert '- machine: ' in text and '- command: `python benchmarks/model_bench.py --quick' in text
@@ -26,4 +26,4 @@ def test_quick_run_writes_the_report(tmp_path):
     (train,) = res['train']
     assert all(train[f'{v}_fps'] > 0 for v in ('reference', 'channels_first', 'default', 'with_data'))
     assert train['compiled_fps'] is None            # --quick skips the compile (tests/test_train_compile.py)
-    assert 'data included: >= 1.5x the reference): ia_ssd_cpu ' in text
+    assert 'on its fixed batch (so this ratio also pays for the data pipeline): ia_ssd_cpu ' in text
