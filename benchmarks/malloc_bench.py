@@ -62,7 +62,8 @@ def child(mode, config, what, threads):
 
 
 def run_child(mode, config, what, threads):
-    env = {k: v for k, v in os.environ.items() if not k.startswith('MALLOC_') and k != 'GLIBC_TUNABLES'}
+    from pdmssd.utils.common_utils import MALLOC_ENV
+    env = {k: v for k, v in os.environ.items() if k not in MALLOC_ENV}
     env.update(OMP_NUM_THREADS=str(threads), PDMSSD_KEEP_FREED_MEMORY='1')
     res = subprocess.run([sys.executable, __file__, '--child', mode, config, what, '--threads', str(threads)],
                          env=env, capture_output=True, text=True, cwd=REPO)

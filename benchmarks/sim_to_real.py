@@ -304,7 +304,9 @@ def zoo_report(zoo_dir=ZOO_DIR, root=REAL_SPLIT, log=print, synthetic_root=None)
     ``synthetic_root`` (a KITTI-layout synthetic val split) also ``synthetic_errors``, the same table there."""
     from pdmssd.api import Detector
     from pdmssd.datasets.kitti.kitti_readers import read_split
+    from pdmssd.datasets.synthetic.generate import dataset_generator_version
     ids = [f for f in read_split(os.path.join(root, 'ImageSets', 'val.txt')) if f not in CALIBRATION_FRAMES]
+    version = dataset_generator_version(synthetic_root) if synthetic_root is not None else None
     rows = []
     for model, name in ZOO_MODELS:
         ckpt, cfg = (os.path.join(zoo_dir, f'{name}.{ext}') for ext in ('pth', 'yaml'))
@@ -313,9 +315,8 @@ def zoo_report(zoo_dir=ZOO_DIR, root=REAL_SPLIT, log=print, synthetic_root=None)
         rows.append({'model': model, 'file': name, 'frames': ids, 'ap': res['ap']['Car'],
                      'errors': box_error_row(res)})
         if synthetic_root is not None:
-            from pdmssd.datasets.synthetic.generate import dataset_generator_version
             rows[-1].update(synthetic_errors=box_error_row(evaluate_split(None, root=synthetic_root, detector=det)),
-                            generator_version=dataset_generator_version(synthetic_root))
+                            generator_version=version)
         log(f"{model}: Car 3D @0.7 {res['ap']['Car']['3D strict']:.1f}, BEV @0.5 {res['ap']['Car']['BEV loose']:.1f}")
     return rows
 

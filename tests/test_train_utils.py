@@ -102,9 +102,8 @@ def test_loader_does_not_consume_global_torch_rng():
 
 
 _FAULTS = '''
-import os, platform, resource, sys
+import resource, sys
 import numpy as np
-import pytest
 if sys.argv[1] == 'keep':
     from pdmssd.utils import common_utils as U
     assert U.keep_freed_memory() and not U.keep_freed_memory()   # once: the second call changes nothing
@@ -121,8 +120,7 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 def test_keep_freed_memory_reuses_freed_pages():
     """The default allocator hands a large freed block back and faults its pages in again on the next allocation;
     with keep_freed_memory the heap keeps it (no new page faults). The opt-outs leave malloc alone."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith('MALLOC_') and k != 'GLIBC_TUNABLES'}
-    env.pop('PDMSSD_KEEP_FREED_MEMORY', None)
+    env = {k: v for k, v in os.environ.items() if k not in U.MALLOC_ENV and k != 'PDMSSD_KEEP_FREED_MEMORY'}
 
     def faults(mode):
         out = subprocess.run([sys.executable, '-c', _FAULTS, mode], env=env, capture_output=True, text=True,

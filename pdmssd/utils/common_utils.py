@@ -49,6 +49,7 @@ def numpy_blas_limit(threads=1):
 
 
 KEEP_FREED_BYTES = 1 << 30   # glibc's mmap and trim thresholds under keep_freed_memory
+MALLOC_ENV = ('MALLOC_MMAP_THRESHOLD_', 'MALLOC_TRIM_THRESHOLD_', 'GLIBC_TUNABLES')   # the user's own malloc settings
 _KEPT = [False]
 
 
@@ -64,11 +65,10 @@ def keep_freed_memory():
 
     Process-wide, once; ``tools/train.py``, ``tools/test.py``, ``tools/demo.py`` and ``pdmssd.api.Detector`` call
     it. Returns whether it changed the setting: not where the C library is not glibc, not when the environment
-    already sets ``MALLOC_MMAP_THRESHOLD_``, ``MALLOC_TRIM_THRESHOLD_`` or ``GLIBC_TUNABLES`` (the user's own
-    choice) and not with ``PDMSSD_KEEP_FREED_MEMORY=0``."""
+    already sets one of ``MALLOC_ENV`` (the user's own choice) and not with ``PDMSSD_KEEP_FREED_MEMORY=0``."""
     if _KEPT[0] or os.environ.get('PDMSSD_KEEP_FREED_MEMORY', '1') == '0' or platform.libc_ver()[0] != 'glibc':
         return False
-    if any(k in os.environ for k in ('MALLOC_MMAP_THRESHOLD_', 'MALLOC_TRIM_THRESHOLD_', 'GLIBC_TUNABLES')):
+    if any(k in os.environ for k in MALLOC_ENV):
         return False
     import ctypes
     libc = ctypes.CDLL(None)
