@@ -83,6 +83,44 @@ def test_without_onednn_fused_kernels_predictions_are_the_same(monkeypatch):
     _assert_same_predictions(ref, _predict(fused, batch, 'rows'))
 
 
+def _fused_mlp(g, widths):
+    layers = []
+    for cin, cout in zip(widths[:-1], widths[1:]):
+        conv = nn.Conv2d(cin, cout, 1)
+        conv.weight.data.copy_(torch.randn(conv.weight.shape, generator=g) * 0.3)
+        conv.bias.data.copy_(torch.randn(cout, generator=g) * 0.3)
+        layers += [conv, nn.Identity(), nn.ReLU()]
+    return nn.Sequential(*layers)
+
+
+@pytest.mark.parametrize('pool', ['dense', 'segments'])
+def test_mlp_max_rows_pools_before_the_last_bias(monkeypatch, pool):
+    """Without autograd the last Linear + ReLU runs after the max-pool: the same maxima to a few ulp, one
+    linear_relu_rows call fewer; with autograd exactly pool(mlp_rows)."""
+    g = torch.Generator().manual_seed(5)
+    mlp = _fused_mlp(g, (6, 16, 24, 32))
+    x = torch.randn(40 * 8, 16, generator=g)
+    lengths = torch.randint(1, 9, (40,), generator=g)
+    rows = x[:int(lengths.sum())] if pool == 'segments' else x
+    pool_fn = ((lambda r: torch.segment_reduce(r, 'max', lengths=lengths, axis=0)) if pool == 'segments'
+               else (lambda r: pointwise.neighbour_max(r, 8)))
+    calls = []
+    real = pointwise.linear_relu_rows
+    monkeypatch.setattr(pointwise, 'linear_relu_rows', lambda layer, t: calls.append(1) or real(layer, t))
+    with torch.no_grad():
+        ref = pool_fn(pointwise.mlp_rows(mlp, rows, start=3))
+        n_ref = len(calls)
+        out = pointwise.mlp_max_rows(mlp, rows, pool_fn, start=3)
+    assert n_ref == 2 and len(calls) == n_ref + 1
+    assert out.shape == (40, 32) and (out > 0).any() and (out == 0).any()
+    torch.testing.assert_close(out, ref, rtol=1e-6, atol=1e-6)
+    rows = rows.clone().requires_grad_(True)
+    grad_out = pointwise.mlp_max_rows(mlp, rows, pool_fn, start=3)
+    assert torch.equal(grad_out.detach(), pool_fn(pointwise.mlp_rows(mlp, rows, start=3)).detach())
+    grad_out.sum().backward()
+    assert rows.grad is not None and rows.grad.abs().sum() > 0
+
+
 def test_fusing_leaves_the_original_model_trainable():
     model, batch = _model_and_batch('ia_ssd_cpu', points=1024)
     before = {k: v.clone() for k, v in model.state_dict().items()}

@@ -84,6 +84,25 @@ def test_ball_query_backends_identical_large():
         assert torch.equal(out['ext'][0], out['torch'][0]) and torch.equal(out['ext'][1], out['torch'][1])
 
 
+def test_ball_query_same_answer_on_any_thread_count():
+    """The CPU kernel splits >= 2048 centres over the threads: every split gives the one-thread answer."""
+    rng = np.random.default_rng(4)
+    xyz = torch.as_tensor(rng.uniform([0, -20, -3], [40, 20, 1], size=(1, 12000, 3)), dtype=torch.float32)
+    centres = xyz[:, :4096].contiguous()
+    old = torch.get_num_threads()
+    try:
+        out = []
+        for threads in (1, 2, 3):
+            torch.set_num_threads(threads)
+            out.append(ops.ball_query(0.8, 32, xyz, centres, return_count=True))
+    finally:
+        torch.set_num_threads(old)
+    for idx, cnt in out[1:]:
+        assert torch.equal(idx, out[0][0]) and torch.equal(cnt, out[0][1])
+    ref_idx, ref_cnt = ball_query_numpy(0.8, 32, xyz[0, :, :].numpy(), centres[0, ::97].numpy())
+    assert np.array_equal(out[0][0][0, ::97].numpy(), ref_idx) and np.array_equal(out[0][1][0, ::97].numpy(), ref_cnt)
+
+
 def test_ball_query_edge_cases(backend):
     xyz, centres = scene(torch.float32)
     idx, cnt = ops.ball_query(0.5, 8, xyz[:, :0], centres, return_count=True)  # N = 0

@@ -230,12 +230,12 @@ class SAModuleMSG(nn.Module):
             slots, centre, lengths, weights = compact
             rows = self._first_layer_rows(first, xyz_rows, point_part, ctr, flat.view(-1)[slots].view(-1, 1),
                                           empty, centre)
-            rows = pointwise.mlp_rows(mlp, rows, start=1, row_weight=weights)
-            return torch.segment_reduce(rows, 'max', lengths=lengths, axis=0)
+            return pointwise.mlp_max_rows(mlp, rows, lambda r: torch.segment_reduce(r, 'max', lengths=lengths, axis=0),
+                                          start=1, row_weight=weights)
 
         def block(sl):
             rows = self._first_layer_rows(first, xyz_rows, point_part, ctr[sl], flat[sl], empty[sl])
-            return pointwise.neighbour_max(pointwise.mlp_rows(mlp, rows, start=1), K)
+            return pointwise.mlp_max_rows(mlp, rows, lambda r: pointwise.neighbour_max(r, K), start=1)
         if torch.is_grad_enabled():   # autograd keeps every activation anyway: one block
             return block(slice(None))
         step = max(1, self.BLOCK_ROWS // K)

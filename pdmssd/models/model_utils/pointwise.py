@@ -179,7 +179,28 @@ def mlp_rows(seq, x, start=0, row_weight=None):
     """
     if start == 0 and all(isinstance(m, _ROWS_NATIVE) for m in seq):
         return seq(x)   # Linear / BatchNorm1d take rows as they are: the module call (and its hooks) as before
+    return _run_layers([m for m in list(seq)[start:] if not isinstance(m, nn.Identity)], x, row_weight)
+
+
+def mlp_max_rows(seq, x, pool, start=0, row_weight=None):
+    """``pool(mlp_rows(seq, x, start, row_weight))`` for a max-pool ``pool`` over groups of rows, (L, C) -> (G, C).
+
+    Without autograd a last Linear + ReLU pools before its bias and ReLU: x -> x + b and ReLU are non-decreasing
+    (IEEE rounding is monotonic), so max_k ReLU(y_k + b) = ReLU(max_k y_k + b), and the product runs without the
+    bias (no broadcast copy of it into the L rows, no read of it in the GEMM, no ReLU pass over the L rows). The
+    values are those of the unpooled order up to where the GEMM rounds its bias addition (a few ulp)."""
     layers = [m for m in list(seq)[start:] if not isinstance(m, nn.Identity)]
+    if torch.is_grad_enabled() or len(layers) < 2 or not isinstance(layers[-2], _LINEAR) \
+            or not isinstance(layers[-1], nn.ReLU) or layers[-2].bias is None:
+        return pool(mlp_rows(seq, x, start, row_weight))
+    last = layers[-2]
+    x = _run_layers(layers[:-2], x, row_weight)
+    w = last.weight.reshape(last.weight.shape[0], -1)
+    return torch.relu_(pool(torch.mm(x, w.t())).add_(last.bias))
+
+
+def _run_layers(layers, x, row_weight):
+    """Apply ``layers`` (Linear-like / BatchNorm / ReLU, no Identity) to rows x; Linear + ReLU as one step."""
     i = 0
     while i < len(layers):
         m = layers[i]
