@@ -3,6 +3,9 @@ the synthetic scenes differ from them.
 
     python benchmarks/sim_to_real.py --ckpt RUN/ckpt/checkpoint_epoch_2.pth [--cfg cfgs/kitti_models/pdm_ssd_cpu.yaml] \
         [--split tests/data/kitti_real] [--data output/accuracy/data/...] [--out output/sim_to_real]
+    python benchmarks/sim_to_real.py --zoo [--zoo-dir DIR --section NAME --title TEXT]   # docs/sim_to_real.md
+    python benchmarks/sim_to_real.py --compare zoo=model_zoo/ia_ssd_cpu.pth new=RUN/ckpt/checkpoint_epoch_16.pth \
+        [--synthetic-frames 120]                                    # side by side, printed only
 
 :func:`evaluate_split` runs a checkpoint on every frame of the real validation split (``tests/data/kitti_real``,
 docs/data.md): the KITTI metric over the split (moderate AP_R40, 3D and BEV, IoU 0.7 and 0.5 for Car) with each
@@ -156,6 +159,7 @@ def match_frame(det, root, frame, out_dir=None, score_thresh=0.3):
     the detections no object explains (BEV IoU < 0.1 with all); pictures into ``out_dir`` when given.
     Returns ``(JSON-ready dict, KITTI prediction annos, GT annos)``."""
     import torch
+    from pdmssd.datasets.kitti.eval.matching import MIN_HEIGHT
     from pdmssd.datasets.kitti.eval.submission import lidar_predictions_to_annos
     from pdmssd.ops.iou3d_nms import boxes_iou3d, boxes_iou_bev
     pts, info, calib, image = load_frame(root, frame)
@@ -183,8 +187,15 @@ def match_frame(det, root, frame, out_dir=None, score_thresh=0.3):
                             'score': float(pred['scores'][k]), 'gt_box': [float(v) for v in boxes[g, :7]],
                             'pred_box': [float(v) for v in pred['boxes'][k, :7]]}})
     matched = (ioub.max(axis=0) >= 0.1) if len(gb) and len(pb) else np.zeros(len(pb), bool)
-    unexplained = [{'score': float(s), 'class': str(n), 'distance': float(np.linalg.norm(b[:2]))}
-                   for s, n, b, m in zip(pred['scores'], pred['names'], pred['boxes'], matched) if not m]
+    dt = lidar_predictions_to_annos(pred['boxes'], pred['scores'], pred['labels'], det.class_names, calib,
+                                    info['image']['image_shape'], frame_id=frame)
+    heights = dt['bbox'][:, 3] - dt['bbox'][:, 1] if len(pb) else np.zeros(0)
+    # 'moderate': the detection's image box is tall enough for the moderate metric to count it as a FP (lower
+    # ones are ignored there, as far cars are)
+    unexplained = [{'score': float(s), 'class': str(n), 'distance': float(np.linalg.norm(b[:2])),
+                    'bbox_height': float(h), 'moderate': bool(h >= MIN_HEIGHT[1])}
+                   for s, n, b, h, m in zip(pred['scores'], pred['names'], pred['boxes'], heights, matched) if not m]
+    confident = [u for u in unexplained if u['score'] >= score_thresh]
     pics = {}
     if out_dir is not None:
         from pdmssd.vis.pictures import save_frame_pictures
@@ -195,10 +206,11 @@ def match_frame(det, root, frame, out_dir=None, score_thresh=0.3):
     res = {'frame': frame, 'fov_points': int(len(pts)), 'detections': int(len(pred['boxes'])),
            f'detections_score_{score_thresh:g}': int((pred['scores'] >= score_thresh).sum()), 'objects': objects,
            'unexplained': unexplained,
-           'confident_false_positives': int(sum(u['score'] >= score_thresh for u in unexplained)),
+           'confident_false_positives': len(confident),
+           'confident_false_positives_by_class': {c: sum(u['class'] == c for u in confident)
+                                                  for c in det.class_names},
+           'confident_car_false_positives_moderate': sum(u['class'] == 'Car' and u['moderate'] for u in confident),
            'pictures': pics}
-    dt = lidar_predictions_to_annos(pred['boxes'], pred['scores'], pred['labels'], det.class_names, calib,
-                                    info['image']['image_shape'], frame_id=frame)
     return res, dt, info['annos']
 
 
@@ -251,7 +263,10 @@ def evaluate_split(ckpt, out_dir=None, cfg_file=None, set_list=None, root=REAL_S
               **{label: res.metrics[key.format(c=c)] for label, key in AP_KEYS}} for c in classes}
     return {'root': os.path.relpath(os.path.abspath(root), REPO), 'frames': ids, 'score_thresh': score_thresh,
             'ap': ap, 'per_frame': per,
-            'confident_false_positives': {r['frame']: r['confident_false_positives'] for r in per}}
+            'confident_false_positives': {r['frame']: r['confident_false_positives'] for r in per},
+            'confident_false_positives_by_class': {r['frame']: r['confident_false_positives_by_class'] for r in per},
+            'confident_car_false_positives_moderate': {r['frame']: r['confident_car_false_positives_moderate']
+                                                       for r in per}}
 
 
 def box_error_row(result, pair_iou=PAIR_BEV, tight=TIGHT):
@@ -264,13 +279,21 @@ def box_error_row(result, pair_iou=PAIR_BEV, tight=TIGHT):
     ``length_slope_side`` over the ``side_pairs`` pairs whose car shows its side to the sensor (which alone shows
     the length) within ``SIDE_RANGE``;
     ``tight_bev`` pairs at BEV IoU >= ``tight`` and ``loose_3d`` of them below ``tight`` in 3D; confident false
-    positives per frame."""
+    positives per frame, of all classes, per class (``fp_per_frame_by_class``) and the Cars among them whose image
+    box the moderate metric counts (``car_fp_moderate_per_frame``)."""
     from pdmssd.utils.box_utils import limit_period
     pairs = [o['pair'] for r in result['per_frame'] for o in r['objects']
              if o['name'] == 'Car' and o['pair'] is not None and o['pair']['iou_bev'] >= pair_iou]
     cars = sum(o['name'] == 'Car' for r in result['per_frame'] for o in r['objects'])
     fp = list(result['confident_false_positives'].values())
     row = {'cars': int(cars), 'pairs': len(pairs), 'fp_per_frame': float(np.mean(fp)) if fp else 0.0}
+    by_class = list(result.get('confident_false_positives_by_class', {}).values())
+    if by_class:
+        row['fp_per_frame_by_class'] = {c: float(np.mean([f.get(c, 0) for f in by_class]))
+                                        for c in ('Car', 'Pedestrian', 'Cyclist')}
+    car_mod = list(result.get('confident_car_false_positives_moderate', {}).values())
+    if car_mod:
+        row['car_fp_moderate_per_frame'] = float(np.mean(car_mod))
     if not pairs:
         return row
     g = np.array([p['gt_box'] for p in pairs])
@@ -299,24 +322,31 @@ def length_slope(g, d):
 
 
 def zoo_report(zoo_dir=ZOO_DIR, root=REAL_SPLIT, log=print, synthetic_root=None):
-    """Every zoo model (``ZOO_MODELS``) on the real split less ``CALIBRATION_FRAMES``: ``[{model, file, ap (Car
-    moderate AP_R40: 3D / BEV at 0.7 and 0.5, positives, ceiling), errors (:func:`box_error_row`)}]``; with
-    ``synthetic_root`` (a KITTI-layout synthetic val split) also ``synthetic_errors``, the same table there."""
+    """Every zoo model (``ZOO_MODELS``) of ``zoo_dir``: :func:`report_rows`."""
+    return report_rows([(model, os.path.join(zoo_dir, f'{name}.yaml'), os.path.join(zoo_dir, f'{name}.pth'))
+                        for model, name in ZOO_MODELS], root, log, synthetic_root)
+
+
+def report_rows(models, root=REAL_SPLIT, log=print, synthetic_root=None):
+    """Each ``(label, cfg or None, ckpt)`` of ``models`` on the real split less ``CALIBRATION_FRAMES``: ``[{model,
+    file, frames, ap (Car moderate AP_R40: 3D / BEV at 0.7 and 0.5, positives, ceiling), errors
+    (:func:`box_error_row`)}]``; with ``synthetic_root`` (a KITTI-layout synthetic val split) also
+    ``synthetic_errors`` and ``synthetic_ap``, the same there, and its ``generator_version``."""
     from pdmssd.api import Detector
     from pdmssd.datasets.kitti.kitti_readers import read_split
     from pdmssd.datasets.synthetic.generate import dataset_generator_version
     ids = [f for f in read_split(os.path.join(root, 'ImageSets', 'val.txt')) if f not in CALIBRATION_FRAMES]
     version = dataset_generator_version(synthetic_root) if synthetic_root is not None else None
     rows = []
-    for model, name in ZOO_MODELS:
-        ckpt, cfg = (os.path.join(zoo_dir, f'{name}.{ext}') for ext in ('pth', 'yaml'))
+    for model, cfg, ckpt in models:
         det = Detector(cfg, ckpt=ckpt, device='cpu')
         res = evaluate_split(None, root=root, frames=ids, detector=det)
-        rows.append({'model': model, 'file': name, 'frames': ids, 'ap': res['ap']['Car'],
-                     'errors': box_error_row(res)})
+        rows.append({'model': model, 'file': os.path.splitext(os.path.basename(ckpt))[0], 'frames': ids,
+                     'ap': res['ap']['Car'], 'errors': box_error_row(res)})
         if synthetic_root is not None:
-            rows[-1].update(synthetic_errors=box_error_row(evaluate_split(None, root=synthetic_root, detector=det)),
-                            generator_version=version)
+            synth = evaluate_split(None, root=synthetic_root, detector=det)
+            rows[-1].update(synthetic_errors=box_error_row(synth), synthetic_ap=synth['ap']['Car'],
+                            synthetic_frames=len(synth['frames']), generator_version=version)
         log(f"{model}: Car 3D @0.7 {res['ap']['Car']['3D strict']:.1f}, BEV @0.5 {res['ap']['Car']['BEV loose']:.1f}")
     return rows
 
@@ -343,14 +373,17 @@ def zoo_lines(rows, title):
     L += ['', f'Box errors: every labelled Car paired with the predicted Car of highest BEV IoU, pairs at BEV IoU ≥ '
               f'{PAIR_BEV:g}; medians over the pairs (predicted minus labelled); "BEV-tight, 3D-loose": pairs at BEV '
               f'IoU ≥ {TIGHT:g} that stay below {TIGHT:g} in 3D; confident false positives: detections with score '
-              f'≥ 0.3 that overlap no labelled object (BEV IoU < 0.1), per frame; length slope: the least-squares '
+              f'≥ 0.3 that overlap no labelled object (BEV IoU < 0.1), per frame, of every class and per class, and '
+              f'the Cars among them whose image box is tall enough (≥ 25 px) for the moderate Car AP to count them '
+              f'(lower ones, far away, it ignores); length slope: the least-squares '
               f'slope of the predicted on the labelled length over the pairs (1: the boxes follow the cars\' '
               f'lengths; 0: one length for all), over all pairs and over the pairs whose car shows a side to the '
               f'sensor (the sensor more than {SIDE_MARGIN:g} m outside its side plane), which alone shows the '
               f'length.', '',
           *error_table(rows, 'errors')]
     if 'synthetic_errors' in rows[0]:
-        L += ['', f'The same box errors on {SYNTH_FRAMES} synthetic val frames of this tree\'s generator (version '
+        L += ['', f'The same box errors on {rows[0]["synthetic_frames"]} synthetic val frames of this tree\'s '
+                  f'generator (version '
                   f'{rows[0]["generator_version"]}, data seed {SYNTH_SEED}, on which no zoo trained): how the boxes '
                   'fit scans like those the zoo of that version trained on.', '',
               *error_table(rows, 'synthetic_errors')]
@@ -363,16 +396,21 @@ def error_table(rows, key):
         return '–' if v is None else f'{round(v, 2) + 0.0:.2f}'   # + 0.0: no -0.00
     L = ['| model | pairs / Cars | bottom (cm) | length (cm) | length slope | length slope, side in view '
          f'(< {SIDE_RANGE:g} m) | width (cm) | height (cm) | heading (deg) | BEV-tight, 3D-loose | confident FPs '
-         'per frame |', '|---|---|---|---|---|---|---|---|---|---|---|']
+         'per frame: all (Car / Ped. / Cyc.) | confident Car FPs the moderate metric counts, per frame |',
+         '|---|---|---|---|---|---|---|---|---|---|---|---|']
     for r in rows:
         e = r[key]
+        fp = f"{e['fp_per_frame']:.1f}"
+        if 'fp_per_frame_by_class' in e:
+            fp += ' (' + ' / '.join(f'{v:.1f}' for v in e['fp_per_frame_by_class'].values()) + ')'
+        fp += ' | ' + ('–' if 'car_fp_moderate_per_frame' not in e else f"{e['car_fp_moderate_per_frame']:.1f}")
         if not e['pairs']:
-            L.append(f"| {r['model']} | 0 / {e['cars']} |" + ' – |' * 9 + f" {e['fp_per_frame']:.1f} |")
+            L.append(f"| {r['model']} | 0 / {e['cars']} |" + ' – |' * 9 + f" {fp} |")
             continue
         side = '–' if 'side_pairs' not in e else f"{fmt(e['length_slope_side'])} ({e['side_pairs']} pairs)"
         L.append(f"| {r['model']} | {e['pairs']} / {e['cars']} | {e['bottom_cm']:+.1f} | {e['dl_cm']:+.1f} | "
                  f"{fmt(e.get('length_slope'))} | {side} | {e['dw_cm']:+.1f} | {e['dh_cm']:+.1f} | "
-                 f"{e['heading_deg']:.1f} | {e['loose_3d']} of {e['tight_bev']} | {e['fp_per_frame']:.1f} |")
+                 f"{e['heading_deg']:.1f} | {e['loose_3d']} of {e['tight_bev']} | {fp} |")
     return L
 
 
@@ -403,13 +441,40 @@ def zoo_main(args):
     from doc_tables import write_between_markers
     import tempfile
     with tempfile.TemporaryDirectory() as tmp:
-        rows = zoo_report(args.zoo_dir, synthetic_root=synthetic_split(tmp))
+        rows = zoo_report(args.zoo_dir, synthetic_root=synthetic_split(tmp, frames=args.synthetic_frames))
     lines = zoo_lines(rows, f'{args.title} (`{os.path.relpath(os.path.abspath(args.zoo_dir), REPO)}`, written by '
                             f'`python benchmarks/sim_to_real.py --zoo --section {args.section}`)')
     write_between_markers(args.doc, f'<!-- sim-to-real: {args.section} -->',
                           f'<!-- end of sim-to-real: {args.section} -->', lines)
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, f'zoo_{args.section}.json'), 'w') as f:
+        json.dump(rows, f, indent=1)
+    print('\n'.join(lines))
+    return rows
+
+
+def compare_main(args):
+    """``--compare LABEL=CKPT ...``: the zoo report's tables for the given checkpoints side by side, on the same
+    real frames and the same ``--synthetic-frames`` fresh synthetic val frames (data seed ``SYNTH_SEED``), with the
+    Car AP there; printed and saved as ``<out>/compare.json`` (no doc is written)."""
+    import tempfile
+    models = []
+    for item in args.compare:
+        label, sep, ckpt = item.rpartition('=')
+        if not sep or not label or not os.path.isfile(ckpt):
+            raise SystemExit(f'--compare: {item!r} is not LABEL=CHECKPOINT of an existing file')
+        models.append((label, args.cfg, ckpt))
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = report_rows(models, synthetic_root=synthetic_split(tmp, frames=args.synthetic_frames))
+    lines = zoo_lines(rows, 'Checkpoints compared by `benchmarks/sim_to_real.py --compare`') + [
+        '', f"Car moderate AP_R40 on the {rows[0]['synthetic_frames']} synthetic frames:", '',
+        '| model | Car 3D @0.7 | Car BEV @0.7 | Car 3D @0.5 | Car BEV @0.5 |', '|---|---|---|---|---|']
+    for r in rows:
+        a = r['synthetic_ap']
+        lines.append(f"| {r['model']} | {a['3D strict']:.1f} | {a['BEV strict']:.1f} | {a['3D loose']:.1f} | "
+                     f"{a['BEV loose']:.1f} |")
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, 'compare.json'), 'w') as f:
         json.dump(rows, f, indent=1)
     print('\n'.join(lines))
     return rows
@@ -423,6 +488,10 @@ def main(argv=None):
     p.add_argument('--section', default='after', help='the doc section that --zoo writes (before / after)')
     p.add_argument('--title', default='The zoo', help='heading line of the --zoo section')
     p.add_argument('--doc', default=DOC, help='markdown file with the section markers (default docs/sim_to_real.md)')
+    p.add_argument('--compare', nargs='+', default=None, metavar='LABEL=CKPT',
+                   help='the zoo tables for these checkpoints side by side (same frames), printed, no doc written')
+    p.add_argument('--synthetic-frames', type=int, default=SYNTH_FRAMES,
+                   help=f'fresh synthetic val frames (data seed {SYNTH_SEED}) of --zoo / --compare')
     p.add_argument('--ckpt', default=None, help='checkpoint of a synthetic-trained model')
     p.add_argument('--cfg', default=None, help='model config (default: the one stored in the checkpoint)')
     p.add_argument('--split', default=REAL_SPLIT, help='KITTI-format folder with ImageSets/val.txt (default: the '
@@ -435,8 +504,10 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.zoo:
         return zoo_main(args)
+    if args.compare:
+        return compare_main(args)
     if args.ckpt is None:
-        p.error('--ckpt is required (or --zoo)')
+        p.error('--ckpt is required (or --zoo, --compare)')
     out = {'split': evaluate_split(args.ckpt, None if args.no_pictures else args.out, args.cfg, root=args.split,
                                    frames=args.frames)}
     if args.data:

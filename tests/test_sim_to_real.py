@@ -107,9 +107,10 @@ def test_evaluate_split_with_the_labels_as_detections_reaches_the_ap_ceiling(mon
         boxes = info['annos']['gt_boxes_lidar'][keep]
         labels = np.array([classes.index(n) + 1 for n in names[keep]], np.int64)
         scores = np.linspace(0.95, 0.5, len(boxes))
-        if frame_id == '000002':              # a confident detection far from every object, the lowest score
-            boxes = np.r_[boxes, [[30.0, 12.0, -1.0, 4.0, 1.7, 1.5, 0.3]]]
-            scores, labels = np.r_[scores, 0.31], np.r_[labels, 1]
+        if frame_id == '000002':   # confident Cars far from every object, the lowest scores: one at 32 m (its
+            # image box ~35 px tall: the moderate metric counts it), one at 65 m (~17 px: the metric ignores it)
+            boxes = np.r_[boxes, [[30.0, 12.0, -1.0, 4.0, 1.7, 1.5, 0.3], [65.0, 3.0, -1.0, 4.0, 1.7, 1.5, 0.3]]]
+            scores, labels = np.r_[scores, 0.31, 0.305], np.r_[labels, 1, 1]
         return {'boxes': boxes.astype(np.float32), 'scores': scores, 'labels': labels,
                 'names': np.array([classes[i - 1] for i in labels]), 'frame_id': frame_id,
                 'num_points': len(points)}
@@ -129,9 +130,14 @@ def test_evaluate_split_with_the_labels_as_detections_reaches_the_ap_ceiling(mon
     objects = [o for r in out['per_frame'] for o in r['objects'] if o['name'] in classes]
     assert len(objects) == 34 and all(np.isclose(o['best_iou3d'], 1.0, atol=1e-4) for o in objects)
     fp = out['confident_false_positives']
-    assert fp['000002'] == 1 and sum(fp.values()) == 1
+    assert fp['000002'] == 2 and sum(fp.values()) == 2
+    assert out['confident_false_positives_by_class']['000002'] == {'Car': 2, 'Pedestrian': 0, 'Cyclist': 0}
+    moderate = out['confident_car_false_positives_moderate']
+    assert moderate['000002'] == 1 and sum(moderate.values()) == 1
+    heights = sorted(u['bbox_height'] for r in out['per_frame'] if r['frame'] == '000002' for u in r['unexplained'])
+    assert 10 < heights[0] < 25 <= heights[1] < 50
     text = '\n'.join(s2r.split_lines(out))
-    assert f'ceiling (n-1)/40 = {100 * (n_car - 1) / 40:.1f}' in text and 'total 1' in text
+    assert f'ceiling (n-1)/40 = {100 * (n_car - 1) / 40:.1f}' in text and 'total 2' in text
 
 
 def _pair(gt, shift=(0.0, 0.0, 0.0), dl=0.0, dh=0.0, dyaw=0.0, iou_bev=0.8, iou3d=0.6):
@@ -147,9 +153,14 @@ def test_box_error_row_and_its_table_line():
              for k, L in enumerate(lengths)]                       # every prediction 3.8 m long
     objects = [{'name': 'Car', 'pair': p} for p in fixed] + [{'name': 'Car', 'pair': None},
                                                               {'name': 'Pedestrian', 'pair': None}]
-    result = {'per_frame': [{'objects': objects}], 'confident_false_positives': {'a': 2, 'b': 1}}
+    result = {'per_frame': [{'objects': objects}], 'confident_false_positives': {'a': 2, 'b': 1},
+              'confident_false_positives_by_class': {'a': {'Car': 1, 'Pedestrian': 0, 'Cyclist': 1},
+                                                     'b': {'Car': 0, 'Pedestrian': 0, 'Cyclist': 1}},
+              'confident_car_false_positives_moderate': {'a': 1, 'b': 0}}
     row = s2r.box_error_row(result)
     assert row['pairs'] == 4 and row['cars'] == 5 and row['fp_per_frame'] == 1.5
+    assert row['fp_per_frame_by_class'] == {'Car': 0.5, 'Pedestrian': 0.0, 'Cyclist': 1.0}
+    assert row['car_fp_moderate_per_frame'] == 0.5
     assert row['length_slope'] == pytest.approx(0.0, abs=1e-9) and row['dl_cm'] == pytest.approx(5.0)   # 30, -20 cm
     assert row['bottom_cm'] == pytest.approx(0.0, abs=1e-6) and row['dh_cm'] == pytest.approx(4.0)
     assert row['heading_deg'] == pytest.approx(7.5) and (row['tight_bev'], row['loose_3d']) == (4, 4)
@@ -171,10 +182,38 @@ def test_box_error_row_and_its_table_line():
           'ap_ceiling': 10.0}
     lines = s2r.zoo_lines([{'model': 'M', 'frames': ['000001'], 'ap': ap, 'errors': row},
                            {'model': 'N', 'frames': ['000001'], 'ap': ap, 'errors': few}], 'title')
-    assert '| M | 4 / 5 | +0.0 | +5.0 | 0.00 | – (0 pairs) | +0.0 | +4.0 | 7.5 | 4 of 4 | 1.5 |' in lines
+    assert ('| M | 4 / 5 | +0.0 | +5.0 | 0.00 | – (0 pairs) | +0.0 | +4.0 | 7.5 | 4 of 4 | 1.5 (0.5 / 0.0 / 1.0) | '
+            '0.5 |') in lines
     assert any(line.startswith('| N | 2 / 2 |') and '| – |' in line for line in lines)
     assert not any('synthetic val frames' in line for line in lines)
     both = s2r.zoo_lines([{'model': 'M', 'frames': ['000001'], 'ap': ap, 'errors': row, 'synthetic_errors': row2,
-                           'generator_version': 5}], 'title')
-    i = next(k for k, line in enumerate(both) if 'synthetic val frames of this tree\'s generator (version 5' in line)
+                           'synthetic_frames': 40, 'generator_version': 5}], 'title')
+    i = next(k for k, line in enumerate(both) if '40 synthetic val frames of this tree\'s generator (version 5' in line)
     assert both[i + 4].startswith('| M | 4 / 4 | +0.0 | +10.0 | 1.00 | – (0 pairs) |')   # the synthetic table's row
+
+
+def test_compare_puts_checkpoints_side_by_side_on_the_same_frames(monkeypatch, tmp_path, capsys):
+    """--compare: every LABEL=CKPT through report_rows with one synthetic split; a missing file is refused."""
+    seen = {}
+    ap = {'3D strict': 1.0, 'BEV strict': 2.0, '3D loose': 3.0, 'BEV loose': 4.0, 'moderate_positives': 5,
+          'ap_ceiling': 10.0}
+    errors = {'cars': 3, 'pairs': 0, 'fp_per_frame': 0.5}
+
+    def rows(models, root=None, log=None, synthetic_root=None):
+        seen['models'], seen['synthetic_root'] = models, synthetic_root
+        return [{'model': m, 'file': 'f', 'frames': ['000001'], 'ap': ap, 'errors': errors,
+                 'synthetic_errors': errors, 'synthetic_ap': dict(ap, **{'3D strict': 7.0 + k}),
+                 'synthetic_frames': 12, 'generator_version': 5} for k, (m, _, _) in enumerate(models)]
+    monkeypatch.setattr(s2r, 'report_rows', rows)
+    monkeypatch.setattr(s2r, 'synthetic_split', lambda out, frames: seen.setdefault('frames', frames) and out)
+    a, b = tmp_path / 'a.pth', tmp_path / 'b.pth'
+    a.write_bytes(b'x')
+    b.write_bytes(b'x')
+    out = s2r.main(['--compare', f'zoo={a}', f'w2={b}', '--synthetic-frames', '12', '--out', str(tmp_path)])
+    assert [m[0] for m in seen['models']] == ['zoo', 'w2'] and [m[2] for m in seen['models']] == [str(a), str(b)]
+    assert seen['frames'] == 12 and len(out) == 2
+    text = capsys.readouterr().out
+    assert '| zoo | 7.0 | 2.0 | 3.0 | 4.0 |' in text and '| w2 | 8.0 | 2.0 | 3.0 | 4.0 |' in text
+    assert (tmp_path / 'compare.json').is_file()
+    with pytest.raises(SystemExit, match='not LABEL=CHECKPOINT'):
+        s2r.main(['--compare', f'x={tmp_path / "missing.pth"}', '--out', str(tmp_path)])
