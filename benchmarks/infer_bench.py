@@ -151,6 +151,7 @@ def main(argv=None):
                 for name, root in roots.items():
                     out = os.path.join(tmp, f'{config}_{name[:4]}.npz')
                     rows[config][name].append(run_child(root, config, args.threads, out))
+            print(f'infer_bench: round {r + 1} of {args.repeats} done', file=sys.stderr, flush=True)
         for config in args.configs:
             a, b = (np.load(os.path.join(tmp, f'{config}_{n}.npz')) for n in ('base', 'this'))
             rows[config]['delta'] = prediction_delta(a, b)

@@ -28,6 +28,9 @@ std::tuple<at::Tensor, at::Tensor> ball_query_cpu(double r2, int64_t nsample, co
                                                   const at::Tensor& new_xyz);
 at::Tensor gather_forward_cpu(const at::Tensor& features, const at::Tensor& idx);
 at::Tensor gather_backward_cpu(const at::Tensor& grad_out, const at::Tensor& idx, int64_t n);
+at::Tensor group_first_layer_cpu(const at::Tensor& pp, const at::Tensor& xyz, const at::Tensor& ctr,
+                                 const at::Tensor& idx, const at::Tensor& centre, int64_t k, const at::Tensor& w_t,
+                                 bool relu);
 at::Tensor topk_indices_cpu(const at::Tensor& scores, int64_t k);
 at::Tensor points_in_boxes_cpu(const at::Tensor& points, const at::Tensor& params);
 at::Tensor boxes_iou_cpu(const at::Tensor& ca, const at::Tensor& cb, const at::Tensor& za, const at::Tensor& zb,

@@ -180,3 +180,66 @@ def test_grouping_errors_and_empty(backend):
         ops.gather_operation(f, torch.zeros(3, 3, dtype=torch.long))
     assert ops.grouping_operation(f, torch.zeros(2, 0, 5, dtype=torch.long)).shape == (2, 4, 0, 5)
     assert ops.gather_operation(f[:, :, :0], torch.zeros(2, 0, dtype=torch.long)).shape == (2, 4, 0)
+
+
+def _first_layer_reference(point_part, xyz, ctr, idx, w_xyz, centre, relu):
+    """float64 numpy: point_part[j] + w_xyz @ (xyz[j] - ctr[c]) per row, then ReLU."""
+    pp, p, q, w = (np.asarray(t, dtype=np.float64) for t in (point_part, xyz, ctr, w_xyz))
+    out = pp[idx] + (p[idx] - q[centre]) @ w.T
+    return np.maximum(out, 0.0) if relu else out
+
+
+@pytest.mark.parametrize('dtype', [torch.float32, torch.float64])
+@pytest.mark.parametrize('relu', [False, True])
+def test_group_first_layer_matches_numpy_dense_and_compact(backend, dtype, relu):
+    g = torch.Generator().manual_seed(11)
+    N, M, K, C = 300, 40, 8, 24
+    xyz = (torch.rand(N, 3, generator=g) * 60 - 20).to(dtype)          # large coordinates, small offsets
+    ctr = xyz[torch.randint(0, N, (M,), generator=g)] + 0.1
+    pp = torch.randn(N, C, generator=g).to(dtype)
+    w = torch.randn(C, 3, generator=g).to(dtype)
+    idx = torch.randint(0, N, (M * K,), generator=g)
+    dense = ops.group_first_layer(pp, xyz, ctr, idx, w, k=K, relu=relu)
+    centre = torch.arange(M).repeat_interleave(K)
+    ref = _first_layer_reference(pp, xyz, ctr, idx.numpy(), w, centre.numpy(), relu)
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    assert dense.dtype == dtype and dense.shape == (M * K, C)
+    np.testing.assert_allclose(dense.numpy(), ref, rtol=tol, atol=tol)
+    keep = torch.randperm(M * K, generator=g)[:100].sort().values            # compact rows: any centre per row
+    compact = ops.group_first_layer(pp, xyz, ctr, idx[keep], w, centre=centre[keep], relu=relu)
+    assert torch.equal(compact, dense[keep])                                 # row by row the same arithmetic
+    if relu:
+        assert (dense == 0).any() and (dense > 0).any()
+
+
+def test_group_first_layer_backends_agree_and_carry_gradients():
+    g = torch.Generator().manual_seed(12)
+    N, M, K, C = 500, 64, 16, 32
+    xyz, pp, w = torch.randn(N, 3, generator=g) * 10, torch.randn(N, C, generator=g), torch.randn(C, 3, generator=g)
+    ctr, idx = xyz[:M] + 0.05, torch.randint(0, N, (M * K,), generator=g)
+    out = {}
+    for be in BACKENDS:
+        with ops.use_backend(be), torch.no_grad():
+            out[be] = ops.group_first_layer(pp, xyz, ctr, idx, w, k=K, relu=True)
+    for be in BACKENDS:
+        torch.testing.assert_close(out[be], out[BACKENDS[0]], rtol=1e-6, atol=1e-5)
+    ppg, wg = pp.clone().requires_grad_(True), w.clone().requires_grad_(True)   # autograd: the torch ops
+    ops.group_first_layer(ppg, xyz, ctr, idx, wg, k=K, relu=True).sum().backward()
+    mask = (out[BACKENDS[0]] > 0).double()
+    expect_pp = torch.zeros(N, C, dtype=torch.float64).index_add_(0, idx, mask)
+    torch.testing.assert_close(ppg.grad.double(), expect_pp)
+    rel = (xyz[idx] - ctr.repeat_interleave(K, 0)).double()
+    torch.testing.assert_close(wg.grad.double(), mask.t() @ rel, rtol=1e-5, atol=1e-3)
+
+
+def test_group_first_layer_errors():
+    pp, xyz, ctr, w = torch.zeros(10, 4), torch.zeros(10, 3), torch.zeros(2, 3), torch.zeros(4, 3)
+    with pytest.raises(ValueError, match='6 rows for 2 centres of k = 4'):
+        ops.group_first_layer(pp, xyz, ctr, torch.zeros(6, dtype=torch.long), w, k=4)
+    with pytest.raises(ValueError, match='disagree'):
+        ops.group_first_layer(pp, xyz[:9], ctr, torch.zeros(8, dtype=torch.long), w, k=4)
+    with pytest.raises(ValueError, match="'centre'"):
+        ops.group_first_layer(pp, xyz, ctr, torch.zeros(8, dtype=torch.long), w)
+    if 'ext' in BACKENDS:
+        with ops.use_backend('ext'), pytest.raises(IndexError, match=r'outside \[0, 10\)'):
+            ops.group_first_layer(pp, xyz, ctr, torch.full((8,), 10, dtype=torch.long), w, k=4)

@@ -64,6 +64,9 @@ def cases():
     gt[..., :3] += xyz[:, :6]                                  # boxes around real points
     s = torch.rand(40, generator=torch.Generator().manual_seed(9)).round(decimals=1)  # score ties
     empty_idx = torch.zeros(2, 0, dtype=torch.long)
+    pp = torch.randn(600, 12, generator=torch.Generator().manual_seed(10))       # group_first_layer: frame 0
+    w_xyz = torch.randn(12, 3, generator=torch.Generator().manual_seed(11))
+    flat = idx[0].reshape(-1)
     return [
         ('fps', P.furthest_point_sample, (xyz, 128)),
         ('fps_float64_more_than_n', P.furthest_point_sample, (xyz64[:, :30], 50)),
@@ -84,6 +87,13 @@ def cases():
         ('gather_empty', P.gather_operation, (feats, empty_idx)),
         ('gather_backward', P.gather_backward, (torch.rand(2, 8, 128), fps_idx, 600)),
         ('gather_backward_empty', P.gather_backward, (torch.rand(2, 8, 0), empty_idx, 600)),
+        ('group_first_layer', P.group_first_layer, (pp, xyz[0], centres[0], flat, torch.zeros(0, dtype=torch.long),
+                                                    16, w_xyz, True)),
+        ('group_first_layer_compact', P.group_first_layer, (pp.double(), xyz[0].double(), centres[0].double(),
+                                                            flat[::3], torch.arange(len(flat))[::3] // 16, 0,
+                                                            w_xyz.double(), False)),
+        ('group_first_layer_empty', P.group_first_layer, (pp, xyz[0], centres[0], flat[:0],
+                                                          torch.zeros(0, dtype=torch.long), 0, w_xyz, True)),
         ('points_in_boxes', P.points_in_boxes, (xyz, gt)),
         ('points_in_boxes_float64', P.points_in_boxes, (xyz64, gt[:1].double())),
         ('points_in_boxes_no_boxes', P.points_in_boxes, (xyz, torch.zeros(2, 0, 7))),
@@ -105,7 +115,7 @@ def test_every_public_op_is_registered():
     """Each public function of pdmssd.ops runs through an op of the pdmssd namespace (grouping/gather share the
     backward op pdmssd::gather_backward)."""
     names = {'furthest_point_sample', 'topk_indices', 'ball_query', 'grouping_operation', 'gather_operation',
-             'gather_backward', 'points_in_boxes', 'boxes_iou_bev', 'boxes_iou3d', 'nms_bev'}
+             'gather_backward', 'group_first_layer', 'points_in_boxes', 'boxes_iou_bev', 'boxes_iou3d', 'nms_bev'}
     for name in names:
         assert isinstance(getattr(P, name).default, torch._ops.OpOverload), name
     assert {str(c[1]).split('.')[1] for c in cases()} == names

@@ -113,3 +113,84 @@ def gather_operation(features, idx):
     """
     _check('gather_operation', features, idx, 2)
     return _gather_op(features, idx.long())
+
+
+
+def _first_layer_torch(point_part, xyz, ctr, idx, centre, k, w_xyz, relu):
+    """:func:`group_first_layer` with torch ops (differentiable): two gathers, a subtraction, addmm, ReLU."""
+    if k > 0:
+        L = ctr.shape[0]
+        rel = (xyz.index_select(0, idx).view(L, k, 3) - ctr.view(L, 1, 3)).view(-1, 3)
+    else:
+        rel = xyz.index_select(0, idx) - ctr.index_select(0, centre)
+    pre = torch.addmm(point_part.index_select(0, idx), rel, w_xyz.t())
+    return torch.relu_(pre) if relu else pre
+
+
+def _first_layer_kernel(point_part, xyz, ctr, idx, centre, k, w_xyz, relu):
+    """The extension's kernel where it applies (CPU float32 / float64, rows to compute), else None."""
+    if idx.numel() and point_part.dtype in (torch.float32, torch.float64) \
+            and _backend.use_ext('group_first_layer', point_part):
+        return _backend.state.ext.group_first_layer(point_part.contiguous(), xyz.contiguous(), ctr.contiguous(),
+                                                    idx.contiguous(), centre.contiguous(), k,
+                                                    w_xyz.t().contiguous(), relu)
+    return None
+
+
+@torch.library.custom_op('pdmssd::group_first_layer', mutates_args=())
+def _group_first_layer_op(point_part: torch.Tensor, xyz: torch.Tensor, ctr: torch.Tensor, idx: torch.Tensor,
+                          centre: torch.Tensor, k: int, w_xyz: torch.Tensor, relu: bool) -> torch.Tensor:
+    """The op behind :func:`group_first_layer` without autograd (arguments checked there): the kernel of the
+    extension on CPU float32 / float64, else the torch ops."""
+    out = _first_layer_kernel(point_part, xyz, ctr, idx, centre, k, w_xyz, relu)
+    return _first_layer_torch(point_part, xyz, ctr, idx, centre, k, w_xyz, relu) if out is None else out
+
+
+@_group_first_layer_op.register_fake
+def _(point_part, xyz, ctr, idx, centre, k, w_xyz, relu):
+    return point_part.new_empty((idx.shape[0], point_part.shape[1]))
+
+
+def group_first_layer(point_part, xyz, ctr, idx, w_xyz, k=0, centre=None, relu=False):
+    """First shared-MLP layer of one grouped scale on the rows layout (one row per grouped neighbour):
+
+        out[r] = point_part[idx[r]] + w_xyz @ (xyz[idx[r]] - ctr[c(r)]),   ReLU'd when ``relu``,
+
+    with c(r) = r // k when ``k`` > 0 (k consecutive rows per centre) or ``centre[r]``. ``point_part`` is the
+    feature part W_f f_j + b of the layer for every source point, so the relative xyz enter only through the 3
+    xyz columns of the weight and stay relative to the centre (no large coordinates cancel).
+
+    Args:
+        point_part: (N, C) float; xyz: (N, 3); ctr: (M, 3); idx: (R,) int64 rows into the N points;
+        w_xyz: (C, 3); k: int >= 0; centre: (R,) int64 rows into the M centres, when ``k`` is 0.
+    Returns:
+        (R, C). Without autograd, on CPU float32 / float64, one kernel of the compiled extension (one pass over
+        the rows, the op ``pdmssd::group_first_layer``); with autograd, or on other devices, torch ops (two
+        gathers, a subtraction, addmm, ReLU), which carry the gradients. The two agree to float rounding.
+    """
+    op = 'group_first_layer'
+    check_tensor(op, 'point_part', point_part, ndim=2, dtypes=_DTYPES)
+    check_tensor(op, 'xyz', xyz, ndim=2, last=3)
+    check_tensor(op, 'ctr', ctr, ndim=2, last=3)
+    check_tensor(op, 'idx', idx, ndim=1, dtypes=(torch.int64,))
+    check_tensor(op, 'w_xyz', w_xyz, ndim=2, last=3)
+    check_same(op, ('point_part', 'xyz', 'ctr', 'w_xyz'), (point_part, xyz, ctr, w_xyz))
+    if xyz.shape[0] != point_part.shape[0] or w_xyz.shape[0] != point_part.shape[1]:
+        raise ValueError(f'{op}: point_part {tuple(point_part.shape)}, xyz {tuple(xyz.shape)} and w_xyz '
+                         f'{tuple(w_xyz.shape)} disagree (need (N, C), (N, 3), (C, 3))')
+    if k > 0:
+        if idx.shape[0] != k * ctr.shape[0]:
+            raise ValueError(f'{op}: {idx.shape[0]} rows for {ctr.shape[0]} centres of k = {k}')
+        centre = idx.new_empty(0)
+    else:
+        check_tensor(op, 'centre', centre, ndim=1, dtypes=(torch.int64,))
+        if centre.shape[0] != idx.shape[0]:
+            raise ValueError(f'{op}: centre has {centre.shape[0]} rows, idx {idx.shape[0]}')
+    k, relu = int(k), bool(relu)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (point_part, xyz, ctr, w_xyz)):
+        return _first_layer_torch(point_part, xyz, ctr, idx, centre, k, w_xyz, relu)
+    if torch.compiler.is_compiling():   # traced graphs hold the registered op
+        return _group_first_layer_op(point_part, xyz, ctr, idx, centre, k, w_xyz, relu)
+    # eager: the kernel without the custom op's dispatch (~30 us a call: the SA layers call it once per block)
+    out = _first_layer_kernel(point_part, xyz, ctr, idx, centre, k, w_xyz, relu)
+    return _first_layer_torch(point_part, xyz, ctr, idx, centre, k, w_xyz, relu) if out is None else out

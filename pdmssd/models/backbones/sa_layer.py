@@ -156,12 +156,13 @@ class SAModuleMSG(nn.Module):
     BLOCK_ROWS = 8192
 
     @staticmethod
-    def _first_layer_rows(layer, xyz_rows, point_part, ctr, flat, empty, centre=None):
-        """First MLP layer of one scale for L centres: (L*K, W1) pre-activations.
+    def _first_layer_rows(layer, xyz_rows, point_part, ctr, flat, empty, centre=None, relu=False):
+        """First MLP layer of one scale for L centres: (L*K, W1) pre-activations (activations when ``relu``).
 
         W [x_j - c; f_j] + b is split as (W_f f_j + b) + W_x (x_j - c): the feature part ``point_part`` is computed
         once per source point (N rows instead of M*K) and the grouping gathers those rows, i.e. it writes exactly
-        what the next matmul reads; the xyz part stays relative to the centre, so no large coordinates cancel.
+        what the next matmul reads; the xyz part stays relative to the centre, so no large coordinates cancel
+        (``ops.group_first_layer``: at inference one pass of a compiled kernel).
 
         Args:
             xyz_rows: (B*N, 3) source xyz; point_part: (B*N, W1) W_f f_j + b of every source point, or None when
@@ -169,23 +170,28 @@ class SAModuleMSG(nn.Module):
                 sources; empty: (L,) balls without any neighbour.
             centre: None, or (R,) long: then ``flat`` is (R, 1), one row per listed neighbour, and row r belongs to
                 centre ``centre[r]`` of ``ctr`` / ``empty`` (the compact rows of :meth:`_scale_rows`).
+            relu: apply the ReLU that follows the layer (the caller has checked that one does, with no BatchNorm
+                between).
         """
         L, K = flat.shape
         w_xyz = layer.weight.reshape(layer.weight.shape[0], -1)[:, :3]
         idx = flat.reshape(-1)
-        if centre is None:
-            rel = (xyz_rows.index_select(0, idx).view(L, K, 3) - ctr.view(L, 1, 3)).view(-1, 3)
-        else:
-            rel = xyz_rows.index_select(0, idx) - ctr.index_select(0, centre)
-            empty = empty.index_select(0, centre)
         if point_part is None:
+            rel = (xyz_rows.index_select(0, idx).view(L, K, 3) - ctr.view(L, 1, 3)).view(-1, 3) if centre is None \
+                else xyz_rows.index_select(0, idx) - ctr.index_select(0, centre)
             pre = F.linear(rel, w_xyz, layer.bias)
+            pre = torch.relu_(pre) if relu else pre
+        elif centre is None:
+            pre = ops.group_first_layer(point_part, xyz_rows, ctr, idx, w_xyz, k=K, relu=relu)
         else:
-            pre = torch.addmm(point_part.index_select(0, idx), rel, w_xyz.t())
+            pre = ops.group_first_layer(point_part, xyz_rows, ctr, idx, w_xyz, centre=centre, relu=relu)
         # An empty ball sees zero input (see _group_channels_first). The test only skips a no-op where; without
         # values to test (a traced graph, fake tensors) the where is always applied.
+        if centre is not None:
+            empty = empty.index_select(0, centre)
         if may_be_true(empty):
             fill = layer.bias if layer.bias is not None else pre.new_zeros(pre.shape[1])
+            fill = torch.relu(fill) if relu else fill
             rows = pre.view(len(empty), -1, pre.shape[1])
             pre = torch.where(empty.view(-1, 1, 1), fill.to(pre.dtype), rows).view(-1, pre.shape[1])
         return pre
@@ -220,6 +226,9 @@ class SAModuleMSG(nn.Module):
         """One scale on the rows layout: (B*M, C_out) max-pooled features (in blocks of centres at inference)."""
         B, M, K = nb.shape
         first = mlp[0]
+        # BatchNorm folded away (inference): the first layer's ReLU goes with it, and the MLP goes on after it
+        relu = len(mlp) > 2 and isinstance(mlp[1], nn.Identity) and isinstance(mlp[2], nn.ReLU)
+        start = 3 if relu else 1
         w = first.weight.reshape(first.weight.shape[0], -1)
         point_part = F.linear(feat_rows, w[:, 3:], first.bias) if feat_rows is not None else None
         n = xyz_rows.shape[0] // B
@@ -229,13 +238,13 @@ class SAModuleMSG(nn.Module):
         if compact is not None:
             slots, centre, lengths, weights = compact
             rows = self._first_layer_rows(first, xyz_rows, point_part, ctr, flat.view(-1)[slots].view(-1, 1),
-                                          empty, centre)
+                                          empty, centre, relu)
             return pointwise.mlp_max_rows(mlp, rows, lambda r: torch.segment_reduce(r, 'max', lengths=lengths, axis=0),
-                                          start=1, row_weight=weights)
+                                          start=start, row_weight=weights)
 
         def block(sl):
-            rows = self._first_layer_rows(first, xyz_rows, point_part, ctr[sl], flat[sl], empty[sl])
-            return pointwise.mlp_max_rows(mlp, rows, lambda r: pointwise.neighbour_max(r, K), start=1)
+            rows = self._first_layer_rows(first, xyz_rows, point_part, ctr[sl], flat[sl], empty[sl], relu=relu)
+            return pointwise.mlp_max_rows(mlp, rows, lambda r: pointwise.neighbour_max(r, K), start=start)
         if torch.is_grad_enabled():   # autograd keeps every activation anyway: one block
             return block(slice(None))
         step = max(1, self.BLOCK_ROWS // K)
