@@ -5,7 +5,7 @@ the synthetic scenes differ from them.
         [--split tests/data/kitti_real] [--data output/accuracy/data/...] [--out output/sim_to_real]
     python benchmarks/sim_to_real.py --zoo [--zoo-dir DIR --section NAME --title TEXT]   # docs/sim_to_real.md
     python benchmarks/sim_to_real.py --compare zoo=model_zoo/ia_ssd_cpu.pth new=RUN/ckpt/checkpoint_epoch_16.pth \
-        [--synthetic-frames 120]                                    # side by side, printed only
+        [--synthetic-frames 120] [--section NAME --title TEXT]      # side by side (into the doc's section NAME)
 
 :func:`evaluate_split` runs a checkpoint on every frame of the real validation split (``tests/data/kitti_real``,
 docs/data.md): the KITTI metric over the split (moderate AP_R40, 3D and BEV, IoU 0.7 and 0.5 for Car) with each
@@ -440,6 +440,7 @@ def zoo_main(args):
     sys.path.insert(0, BENCH)
     from doc_tables import write_between_markers
     import tempfile
+    args.section = args.section or 'after'
     with tempfile.TemporaryDirectory() as tmp:
         rows = zoo_report(args.zoo_dir, synthetic_root=synthetic_split(tmp, frames=args.synthetic_frames))
     lines = zoo_lines(rows, f'{args.title} (`{os.path.relpath(os.path.abspath(args.zoo_dir), REPO)}`, written by '
@@ -456,7 +457,8 @@ def zoo_main(args):
 def compare_main(args):
     """``--compare LABEL=CKPT ...``: the zoo report's tables for the given checkpoints side by side, on the same
     real frames and the same ``--synthetic-frames`` fresh synthetic val frames (data seed ``SYNTH_SEED``), with the
-    Car AP there; printed and saved as ``<out>/compare.json`` (no doc is written)."""
+    Car AP there; printed, saved as ``<out>/compare.json`` and, with ``--section``, written into that section of
+    ``--doc``."""
     import tempfile
     models = []
     for item in args.compare:
@@ -466,13 +468,18 @@ def compare_main(args):
         models.append((label, args.cfg, ckpt))
     with tempfile.TemporaryDirectory() as tmp:
         rows = report_rows(models, synthetic_root=synthetic_split(tmp, frames=args.synthetic_frames))
-    lines = zoo_lines(rows, 'Checkpoints compared by `benchmarks/sim_to_real.py --compare`') + [
+    lines = zoo_lines(rows, f'{args.title}, written by `python benchmarks/sim_to_real.py --compare`') + [
         '', f"Car moderate AP_R40 on the {rows[0]['synthetic_frames']} synthetic frames:", '',
         '| model | Car 3D @0.7 | Car BEV @0.7 | Car 3D @0.5 | Car BEV @0.5 |', '|---|---|---|---|---|']
     for r in rows:
         a = r['synthetic_ap']
         lines.append(f"| {r['model']} | {a['3D strict']:.1f} | {a['BEV strict']:.1f} | {a['3D loose']:.1f} | "
                      f"{a['BEV loose']:.1f} |")
+    if args.section:
+        sys.path.insert(0, BENCH)
+        from doc_tables import write_between_markers
+        write_between_markers(args.doc, f'<!-- sim-to-real: {args.section} -->',
+                              f'<!-- end of sim-to-real: {args.section} -->', lines)
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, 'compare.json'), 'w') as f:
         json.dump(rows, f, indent=1)
@@ -485,11 +492,12 @@ def main(argv=None):
     p.add_argument('--zoo', action='store_true', help='report every zoo model (--zoo-dir) on the real split less '
                                                       'the calibration frames, into --doc section --section')
     p.add_argument('--zoo-dir', default=ZOO_DIR, help='folder with the zoo .pth / .yaml pairs (default model_zoo)')
-    p.add_argument('--section', default='after', help='the doc section that --zoo writes (before / after)')
-    p.add_argument('--title', default='The zoo', help='heading line of the --zoo section')
+    p.add_argument('--section', default=None, help='the doc section that --zoo writes (default after; before, v4) '
+                                                   'or, given, --compare writes')
+    p.add_argument('--title', default='The zoo', help='heading line of the --zoo / --compare section')
     p.add_argument('--doc', default=DOC, help='markdown file with the section markers (default docs/sim_to_real.md)')
     p.add_argument('--compare', nargs='+', default=None, metavar='LABEL=CKPT',
-                   help='the zoo tables for these checkpoints side by side (same frames), printed, no doc written')
+                   help='the zoo tables for these checkpoints side by side (same frames); into --doc with --section')
     p.add_argument('--synthetic-frames', type=int, default=SYNTH_FRAMES,
                    help=f'fresh synthetic val frames (data seed {SYNTH_SEED}) of --zoo / --compare')
     p.add_argument('--ckpt', default=None, help='checkpoint of a synthetic-trained model')

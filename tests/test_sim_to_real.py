@@ -215,5 +215,11 @@ def test_compare_puts_checkpoints_side_by_side_on_the_same_frames(monkeypatch, t
     text = capsys.readouterr().out
     assert '| zoo | 7.0 | 2.0 | 3.0 | 4.0 |' in text and '| w2 | 8.0 | 2.0 | 3.0 | 4.0 |' in text
     assert (tmp_path / 'compare.json').is_file()
+    doc = tmp_path / 'doc.md'
+    doc.write_text('# d\n<!-- sim-to-real: w2 -->\nold\n<!-- end of sim-to-real: w2 -->\n')
+    s2r.main(['--compare', f'zoo={a}', f'w2={b}', '--out', str(tmp_path), '--doc', str(doc), '--section', 'w2',
+              '--title', 'Size weights'])
+    text = doc.read_text()
+    assert 'old' not in text and 'Size weights, written by' in text and '| w2 | 8.0 | 2.0 | 3.0 | 4.0 |' in text
     with pytest.raises(SystemExit, match='not LABEL=CHECKPOINT'):
         s2r.main(['--compare', f'x={tmp_path / "missing.pth"}', '--out', str(tmp_path)])
