@@ -18,7 +18,7 @@
 
 namespace {
 
-constexpr int64_t kMinCentresPerTask = 1024;
+constexpr int64_t kMinCentresPerTask = 512;
 
 template <typename T>
 struct Grid {
@@ -192,9 +192,9 @@ std::tuple<at::Tensor, at::Tensor> ball_query_cpu(double r2, int64_t nsample, co
     for (int64_t b = 0; b < B; ++b) {
       const Grid<scalar_t> g(p + b * N * 3, N, reach);
       const scalar_t* qb = q + b * M * 3;
-      // 0.15 us per centre on sparse synthetic scans, 1.2 us on a real scan's dense near range (IA-SSD's
-      // first layer, 4096 centres: 5 ms per radius). Tasks of >= 1024 centres: small ones (256) were measured
-      // to stall on a late OpenMP worker for a scheduler tick on a busy machine (0.7 ms -> 8 ms).
+      // 0.15 us per centre on sparse synthetic scans, 0.6-1.2 us on a real scan (IA-SSD's first layer, 4096
+      // centres: 5 ms per radius; its second, 1024: 1.3 ms). Tasks of >= 512 centres: small ones (256) were
+      // measured to stall on a late OpenMP worker for a scheduler tick on a busy machine (0.7 ms -> 8 ms).
       at::parallel_for(0, M, kMinCentresPerTask, [&](int64_t m0, int64_t m1) {
         std::vector<int64_t> hits;
         hits.reserve(8 * nsample + 16);

@@ -44,10 +44,10 @@ at::Tensor points_in_boxes(const at::Tensor& p, const at::Tensor& prm) {
 }
 
 at::Tensor group_first_layer(const at::Tensor& pp, const at::Tensor& xyz, const at::Tensor& ctr,
-                             const at::Tensor& idx, const at::Tensor& centre, int64_t k, const at::Tensor& w_t,
+                             const at::Tensor& idx, const at::Tensor& centre, int64_t k, const at::Tensor& w,
                              bool relu) {
   TORCH_CHECK(!pp.is_cuda(), "group_first_layer: no CUDA kernel (the Python wrapper uses torch on GPUs)");
-  return group_first_layer_cpu(pp, xyz, ctr, idx, centre, k, w_t, relu);
+  return group_first_layer_cpu(pp, xyz, ctr, idx, centre, k, w, relu);
 }
 
 at::Tensor topk_indices(const at::Tensor& s, int64_t k) {
@@ -91,7 +91,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("gather_forward", &gather_forward, "(B,C,N), (B,L) -> (B,C,L)");
   m.def("gather_backward", &gather_backward, "(B,C,L), (B,L), N -> (B,C,N) scatter-add");
   m.def("group_first_layer", &group_first_layer,
-        "rows (N,C), xyz (N,3), centres (M,3), idx (R,), centre (R,) or k, w^T (3,C), relu -> (R,C)");
+        "rows (N,C), xyz (N,3), centres (M,3), idx (R,), centre (R,) or k, w (C,3), relu -> (R,C)");
   m.def("topk_indices", &topk_indices, "(B,N), k <= N -> (B,k) desc. score, ties lowest index");
   m.def("points_in_boxes", &points_in_boxes, "(B,N,3), (B,M,8) box params -> (B,N) box index or -1");
   m.def("boxes_iou", &boxes_iou, "corners (N,4,2), (M,4,2), z ranges -> (N,M) IoU");

@@ -6,6 +6,7 @@
 #include <ATen/Parallel.h>
 
 #include <atomic>
+#include <vector>
 
 #include "simd_dispatch.h"
 
@@ -86,14 +87,14 @@ PDMSSD_SIMD_VARIANTS(first_layer_row, double, void,
 }  // namespace
 
 at::Tensor group_first_layer_cpu(const at::Tensor& pp, const at::Tensor& xyz, const at::Tensor& ctr,
-                                 const at::Tensor& idx, const at::Tensor& centre, int64_t k, const at::Tensor& w_t,
+                                 const at::Tensor& idx, const at::Tensor& centre, int64_t k, const at::Tensor& w,
                                  bool relu) {
   PDMSSD_CHECK_INPUT(pp);
   PDMSSD_CHECK_INPUT(xyz);
   PDMSSD_CHECK_INPUT(ctr);
   PDMSSD_CHECK_INPUT(idx);
   PDMSSD_CHECK_INPUT(centre);
-  PDMSSD_CHECK_INPUT(w_t);
+  PDMSSD_CHECK_INPUT(w);
   const int64_t N = pp.size(0), C = pp.size(1), M = ctr.size(0), R = idx.size(0);
   auto out = at::empty({R, C}, pp.options());
   const int64_t* ip = idx.data_ptr<int64_t>();
@@ -103,7 +104,12 @@ at::Tensor group_first_layer_cpu(const at::Tensor& pp, const at::Tensor& xyz, co
     const scalar_t* f = pp.data_ptr<scalar_t>();
     const scalar_t* p = xyz.data_ptr<scalar_t>();
     const scalar_t* q = ctr.data_ptr<scalar_t>();
-    const scalar_t* w = w_t.data_ptr<scalar_t>();
+    std::vector<scalar_t> wt(3 * C);  // w (C, 3) transposed: each xyz column contiguous for the row loop
+    const scalar_t* wc = w.data_ptr<scalar_t>();
+    for (int64_t c = 0; c < C; ++c) {
+      for (int a = 0; a < 3; ++a) wt[a * C + c] = wc[3 * c + a];
+    }
+    const scalar_t* wp = wt.data();
     scalar_t* o = out.data_ptr<scalar_t>();
     at::parallel_for(0, R, 2048, [&](int64_t r0, int64_t r1) {
       for (int64_t r = r0; r < r1; ++r) {
@@ -116,8 +122,8 @@ at::Tensor group_first_layer_cpu(const at::Tensor& pp, const at::Tensor& xyz, co
         }
         const scalar_t* pj = p + 3 * j;
         const scalar_t* qm = q + 3 * m;
-        simd_first_layer_row(f + j * C, w, w + C, w + 2 * C, pj[0] - qm[0], pj[1] - qm[1], pj[2] - qm[2], orow, C,
-                             relu);
+        simd_first_layer_row(f + j * C, wp, wp + C, wp + 2 * C, pj[0] - qm[0], pj[1] - qm[1], pj[2] - qm[2], orow,
+                             C, relu);
       }
     });
   });

@@ -29,7 +29,7 @@ std::tuple<at::Tensor, at::Tensor> ball_query_cpu(double r2, int64_t nsample, co
 at::Tensor gather_forward_cpu(const at::Tensor& features, const at::Tensor& idx);
 at::Tensor gather_backward_cpu(const at::Tensor& grad_out, const at::Tensor& idx, int64_t n);
 at::Tensor group_first_layer_cpu(const at::Tensor& pp, const at::Tensor& xyz, const at::Tensor& ctr,
-                                 const at::Tensor& idx, const at::Tensor& centre, int64_t k, const at::Tensor& w_t,
+                                 const at::Tensor& idx, const at::Tensor& centre, int64_t k, const at::Tensor& w,
                                  bool relu);
 at::Tensor topk_indices_cpu(const at::Tensor& scores, int64_t k);
 at::Tensor points_in_boxes_cpu(const at::Tensor& points, const at::Tensor& params);

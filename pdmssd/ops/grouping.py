@@ -132,8 +132,8 @@ def _first_layer_kernel(point_part, xyz, ctr, idx, centre, k, w_xyz, relu):
     if idx.numel() and point_part.dtype in (torch.float32, torch.float64) \
             and _backend.use_ext('group_first_layer', point_part):
         return _backend.state.ext.group_first_layer(point_part.contiguous(), xyz.contiguous(), ctr.contiguous(),
-                                                    idx.contiguous(), centre.contiguous(), k,
-                                                    w_xyz.t().contiguous(), relu)
+                                                    idx.contiguous(), centre.contiguous(), k, w_xyz.contiguous(),
+                                                    relu)
     return None
 
 
