@@ -115,7 +115,6 @@ def gather_operation(features, idx):
     return _gather_op(features, idx.long())
 
 
-
 def _first_layer_torch(point_part, xyz, ctr, idx, centre, k, w_xyz, relu):
     """:func:`group_first_layer` with torch ops (differentiable): two gathers, a subtraction, addmm, ReLU."""
     if k > 0:
@@ -127,23 +126,22 @@ def _first_layer_torch(point_part, xyz, ctr, idx, centre, k, w_xyz, relu):
     return torch.relu_(pre) if relu else pre
 
 
-def _first_layer_kernel(point_part, xyz, ctr, idx, centre, k, w_xyz, relu):
-    """The extension's kernel where it applies (CPU float32 / float64, rows to compute), else None."""
+def _first_layer_no_grad(point_part, xyz, ctr, idx, centre, k, w_xyz, relu):
+    """:func:`group_first_layer` without autograd: the extension's kernel on CPU float32 / float64, else the
+    torch ops."""
     if idx.numel() and point_part.dtype in (torch.float32, torch.float64) \
             and _backend.use_ext('group_first_layer', point_part):
         return _backend.state.ext.group_first_layer(point_part.contiguous(), xyz.contiguous(), ctr.contiguous(),
                                                     idx.contiguous(), centre.contiguous(), k, w_xyz.contiguous(),
                                                     relu)
-    return None
+    return _first_layer_torch(point_part, xyz, ctr, idx, centre, k, w_xyz, relu)
 
 
 @torch.library.custom_op('pdmssd::group_first_layer', mutates_args=())
 def _group_first_layer_op(point_part: torch.Tensor, xyz: torch.Tensor, ctr: torch.Tensor, idx: torch.Tensor,
                           centre: torch.Tensor, k: int, w_xyz: torch.Tensor, relu: bool) -> torch.Tensor:
-    """The op behind :func:`group_first_layer` without autograd (arguments checked there): the kernel of the
-    extension on CPU float32 / float64, else the torch ops."""
-    out = _first_layer_kernel(point_part, xyz, ctr, idx, centre, k, w_xyz, relu)
-    return _first_layer_torch(point_part, xyz, ctr, idx, centre, k, w_xyz, relu) if out is None else out
+    """The op behind :func:`group_first_layer` in traced code (arguments checked there)."""
+    return _first_layer_no_grad(point_part, xyz, ctr, idx, centre, k, w_xyz, relu)
 
 
 @_group_first_layer_op.register_fake
@@ -191,6 +189,5 @@ def group_first_layer(point_part, xyz, ctr, idx, w_xyz, k=0, centre=None, relu=F
         return _first_layer_torch(point_part, xyz, ctr, idx, centre, k, w_xyz, relu)
     if torch.compiler.is_compiling():   # traced graphs hold the registered op
         return _group_first_layer_op(point_part, xyz, ctr, idx, centre, k, w_xyz, relu)
-    # eager: the kernel without the custom op's dispatch (~30 us a call: the SA layers call it once per block)
-    out = _first_layer_kernel(point_part, xyz, ctr, idx, centre, k, w_xyz, relu)
-    return _first_layer_torch(point_part, xyz, ctr, idx, centre, k, w_xyz, relu) if out is None else out
+    # eager: without the custom op's dispatch (~30 us a call; the SA layers call it once per block of centres)
+    return _first_layer_no_grad(point_part, xyz, ctr, idx, centre, k, w_xyz, relu)
