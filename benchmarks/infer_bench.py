@@ -9,7 +9,7 @@ never two at once; a child builds the model of the config with random weights (`
 0), fuses it as the tools do (``fuse_for_inference``, rows layout, batch 1, ``keep_freed_memory``), and times
 ``CALLS`` calls (after 2 warm-up calls) on the bundled real frame 000008 and on a synthetic frame of 16384 points.
 The table gives the median over rounds of the children's medians, the ratio, and the largest difference of the two
-variants' boxes and scores (predictions sorted by score, as ``model_bench.canonical``).
+variants' boxes and scores (each detection paired with the nearest of the other variant, ``model_bench.pair_delta``).
 """
 import argparse
 import json
@@ -73,17 +73,16 @@ def run_child(root, config, threads, out):
 
 
 def prediction_delta(a, b):
-    """(max abs box difference, max abs score difference) of two children's predictions per input; None where
-    the two give different numbers of boxes or different labels."""
-    import numpy as np
+    """(max abs box difference, max abs score difference) of two children's predictions per input, detections
+    paired as ``model_bench.pair_delta`` pairs them; None where the two give different numbers of boxes or
+    labels."""
+    import torch
+    sys.path.insert(0, BENCH)
+    from model_bench import pair_delta
     out = {}
     for what in INPUTS:
-        ba, bb = a[f'{what}_boxes'], b[f'{what}_boxes']
-        if ba.shape != bb.shape or not np.array_equal(a[f'{what}_labels'], b[f'{what}_labels']):
-            out[what] = None
-            continue
-        out[what] = (float(np.abs(ba - bb).max()) if ba.size else 0.0,
-                     float(np.abs(a[f'{what}_scores'] - b[f'{what}_scores']).max()) if ba.size else 0.0)
+        d = pair_delta(*(torch.as_tensor(p[f'{what}_{k}']) for p in (a, b) for k in ('boxes', 'scores', 'labels')))
+        out[what] = None if d[0] is None else d
     return out
 
 

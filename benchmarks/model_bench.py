@@ -127,16 +127,39 @@ def canonical(pred):
     return pred['pred_boxes'][order], pred['pred_scores'][order], pred['pred_labels'][order]
 
 
+def pair_delta(ba, sa, la, bb, sb, lb):
+    """(max |delta| of boxes, of scores) of two detection sets of one frame, each detection paired with the
+    nearest one of the other set (greedily, by the largest box-parameter difference): two detections whose scores
+    are a rounding apart may swap places in any score order. (None, None) where the counts, or the labels of a
+    pair, differ."""
+    if ba.shape != bb.shape:
+        return None, None
+    if not ba.numel():
+        return 0.0, 0.0
+    dist = (ba.double()[:, None, :] - bb.double()[None, :, :]).abs().amax(-1)
+    free_a, free_b, db, ds = set(range(len(ba))), set(range(len(bb))), 0.0, 0.0
+    for flat in torch.argsort(dist.flatten(), stable=True).tolist():
+        i, j = divmod(flat, len(bb))
+        if i in free_a and j in free_b:
+            if la[i] != lb[j]:
+                return None, None
+            free_a.discard(i)
+            free_b.discard(j)
+            db, ds = max(db, float(dist[i, j])), max(ds, abs(float(sa[i]) - float(sb[j])))
+            if not free_a:
+                break
+    return db, ds
+
+
 def max_delta(ref, new):
-    """Max |delta| of boxes and scores over all frames; None where the detections differ in count or labels."""
+    """Max |delta| of boxes and scores over all frames (:func:`pair_delta`); None where the detections differ in
+    count or labels."""
     db = ds = 0.0
     for a, b in zip(ref, new):
-        (ba, sa, la), (bb, sb, lb) = canonical(a), canonical(b)
-        if ba.shape != bb.shape or not torch.equal(la, lb):
+        d = pair_delta(*canonical(a), *canonical(b))
+        if d[0] is None:
             return None, None
-        if ba.numel():
-            db = max(db, (ba - bb).abs().max().item())
-            ds = max(ds, (sa - sb).abs().max().item())
+        db, ds = max(db, d[0]), max(ds, d[1])
     return db, ds
 
 

@@ -56,3 +56,15 @@ def test_children_of_a_baseline_worktree_and_this_tree_give_the_same_boxes(tmp_p
     assert all(0 < t[w] < 30 for t in times for w in infer_bench.INPUTS)
     d = infer_bench.prediction_delta(*(np.load(o) for o in outs))
     assert d['real'] is not None and d['real'][0] < 1e-5 and d['synthetic'] is not None
+
+
+def test_pair_delta_pairs_detections_whose_scores_swap_order():
+    """Two detections a rounding apart in score may come in either order: they are paired by position."""
+    import torch
+    from model_bench import pair_delta
+    boxes = torch.tensor([[0.1, 8.4, -1.5, 4, 1.7, 1.5, 0.0], [70.2, 30.9, -1.6, 4, 1.7, 1.5, 1.0]])
+    scores, labels = torch.tensor([0.9139, 0.9139001]), torch.tensor([1, 2])
+    db, ds = pair_delta(boxes, scores, labels, boxes.flip(0) + 1e-6, scores.flip(0), labels.flip(0))
+    assert db < 1e-5 and ds < 1e-6
+    assert pair_delta(boxes, scores, labels, boxes, scores, torch.tensor([1, 1])) == (None, None)
+    assert pair_delta(boxes, scores, labels, boxes[:1], scores[:1], labels[:1]) == (None, None)

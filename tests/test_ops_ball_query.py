@@ -243,3 +243,15 @@ def test_group_first_layer_errors():
     if 'ext' in BACKENDS:
         with ops.use_backend('ext'), pytest.raises(IndexError, match=r'outside \[0, 10\)'):
             ops.group_first_layer(pp, xyz, ctr, torch.full((8,), 10, dtype=torch.long), w, k=4)
+
+
+def test_group_first_layer_under_autocast_takes_the_torch_ops():
+    """Autocast gives a lower-precision feature part beside float32 xyz: the torch ops, cast as autocast casts."""
+    g = torch.Generator().manual_seed(13)
+    pp, xyz, w = torch.randn(50, 8, generator=g), torch.randn(50, 3, generator=g), torch.randn(8, 3, generator=g)
+    ctr, idx = xyz[:5] + 0.1, torch.randint(0, 50, (20,), generator=g)
+    ref = ops.group_first_layer(pp, xyz, ctr, idx, w, k=4, relu=True)
+    with torch.no_grad(), torch.autocast('cpu', dtype=torch.bfloat16):
+        out = ops.group_first_layer(pp.bfloat16(), xyz, ctr, idx, w, k=4, relu=True)
+    assert out.dtype == torch.bfloat16
+    torch.testing.assert_close(out.float(), ref, rtol=2e-2, atol=5e-2)

@@ -126,22 +126,27 @@ def _first_layer_torch(point_part, xyz, ctr, idx, centre, k, w_xyz, relu):
     return torch.relu_(pre) if relu else pre
 
 
-def _first_layer_no_grad(point_part, xyz, ctr, idx, centre, k, w_xyz, relu):
-    """:func:`group_first_layer` without autograd: the extension's kernel on CPU float32 / float64, else the
-    torch ops."""
-    if idx.numel() and point_part.dtype in (torch.float32, torch.float64) \
-            and _backend.use_ext('group_first_layer', point_part):
-        return _backend.state.ext.group_first_layer(point_part.contiguous(), xyz.contiguous(), ctr.contiguous(),
-                                                    idx.contiguous(), centre.contiguous(), k, w_xyz.contiguous(),
-                                                    relu)
-    return _first_layer_torch(point_part, xyz, ctr, idx, centre, k, w_xyz, relu)
+def _kernel_applies(point_part, xyz, ctr, idx, w_xyz):
+    """Whether the extension's kernel computes :func:`group_first_layer` here: CPU, one float32 / float64 dtype
+    for all, rows to compute."""
+    return (idx.numel() > 0 and point_part.dtype in (torch.float32, torch.float64)
+            and xyz.dtype == ctr.dtype == w_xyz.dtype == point_part.dtype
+            and point_part.device.type == 'cpu' and _backend.use_ext('group_first_layer', point_part))
+
+
+def _first_layer_kernel(point_part, xyz, ctr, idx, centre, k, w_xyz, relu):
+    return _backend.state.ext.group_first_layer(point_part.contiguous(), xyz.contiguous(), ctr.contiguous(),
+                                                idx.contiguous(), centre.contiguous(), k, w_xyz.contiguous(), relu)
 
 
 @torch.library.custom_op('pdmssd::group_first_layer', mutates_args=())
 def _group_first_layer_op(point_part: torch.Tensor, xyz: torch.Tensor, ctr: torch.Tensor, idx: torch.Tensor,
                           centre: torch.Tensor, k: int, w_xyz: torch.Tensor, relu: bool) -> torch.Tensor:
-    """The op behind :func:`group_first_layer` in traced code (arguments checked there)."""
-    return _first_layer_no_grad(point_part, xyz, ctr, idx, centre, k, w_xyz, relu)
+    """The op behind :func:`group_first_layer` without autograd (arguments checked there): the extension's kernel
+    where it applies, else the torch ops."""
+    if _kernel_applies(point_part, xyz, ctr, idx, w_xyz):
+        return _first_layer_kernel(point_part, xyz, ctr, idx, centre, k, w_xyz, relu)
+    return _first_layer_torch(point_part, xyz, ctr, idx, centre, k, w_xyz, relu)
 
 
 @_group_first_layer_op.register_fake
@@ -163,8 +168,9 @@ def group_first_layer(point_part, xyz, ctr, idx, w_xyz, k=0, centre=None, relu=F
         w_xyz: (C, 3); k: int >= 0; centre: (R,) int64 rows into the M centres, when ``k`` is 0.
     Returns:
         (R, C). Without autograd, on CPU float32 / float64, one kernel of the compiled extension (one pass over
-        the rows, the op ``pdmssd::group_first_layer``); with autograd, or on other devices, torch ops (two
-        gathers, a subtraction, addmm, ReLU), which carry the gradients. The two agree to float rounding.
+        the rows; the op ``pdmssd::group_first_layer``); with autograd or autocast, on other devices and on the
+        torch backend, torch ops (two gathers, a subtraction, addmm, ReLU), which carry the gradients. The two
+        agree to float rounding.
     """
     op = 'group_first_layer'
     check_tensor(op, 'point_part', point_part, ndim=2, dtypes=_DTYPES)
@@ -172,7 +178,7 @@ def group_first_layer(point_part, xyz, ctr, idx, w_xyz, k=0, centre=None, relu=F
     check_tensor(op, 'ctr', ctr, ndim=2, last=3)
     check_tensor(op, 'idx', idx, ndim=1, dtypes=(torch.int64,))
     check_tensor(op, 'w_xyz', w_xyz, ndim=2, last=3)
-    check_same(op, ('point_part', 'xyz', 'ctr', 'w_xyz'), (point_part, xyz, ctr, w_xyz))
+    check_same(op, ('point_part', 'xyz', 'ctr', 'w_xyz', 'idx'), (point_part, xyz, ctr, w_xyz, idx), what=('device',))
     if xyz.shape[0] != point_part.shape[0] or w_xyz.shape[0] != point_part.shape[1]:
         raise ValueError(f'{op}: point_part {tuple(point_part.shape)}, xyz {tuple(xyz.shape)} and w_xyz '
                          f'{tuple(w_xyz.shape)} disagree (need (N, C), (N, 3), (C, 3))')
@@ -185,9 +191,12 @@ def group_first_layer(point_part, xyz, ctr, idx, w_xyz, k=0, centre=None, relu=F
         if centre.shape[0] != idx.shape[0]:
             raise ValueError(f'{op}: centre has {centre.shape[0]} rows, idx {idx.shape[0]}')
     k, relu = int(k), bool(relu)
-    if torch.is_grad_enabled() and any(t.requires_grad for t in (point_part, xyz, ctr, w_xyz)):
+    # autograd, and autocast (whose casts of the addmm's mixed-precision inputs the torch ops take): the torch ops
+    if (torch.is_grad_enabled() and any(t.requires_grad for t in (point_part, xyz, ctr, w_xyz))) \
+            or torch.is_autocast_enabled(point_part.device.type):
         return _first_layer_torch(point_part, xyz, ctr, idx, centre, k, w_xyz, relu)
-    if torch.compiler.is_compiling():   # traced graphs hold the registered op
-        return _group_first_layer_op(point_part, xyz, ctr, idx, centre, k, w_xyz, relu)
-    # eager: without the custom op's dispatch (~30 us a call; the SA layers call it once per block of centres)
-    return _first_layer_no_grad(point_part, xyz, ctr, idx, centre, k, w_xyz, relu)
+    if not torch.compiler.is_compiling() and _kernel_applies(point_part, xyz, ctr, idx, w_xyz):
+        # eager on the CPU: the kernel without the custom op's dispatch (~30 us a call; the SA layers call it once
+        # per block of centres). Traced code and other devices go through the registered op.
+        return _first_layer_kernel(point_part, xyz, ctr, idx, centre, k, w_xyz, relu)
+    return _group_first_layer_op(point_part, xyz, ctr, idx, centre, k, w_xyz, relu)
