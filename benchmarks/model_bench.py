@@ -67,11 +67,24 @@ def matmul_call(n=MATMUL_N):
 
 
 def dense_flops(model, batch, layout):
+    """Matmul FLOPs of one forward: torch's FlopCounterMode for the aten ops, plus those of ops.group_mlp_max
+    (one kernel, invisible to it) from the rows it computes: each ball's distinct neighbours (one row for an
+    empty ball) through the xyz columns of the first layer and the further layers."""
     from torch.utils.flop_counter import FlopCounterMode
-    counter = FlopCounterMode(display=False)
-    with counter, torch.no_grad(), pointwise.use_layout(layout), pointwise.onednn_fusion(False):
-        model(copy.copy(batch))
-    return counter.get_total_flops()
+    from pdmssd import ops
+    counter, extra, orig = FlopCounterMode(display=False), [0.0], ops.group_mlp_max
+
+    def counted(point_part, xyz, ctr, idx, count, w_xyz, fill, weights, biases):
+        rows = float(count.clamp(1, idx.shape[1]).sum())
+        extra[0] += 2.0 * rows * (w_xyz.numel() + sum(w.numel() for w in weights))
+        return orig(point_part, xyz, ctr, idx, count, w_xyz, fill, weights, biases)
+    ops.group_mlp_max = counted
+    try:
+        with counter, torch.no_grad(), pointwise.use_layout(layout), pointwise.onednn_fusion(False):
+            model(copy.copy(batch))
+    finally:
+        ops.group_mlp_max = orig
+    return counter.get_total_flops() + extra[0]
 
 
 def ops_flops_estimate(model, batch):

@@ -1,7 +1,8 @@
 """Where a model's time goes, by op kind and by matmul shape: the profile section of benchmarks/model_bench.py.
 
 One call of a function runs under ``torch.profiler`` (after a warm-up call). Every leaf op's self CPU time is put in
-one kind: matmul, point ops (FPS, ball query, grouping, top-k, NMS), gather / copy / alloc, batch norm, elementwise,
+one kind: matmul, one-pass scale MLP (ops.group_mlp_max: a grouped scale's layers and max-pool in one kernel), point ops
+(FPS, ball query, grouping, top-k, NMS), gather / copy / alloc, batch norm, elementwise,
 reductions, other. What no op accounts for (the profiled wall time less the summed self times) is *outside ops*:
 Python, module calls, the dispatcher and the profiler's own cost. The profiled run is slower than an unprofiled one
 (each op event costs a few microseconds), so the report shows the unprofiled wall time beside it.
@@ -26,13 +27,17 @@ MOVES = ('index', 'gather', 'scatter', 'copy', 'cat', 'stack', 'empty', 'zeros',
          'new_zeros', 'new_empty', 'new_full', 'zero_', 'take', 'where', 'embedding')
 REDUCTIONS = ('segment_reduce', 'max', 'amax', 'min', 'amin', 'sum', 'mean', 'argmax', 'argmin', 'norm', 'any',
               'all', 'cumsum', 'logsumexp', 'prod', 'var', 'std')
-KINDS = ('matmul', 'point ops', 'gather / copy / alloc', 'batch norm', 'elementwise', 'reductions', 'other')
+ONE_PASS = 'pdmssd::group_mlp_max'   # a grouped scale's layers and max-pool in one kernel (ops.group_mlp_max)
+KINDS = ('matmul', 'one-pass scale MLP', 'point ops', 'gather / copy / alloc', 'batch norm', 'elementwise',
+         'reductions', 'other')
 
 
 def op_kind(name):
     """The kind of a profiled op name (see the module docstring)."""
     if name in MATMUL or 'linear' in name or name.endswith('::matmul'):
         return 'matmul'
+    if name == ONE_PASS:
+        return 'one-pass scale MLP'
     if name.startswith('pdmssd::') or name in POINT_OPS:
         return 'point ops'
     if 'batch_norm' in name:

@@ -50,6 +50,14 @@ at::Tensor group_first_layer(const at::Tensor& pp, const at::Tensor& xyz, const 
   return group_first_layer_cpu(pp, xyz, ctr, idx, centre, k, w, relu);
 }
 
+at::Tensor group_mlp_max(const at::Tensor& pp, const at::Tensor& xyz, const at::Tensor& ctr, const at::Tensor& idx,
+                         const at::Tensor& count, const at::Tensor& w, const at::Tensor& fill,
+                         const std::vector<at::Tensor>& weights, const std::vector<at::Tensor>& biases,
+                         bool allow_simd) {
+  TORCH_CHECK(!pp.is_cuda(), "group_mlp_max: no CUDA kernel (the Python wrapper uses torch on GPUs)");
+  return group_mlp_max_cpu(pp, xyz, ctr, idx, count, w, fill, weights, biases, allow_simd);
+}
+
 at::Tensor topk_indices(const at::Tensor& s, int64_t k) {
   TORCH_CHECK(!s.is_cuda(), "topk_indices: no CUDA kernel (the Python wrapper uses torch on GPUs)");
   return topk_indices_cpu(s, k);
@@ -92,6 +100,10 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("gather_backward", &gather_backward, "(B,C,L), (B,L), N -> (B,C,N) scatter-add");
   m.def("group_first_layer", &group_first_layer,
         "rows (N,C), xyz (N,3), centres (M,3), idx (R,), centre (R,) or k, w (C,3), relu -> (R,C)");
+  m.def("group_mlp_max", &group_mlp_max,
+        "rows (N,C), xyz (N,3), centres (M,3), idx (M,K), count (M,), w (C,3), fill (C,), weights, biases -> "
+        "(M,C_out): one grouped scale, first layer to max-pool; allow_simd False: the portable loops");
+  m.def("group_mlp_max_simd", &group_mlp_max_simd, "whether group_mlp_max runs its AVX2 + FMA kernel here");
   m.def("topk_indices", &topk_indices, "(B,N), k <= N -> (B,k) desc. score, ties lowest index");
   m.def("points_in_boxes", &points_in_boxes, "(B,N,3), (B,M,8) box params -> (B,N) box index or -1");
   m.def("boxes_iou", &boxes_iou, "corners (N,4,2), (M,4,2), z ranges -> (N,M) IoU");

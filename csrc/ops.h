@@ -31,6 +31,11 @@ at::Tensor gather_backward_cpu(const at::Tensor& grad_out, const at::Tensor& idx
 at::Tensor group_first_layer_cpu(const at::Tensor& pp, const at::Tensor& xyz, const at::Tensor& ctr,
                                  const at::Tensor& idx, const at::Tensor& centre, int64_t k, const at::Tensor& w,
                                  bool relu);
+at::Tensor group_mlp_max_cpu(const at::Tensor& pp, const at::Tensor& xyz, const at::Tensor& ctr,
+                             const at::Tensor& idx, const at::Tensor& count, const at::Tensor& w_xyz,
+                             const at::Tensor& fill, const std::vector<at::Tensor>& weights,
+                             const std::vector<at::Tensor>& biases, bool allow_simd);
+bool group_mlp_max_simd();
 at::Tensor topk_indices_cpu(const at::Tensor& scores, int64_t k);
 at::Tensor points_in_boxes_cpu(const at::Tensor& points, const at::Tensor& params);
 at::Tensor boxes_iou_cpu(const at::Tensor& ca, const at::Tensor& cb, const at::Tensor& za, const at::Tensor& zb,

@@ -235,6 +235,10 @@ def run_ops_directly(recorder):
                    ops.points_in_boxes(xyz, boxes[None].expand(2, 6, 7).contiguous()),
                    ops.boxes_iou_bev(boxes, boxes), ops.boxes_iou3d(boxes, boxes),
                    ops.nms_bev(boxes, torch.empty(6, device=DEVICE), 0.1)]
+        nb1, count = ops.ball_query(0.8, 16, xyz[:1], xyz[:1, :32].contiguous(), return_count=True)
+        pp, c = torch.empty(500, 8, device=DEVICE), torch.empty(8, device=DEVICE)   # one SA scale, 8 -> 12
+        results.append(ops.group_mlp_max(pp, xyz[0], xyz[0, :32], nb1[0], count[0], torch.empty(8, 3, device=DEVICE),
+                                         c, [torch.empty(12, 8, device=DEVICE)], [torch.empty(12, device=DEVICE)]))
         check_on_device('op outputs', results)
 
 

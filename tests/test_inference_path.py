@@ -13,6 +13,7 @@ from conftest import REPO_ROOT
 sys.path.insert(0, os.path.join(REPO_ROOT, 'benchmarks'))
 import model_bench as mb  # noqa: E402
 
+from pdmssd import ops  # noqa: E402
 from pdmssd.models.backbones.sa_layer import SAModuleMSG  # noqa: E402
 from pdmssd.models.model_utils import pointwise  # noqa: E402
 from pdmssd.models.model_utils.fuse import fold_batchnorm, fuse_for_inference, is_fused  # noqa: E402
@@ -150,7 +151,9 @@ def test_layout_policy():
 
 
 def _spy_compact(monkeypatch, fill):
-    """Force the SA layers' dense (fill -1) or compact (fill 1) rows; returns the list of compact calls taken."""
+    """Force the SA layers' dense (fill -1) or compact (fill 1) rows, layer by layer (not ops.group_mlp_max);
+    returns the list of compact calls taken."""
+    monkeypatch.setattr(ops, 'group_mlp_max_fast', lambda: False)
     monkeypatch.setattr(SAModuleMSG, 'COMPACT_FILL', fill)
     taken, orig = [], SAModuleMSG._compact_slots
 
@@ -264,3 +267,28 @@ def test_compact_rows_predict_exactly_what_the_dense_rows_predict(monkeypatch, n
     for a, b in zip(out[-1.0], out[1.0]):
         for k in ('pred_boxes', 'pred_scores', 'pred_labels'):
             assert torch.equal(a[k], b[k]), k
+
+
+@pytest.mark.parametrize('name', ['ia_ssd_cpu', 'pdm_ssd_cpu'])
+@pytest.mark.parametrize('points', [2048, 8192])
+def test_one_pass_scales_predict_what_the_layers_one_by_one_predict(monkeypatch, name, points):
+    """ops.group_mlp_max (each grouped scale from its first layer to the max-pool in one kernel, the fused
+    model's default on the CPU) against the layers run one by one, on sparse and denser frames: the same
+    detections to float rounding. Forced on where the CPU lacks AVX2 (its portable loops then run)."""
+    model, batch = _model_and_batch(name, points=points)
+    fused = fuse_for_inference(model)
+    monkeypatch.setattr(ops, 'group_mlp_max_fast', lambda: True)
+    calls, real = [], ops.group_mlp_max
+    monkeypatch.setattr(ops, 'group_mlp_max', lambda *a: calls.append(a[3].shape) or real(*a))
+    one_pass = _predict(fused, batch, 'rows')
+    scales = sum(len(m.mlps) for m in fused.modules() if isinstance(m, SAModuleMSG) and m.mlps is not None)
+    assert len(calls) == scales > 4
+    monkeypatch.setattr(ops, 'group_mlp_max_fast', lambda: False)
+    layer_by_layer = _predict(fused, batch, 'rows')
+    assert sum(len(p['pred_boxes']) for p in layer_by_layer) > 0
+    _assert_same_predictions(layer_by_layer, one_pass)
+    with torch.no_grad():
+        calls.clear()
+        model.eval()
+        _predict(model, batch, 'rows')          # not folded (BatchNorm between the layers): one by one
+    assert not calls

@@ -17,6 +17,10 @@ logging.getLogger('pdmssd').addHandler(H())
 logging.getLogger('pdmssd').setLevel(logging.DEBUG)
 if sys.argv[1] == 'hide_ext':
     sys.modules['pdmssd.ops._ext'] = None  # what a missing or unloadable .so looks like
+if sys.argv[1] == 'stale_ext':            # a build from older sources: some functions missing
+    import types
+    sys.modules['pdmssd.ops._ext'] = stale = types.ModuleType('pdmssd.ops._ext')
+    stale.furthest_point_sample = stale.ball_query = lambda *a: 1 / 0
 import torch
 import pdmssd.ops as ops
 idx = ops.furthest_point_sample(torch.rand(1, 50, 3), 10)
@@ -35,12 +39,16 @@ def run(mode, env_backend=None):
 
 
 @pytest.mark.subprocess
-def test_import_without_extension_falls_back_with_one_warning():
-    r = run('hide_ext')
+@pytest.mark.parametrize('mode,says', [
+    ('hide_ext', ('not available',)),                                          # no .so, or one that cannot load
+    ('stale_ext', ('older than the sources', 'group_mlp_max', 'pip install -e .')),   # built from older sources
+])
+def test_import_without_a_usable_extension_falls_back_with_one_warning(mode, says):
+    r = run(mode)
     assert r.returncode == 0, r.stderr
     backend, n, level, msg = r.stdout.split(' ', 3)
     assert backend == 'torch' and n == '1' and level == 'WARNING'
-    assert 'backend: torch' in msg and 'not available' in msg
+    assert 'backend: torch' in msg and all(s in msg for s in says), msg
 
 
 @pytest.mark.subprocess

@@ -67,6 +67,11 @@ def cases():
     pp = torch.randn(600, 12, generator=torch.Generator().manual_seed(10))       # group_first_layer: frame 0
     w_xyz = torch.randn(12, 3, generator=torch.Generator().manual_seed(11))
     flat = idx[0].reshape(-1)
+    _, count = ops.ball_query(1.6, 16, xyz, centres, return_count=True)
+    layers = [torch.randn(20, 12, generator=torch.Generator().manual_seed(12)),
+              torch.randn(24, 20, generator=torch.Generator().manual_seed(13))]
+    biases = [torch.randn(20, generator=torch.Generator().manual_seed(14)), torch.zeros(24)]
+    mlp_args = (pp, xyz[0], centres[0], idx[0], count[0], w_xyz, torch.rand(12), layers, biases)
     return [
         ('fps', P.furthest_point_sample, (xyz, 128)),
         ('fps_float64_more_than_n', P.furthest_point_sample, (xyz64[:, :30], 50)),
@@ -94,6 +99,12 @@ def cases():
                                                             w_xyz.double(), False)),
         ('group_first_layer_empty', P.group_first_layer, (pp, xyz[0], centres[0], flat[:0],
                                                           torch.zeros(0, dtype=torch.long), 0, w_xyz, True)),
+        ('group_mlp_max', P.group_mlp_max, mlp_args),
+        ('group_mlp_max_float64', P.group_mlp_max, tuple(t.double() if isinstance(t, torch.Tensor) and
+                                                         t.is_floating_point() else t for t in mlp_args[:7]) +
+         ([t.double() for t in layers], [t.double() for t in biases])),
+        ('group_mlp_max_no_centres', P.group_mlp_max, (pp, xyz[0], centres[0, :0], idx[0, :0], count[0, :0],
+                                                       *mlp_args[5:])),
         ('points_in_boxes', P.points_in_boxes, (xyz, gt)),
         ('points_in_boxes_float64', P.points_in_boxes, (xyz64, gt[:1].double())),
         ('points_in_boxes_no_boxes', P.points_in_boxes, (xyz, torch.zeros(2, 0, 7))),
@@ -115,12 +126,13 @@ def test_every_public_op_is_registered():
     """Each public function of pdmssd.ops runs through an op of the pdmssd namespace (grouping/gather share the
     backward op pdmssd::gather_backward)."""
     names = {'furthest_point_sample', 'topk_indices', 'ball_query', 'grouping_operation', 'gather_operation',
-             'gather_backward', 'group_first_layer', 'points_in_boxes', 'boxes_iou_bev', 'boxes_iou3d', 'nms_bev'}
+             'gather_backward', 'group_first_layer', 'group_mlp_max', 'points_in_boxes', 'boxes_iou_bev', 'boxes_iou3d',
+             'nms_bev'}
     for name in names:
         assert isinstance(getattr(P, name).default, torch._ops.OpOverload), name
     assert {str(c[1]).split('.')[1] for c in cases()} == names
     for public in ops.__all__:
-        if public not in ('BACKEND', 'available_backends', 'set_backend', 'use_backend'):
+        if public not in ('BACKEND', 'available_backends', 'set_backend', 'use_backend', 'group_mlp_max_fast'):
             assert public in names, public
 
 
@@ -146,6 +158,14 @@ def test_custom_ops_give_the_public_answers(backend):
 
 
 # ------------------------------------------------------------------------------------------------ torch.compile
+def _one_scale(xyz, centres, feats):
+    """Frame 0's ball query and one grouped scale of 8 -> 6 channels on it, as an SA layer runs it."""
+    idx, count = ops.ball_query(1.6, 16, xyz[:1], centres[:1], return_count=True)
+    f = feats[0]
+    return ops.group_mlp_max(f.t().contiguous(), xyz[0], centres[0], idx[0], count[0], f[:, :3].contiguous(),
+                             f[:, 0], [f[:6, :8].contiguous()], [f[:6, 9]])
+
+
 def compiled_calls():
     """(id, function of the public API, args): every public op, as the models call it."""
     xyz = cloud(2, 600, 0)
@@ -165,6 +185,7 @@ def compiled_calls():
         ('iou_bev', ops.boxes_iou_bev, (b, b[:7])),
         ('iou3d', ops.boxes_iou3d, (b, b[:7])),
         ('nms', lambda bb, ss: ops.nms_bev(bb, ss, 0.1), (b, s)),
+        ('group_mlp_max', _one_scale, (xyz, centres, feats)),
     ]
 
 

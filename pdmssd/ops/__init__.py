@@ -8,13 +8,15 @@ the gathers); the functions here check their arguments and call it. See docs/ops
 """
 from pdmssd.ops._backend import available_backends, set_backend, use_backend
 from pdmssd.ops.ball_query import ball_query
-from pdmssd.ops.grouping import gather_operation, group_first_layer, grouping_operation
+from pdmssd.ops.grouping import (gather_operation, group_first_layer, group_mlp_max, group_mlp_max_fast,
+                                  grouping_operation)
 from pdmssd.ops.iou3d_nms import boxes_iou3d, boxes_iou_bev, nms_bev
 from pdmssd.ops.points_in_boxes import points_in_boxes
 from pdmssd.ops.sampling import furthest_point_sample, topk_indices
 
 __all__ = ['BACKEND', 'available_backends', 'set_backend', 'use_backend', 'furthest_point_sample',
-           'ball_query', 'grouping_operation', 'gather_operation', 'group_first_layer', 'topk_indices',
+           'ball_query', 'grouping_operation', 'gather_operation', 'group_first_layer', 'group_mlp_max',
+           'group_mlp_max_fast', 'topk_indices',
            'points_in_boxes', 'boxes_iou_bev', 'boxes_iou3d', 'nms_bev']
 
 

@@ -21,6 +21,13 @@ _VALID = ('auto', 'ext', 'torch')
 CUDA_KERNELS = ('furthest_point_sample', 'ball_query', 'grouping_operation', 'gather_operation', 'points_in_boxes')
 
 
+# What pdmssd.ops calls in the extension. A build from older sources (a `git pull` without `pip install -e .`)
+# lacks some: it is then not used at all, with the reason in the log, rather than failing in the middle of a model.
+EXT_FUNCTIONS = ('furthest_point_sample', 'ball_query', 'gather_forward', 'gather_backward', 'group_first_layer',
+                 'group_mlp_max', 'group_mlp_max_simd', 'topk_indices', 'points_in_boxes', 'boxes_iou', 'nms_bev',
+                 'has_cuda', 'cuda_ops', 'cuda_arch_list')
+
+
 class _State:
     ext = None            # the loaded extension module, or None
     ext_error = None      # why it could not be loaded
@@ -50,6 +57,10 @@ def _load():
         state.ext = importlib.import_module('pdmssd.ops._ext')  # compiled by setup.py
     except (ImportError, OSError) as err:  # missing .so, an ABI mismatch after a torch upgrade, a missing lib
         state.ext_error = f'{type(err).__name__}: {err}'
+    missing = [f for f in EXT_FUNCTIONS if state.ext is not None and not hasattr(state.ext, f)]
+    if missing:
+        state.ext, state.ext_error = None, (f'the build at {getattr(state.ext, "__file__", "?")} is older than the '
+                                            f'sources (it lacks {", ".join(missing)})')
     if requested == 'torch':
         state.backend = 'torch'
         logger.info('pdmssd.ops backend: torch (forced by PDMSSD_OPS_BACKEND=torch)')

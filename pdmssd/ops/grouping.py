@@ -200,3 +200,137 @@ def group_first_layer(point_part, xyz, ctr, idx, w_xyz, k=0, centre=None, relu=F
         # per block of centres). Traced code and other devices go through the registered op.
         return _first_layer_kernel(point_part, xyz, ctr, idx, centre, k, w_xyz, relu)
     return _group_first_layer_op(point_part, xyz, ctr, idx, centre, k, w_xyz, relu)
+
+
+def _mlp_max_torch(point_part, xyz, ctr, idx, count, w_xyz, fill, weights, biases):
+    """:func:`group_mlp_max` with torch ops (differentiable): the first layer over every slot, where each ball's
+    slots beyond its count take its first slot's row (an empty ball: ``fill``), the layers, a max over K."""
+    M, K = idx.shape
+    live = torch.arange(K, device=idx.device) < count.clamp(max=K)[:, None]          # (M, K)
+    first = torch.where(live[:, :1], idx[:, :1], 0)
+    safe = torch.where(live, idx, first)                                             # gathers stay in range
+    if point_part.shape[0]:
+        rows = _first_layer_torch(point_part, xyz, ctr, safe.reshape(-1), None, K, w_xyz, True)
+        rows = rows.view(M, K, point_part.shape[1])
+        rows = torch.where(live[:, :, None], rows, rows[:, :1])
+        rows = torch.where(live[:, :1, None], rows, fill.to(rows.dtype))
+    else:
+        rows = fill.to(point_part.dtype).expand(M, K, fill.shape[0])
+    h = rows.reshape(M * K, fill.shape[0])
+    for w, b in zip(weights, biases):
+        h = torch.relu(torch.addmm(b, h, w.t()))
+    return h.view(M, K, weights[-1].shape[0]).amax(1)
+
+
+def _check_slots(op, idx, count, n):
+    """count >= 0, and the first min(count, K) indices of each ball in [0, n) (the kernel reads only those)."""
+    if count.numel() and int(count.min()) < 0:
+        raise ValueError(f'{op}: argument \'count\' has negative entries')
+    live = torch.arange(idx.shape[1], device=idx.device) < count[:, None]
+    used = idx[live]
+    if used.numel() and (int(used.min()) < 0 or int(used.max()) >= n):
+        raise IndexError(f'{op}: an index in \'idx\' (among a ball\'s first \'count\' slots) is outside [0, {n})')
+
+
+def _mlp_max_values(point_part, xyz, ctr, idx, count, w_xyz, fill, weights, biases):
+    """:func:`group_mlp_max` on real tensors without autograd: the extension's kernel where it applies (it checks
+    the indices itself), else the torch ops."""
+    if _mlp_kernel_applies(point_part, (point_part, xyz, ctr, w_xyz, fill, *weights, *biases)):
+        if count.numel() and int(count.min()) < 0:
+            raise ValueError('group_mlp_max: argument \'count\' has negative entries')
+        return _backend.state.ext.group_mlp_max(
+            point_part.contiguous(), xyz.contiguous(), ctr.contiguous(), idx.contiguous(), count.contiguous(),
+            w_xyz.contiguous(), fill.contiguous(), [w.contiguous() for w in weights], [b.contiguous() for b in biases],
+            True)
+    _check_slots('group_mlp_max', idx, count, point_part.shape[0])
+    return _mlp_max_torch(point_part, xyz, ctr, idx, count, w_xyz, fill, weights, biases)
+
+
+def _mlp_kernel_applies(point_part, tensors):
+    """Whether the extension's kernel computes :func:`group_mlp_max` here: CPU, float32 throughout, a build that
+    has the kernel."""
+    return (point_part.device.type == 'cpu' and all(t.dtype == torch.float32 for t in tensors)
+            and _backend.use_ext('group_mlp_max', point_part))
+
+
+@torch.library.custom_op('pdmssd::group_mlp_max', mutates_args=())
+def _group_mlp_max_op(point_part: torch.Tensor, xyz: torch.Tensor, ctr: torch.Tensor, idx: torch.Tensor,
+                      count: torch.Tensor, w_xyz: torch.Tensor, fill: torch.Tensor, weights: list[torch.Tensor],
+                      biases: list[torch.Tensor]) -> torch.Tensor:
+    """The op behind :func:`group_mlp_max` without autograd (arguments checked there)."""
+    return _mlp_max_values(point_part, xyz, ctr, idx, count, w_xyz, fill, weights, biases)
+
+
+@_group_mlp_max_op.register_fake
+def _(point_part, xyz, ctr, idx, count, w_xyz, fill, weights, biases):
+    return point_part.new_empty((ctr.shape[0], weights[-1].shape[0]))
+
+
+def group_mlp_max_fast():
+    """Whether :func:`group_mlp_max` runs its vectorised CPU kernel (AVX2 + FMA) in this process. Where it does
+    not, a float32 CPU call runs the kernel's portable loops (4-float vectors, about 4x slower on an AVX2 CPU),
+    and the SA layers keep the BLAS matmuls, one layer at a time."""
+    ext = _backend.state.ext
+    return _backend.state.backend == 'ext' and ext is not None and ext.group_mlp_max_simd()
+
+
+def group_mlp_max(point_part, xyz, ctr, idx, count, w_xyz, fill, weights, biases):
+    """One grouped scale of a set-abstraction layer, from its first layer to the max-pool (inference):
+
+        h_1(m, j) = ReLU(point_part[idx[m, j]] + w_xyz @ (xyz[idx[m, j]] - ctr[m])),
+        h_l(m, j) = ReLU(weights[l] @ h_{l-1}(m, j) + biases[l]),      out[m] = max_j h_L(m, j),
+
+    over a ball's first min(count[m], K) slots (the ball query repeats the first neighbour in the others, which
+    cannot change the maximum); an empty ball (count 0) has the one row h_1 = ``fill``. ``point_part`` is the
+    first layer's feature part W_f f_j + b for every source point (see :func:`group_first_layer`).
+
+    Args:
+        point_part: (N, C1) float; xyz: (N, 3); ctr: (M, 3); idx: (M, K) int64 rows into the N points (the
+            first min(count, K) of each row must be in range); count: (M,) int64 >= 0, neighbours found;
+            w_xyz: (C1, 3); fill: (C1,), the first layer's output at zero input (ReLU of its bias);
+            weights: non-empty list of (C_l, C_{l-1}) with C_0 = C1; biases: list of (C_l,).
+    Returns:
+        (M, C_L). On CPU float32 one kernel of the compiled extension (the op ``pdmssd::group_mlp_max``: no
+        activation of a layer leaves the cache); with autograd, on other devices, in other dtypes and on the
+        torch backend, torch ops (which carry the gradients). The two agree to float rounding.
+    """
+    op = 'group_mlp_max'
+    check_tensor(op, 'point_part', point_part, ndim=2, dtypes=_DTYPES)
+    check_tensor(op, 'xyz', xyz, ndim=2, last=3)
+    check_tensor(op, 'ctr', ctr, ndim=2, last=3)
+    check_tensor(op, 'idx', idx, ndim=2, dtypes=(torch.int64,))
+    check_tensor(op, 'count', count, ndim=1, dtypes=(torch.int64,))
+    check_tensor(op, 'w_xyz', w_xyz, ndim=2, last=3)
+    check_tensor(op, 'fill', fill, ndim=1)
+    weights, biases = list(weights), list(biases)
+    if not weights or len(weights) != len(biases):
+        raise ValueError(f'{op}: need one bias per weight and at least one layer, got {len(weights)} weights and '
+                         f'{len(biases)} biases')
+    for i, (w, b) in enumerate(zip(weights, biases)):
+        check_tensor(op, f'weights[{i}]', w, ndim=2)
+        check_tensor(op, f'biases[{i}]', b, ndim=1)
+    tensors = (point_part, xyz, ctr, idx, count, w_xyz, fill, *weights, *biases)
+    check_same(op, ('point_part', 'xyz', 'ctr', 'idx', 'count', 'w_xyz', 'fill') + tuple(
+        f'{n}[{i}]' for n in ('weights', 'biases') for i in range(len(weights))), tensors, what=('device',))
+    N, C = point_part.shape
+    M, K = idx.shape
+    if xyz.shape[0] != N or w_xyz.shape[0] != C or fill.shape[0] != C:
+        raise ValueError(f'{op}: point_part {tuple(point_part.shape)}, xyz {tuple(xyz.shape)}, w_xyz '
+                         f'{tuple(w_xyz.shape)} and fill {tuple(fill.shape)} disagree '
+                         '(need (N, C), (N, 3), (C, 3), (C,))')
+    if ctr.shape[0] != M or count.shape[0] != M or K < 1:
+        raise ValueError(f'{op}: ctr {tuple(ctr.shape)}, idx {tuple(idx.shape)} and count {tuple(count.shape)} '
+                         'disagree (need (M, 3), (M, K >= 1), (M,))')
+    width = C
+    for i, (w, b) in enumerate(zip(weights, biases)):
+        if w.shape[1] != width or b.shape[0] != w.shape[0]:
+            raise ValueError(f'{op}: layer {i} has weight {tuple(w.shape)} and bias {tuple(b.shape)} after width '
+                             f'{width} (need (C_l, {width}) and (C_l,))')
+        width = w.shape[0]
+    if torch.is_grad_enabled() and any(t.requires_grad for t in tensors if t.is_floating_point()):
+        _check_slots(op, idx, count, N)
+        return _mlp_max_torch(point_part, xyz, ctr, idx, count, w_xyz, fill, weights, biases)
+    if torch.compiler.is_compiling() or point_part.device.type != 'cpu' or torch.autograd._profiler_enabled():
+        return _group_mlp_max_op(point_part, xyz, ctr, idx, count, w_xyz, fill, weights, biases)
+    # eager on the CPU: without the custom op's dispatch (as group_first_layer); a profiler sees the op
+    return _mlp_max_values(point_part, xyz, ctr, idx, count, w_xyz, fill, weights, biases)

@@ -222,6 +222,26 @@ class SAModuleMSG(nn.Module):
         weights = torch.where(slots % K == 0, (K + 1 - lengths).index_select(0, centre), 1).float()
         return slots, centre, lengths, weights
 
+    @staticmethod
+    def _one_pass_layers(mlp, xyz_rows):
+        """The layers after the first of a scale that ``ops.group_mlp_max`` runs in one pass with it, or None.
+
+        That is the folded model at inference (Linear-like layers, each followed by a ReLU, no BatchNorm), on
+        float32 CPU tensors, where the extension's vectorised kernel runs (``ops.group_mlp_max_fast``): it
+        computes only a ball's distinct neighbours and keeps a block's activations in cache, faster than the
+        BLAS matmuls one layer at a time (docs/ops.md, docs/performance.md). Elsewhere the layers run one by
+        one on the rows."""
+        if torch.is_grad_enabled() or xyz_rows.device.type != 'cpu' or xyz_rows.dtype != torch.float32 \
+                or not ops.group_mlp_max_fast():
+            return None
+        layers = [m for m in mlp if not isinstance(m, nn.Identity)]
+        linears, relus = layers[0::2], layers[1::2]
+        if len(layers) < 4 or len(linears) != len(relus) or not all(isinstance(m, nn.ReLU) for m in relus) \
+                or not all(isinstance(m, pointwise.LINEAR_LAYERS) and m.weight.dtype == torch.float32
+                           for m in linears):
+            return None
+        return linears[1:]
+
     def _scale_rows(self, mlp, xyz_rows, feat_rows, new_xyz, nb, count):
         """One scale on the rows layout: (B*M, C_out) max-pooled features (in blocks of centres at inference)."""
         B, M, K = nb.shape
@@ -234,6 +254,15 @@ class SAModuleMSG(nn.Module):
         n = xyz_rows.shape[0] // B
         flat = (nb.long() + torch.arange(B, device=nb.device).view(B, 1, 1) * n).view(B * M, K)
         ctr, empty = new_xyz.reshape(B * M, 3), (count == 0).view(B * M)
+        linears = self._one_pass_layers(mlp, xyz_rows)
+        if linears is not None:
+            bias = first.bias if first.bias is not None else w.new_zeros(w.shape[0])
+            if point_part is None:
+                point_part = bias.expand(xyz_rows.shape[0], -1)
+            weights = [m.weight.reshape(m.weight.shape[0], -1) for m in linears]
+            biases = [m.bias if m.bias is not None else m.weight.new_zeros(m.weight.shape[0]) for m in linears]
+            return ops.group_mlp_max(point_part, xyz_rows, ctr, flat, count.reshape(-1), w[:, :3], torch.relu(bias),
+                                     weights, biases)
         compact = self._compact_slots(nb, count)
         if compact is not None:
             slots, centre, lengths, weights = compact

@@ -18,7 +18,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-_LINEAR = (nn.Conv1d, nn.Conv2d, nn.Linear)
+LINEAR_LAYERS = (nn.Conv1d, nn.Conv2d, nn.Linear)
 _ROWS_NATIVE = (nn.Linear, nn.BatchNorm1d, nn.ReLU, nn.Identity)
 LAYOUTS = ('auto', 'rows', 'channels_first')
 _layout = [os.environ.get('PDMSSD_MLP_LAYOUT', 'auto').strip().lower() or 'auto']
@@ -190,7 +190,7 @@ def mlp_max_rows(seq, x, pool, start=0, row_weight=None):
     bias (no broadcast copy of it into the L rows, no read of it in the GEMM, no ReLU pass over the L rows). The
     values are those of the unpooled order up to where the GEMM rounds its bias addition (a few ulp)."""
     layers = [m for m in list(seq)[start:] if not isinstance(m, nn.Identity)]
-    if torch.is_grad_enabled() or len(layers) < 2 or not isinstance(layers[-2], _LINEAR) \
+    if torch.is_grad_enabled() or len(layers) < 2 or not isinstance(layers[-2], LINEAR_LAYERS) \
             or not isinstance(layers[-1], nn.ReLU) or layers[-2].bias is None:
         return pool(mlp_rows(seq, x, start, row_weight))
     last = layers[-2]
@@ -204,11 +204,11 @@ def _run_layers(layers, x, row_weight):
     i = 0
     while i < len(layers):
         m = layers[i]
-        if isinstance(m, _LINEAR) and i + 1 < len(layers) and isinstance(layers[i + 1], nn.ReLU):
+        if isinstance(m, LINEAR_LAYERS) and i + 1 < len(layers) and isinstance(layers[i + 1], nn.ReLU):
             x = linear_relu_rows(m, x)
             i += 2
             continue
-        if isinstance(m, _LINEAR):
+        if isinstance(m, LINEAR_LAYERS):
             x = linear_rows(m, x)
         elif isinstance(m, (nn.BatchNorm1d, nn.BatchNorm2d)):
             x = batchnorm_rows(m, x, row_weight)
