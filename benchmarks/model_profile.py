@@ -1,9 +1,9 @@
 """Where a model's time goes, by op kind and by matmul shape: the profile section of benchmarks/model_bench.py.
 
 One call of a function runs under ``torch.profiler`` (after a warm-up call). Every leaf op's self CPU time is put in
-one kind: matmul, one-pass scale MLP (ops.group_mlp_max: a grouped scale's layers and max-pool in one kernel), point ops
-(FPS, ball query, grouping, top-k, NMS), gather / copy / alloc, batch norm, elementwise,
-reductions, other. What no op accounts for (the profiled wall time less the summed self times) is *outside ops*:
+one kind: matmul, one-pass scale MLP (ops.group_mlp_max: a grouped scale's layers and max-pool in one kernel),
+point ops (FPS, ball query, grouping, top-k, NMS), gather / copy / alloc, batch norm, elementwise, reductions,
+other. What no op accounts for (the profiled wall time less the summed self times) is *outside ops*:
 Python, module calls, the dispatcher and the profiler's own cost. The profiled run is slower than an unprofiled one
 (each op event costs a few microseconds), so the report shows the unprofiled wall time beside it.
 

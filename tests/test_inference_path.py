@@ -292,3 +292,19 @@ def test_one_pass_scales_predict_what_the_layers_one_by_one_predict(monkeypatch,
         model.eval()
         _predict(model, batch, 'rows')          # not folded (BatchNorm between the layers): one by one
     assert not calls
+
+
+def test_traced_graphs_and_unfolded_layers_run_one_by_one(monkeypatch):
+    """The one-pass kernel only for folded Linear + ReLU stacks in eager code without autograd: a traced graph
+    must not depend on the tracing machine's CPU, and BatchNorm between the layers is not its maths."""
+    g = torch.Generator().manual_seed(6)
+    mlp, xyz = _fused_mlp(g, (6, 16, 24, 32)), torch.zeros(4, 3)
+    monkeypatch.setattr(ops, 'group_mlp_max_fast', lambda: True)
+    assert SAModuleMSG._one_pass_layers(mlp, xyz) is None     # autograd on
+    with torch.no_grad():
+        assert [m.weight.shape[0] for m in SAModuleMSG._one_pass_layers(mlp, xyz)] == [24, 32]
+        with_bn = nn.Sequential(*[nn.BatchNorm2d(16) if isinstance(m, nn.Identity) else m for m in mlp])
+        assert SAModuleMSG._one_pass_layers(with_bn, xyz) is None
+        assert SAModuleMSG._one_pass_layers(mlp, xyz.double()) is None
+        monkeypatch.setattr(torch.compiler, 'is_compiling', lambda: True)
+        assert SAModuleMSG._one_pass_layers(mlp, xyz) is None

@@ -230,9 +230,10 @@ class SAModuleMSG(nn.Module):
         float32 CPU tensors, where the extension's vectorised kernel runs (``ops.group_mlp_max_fast``): it
         computes only a ball's distinct neighbours and keeps a block's activations in cache, faster than the
         BLAS matmuls one layer at a time (docs/ops.md, docs/performance.md). Elsewhere the layers run one by
-        one on the rows."""
+        one on the rows, also in traced graphs (torch.compile, export): whether the kernel is vectorised is a
+        fact of the tracing machine, which a graph must not bake in."""
         if torch.is_grad_enabled() or xyz_rows.device.type != 'cpu' or xyz_rows.dtype != torch.float32 \
-                or not ops.group_mlp_max_fast():
+                or torch.compiler.is_compiling() or not ops.group_mlp_max_fast():
             return None
         layers = [m for m in mlp if not isinstance(m, nn.Identity)]
         linears, relus = layers[0::2], layers[1::2]
