@@ -222,10 +222,14 @@ def _mlp_max_torch(point_part, xyz, ctr, idx, count, w_xyz, fill, weights, biase
     return h.view(M, K, weights[-1].shape[0]).amax(1)
 
 
-def _check_slots(op, idx, count, n):
-    """count >= 0, and the first min(count, K) indices of each ball in [0, n) (the kernel reads only those)."""
+def _check_count(op, count):
     if count.numel() and int(count.min()) < 0:
         raise ValueError(f'{op}: argument \'count\' has negative entries')
+
+
+def _check_slots(op, idx, count, n):
+    """count >= 0, and the first min(count, K) indices of each ball in [0, n) (the kernel reads only those)."""
+    _check_count(op, count)
     live = torch.arange(idx.shape[1], device=idx.device) < count[:, None]
     used = idx[live]
     if used.numel() and (int(used.min()) < 0 or int(used.max()) >= n):
@@ -236,8 +240,7 @@ def _mlp_max_values(point_part, xyz, ctr, idx, count, w_xyz, fill, weights, bias
     """:func:`group_mlp_max` on real tensors without autograd: the extension's kernel where it applies (it checks
     the indices itself), else the torch ops."""
     if _mlp_kernel_applies(point_part, (point_part, xyz, ctr, w_xyz, fill, *weights, *biases)):
-        if count.numel() and int(count.min()) < 0:
-            raise ValueError('group_mlp_max: argument \'count\' has negative entries')
+        _check_count('group_mlp_max', count)
         return _backend.state.ext.group_mlp_max(
             point_part.contiguous(), xyz.contiguous(), ctr.contiguous(), idx.contiguous(), count.contiguous(),
             w_xyz.contiguous(), fill.contiguous(), [w.contiguous() for w in weights], [b.contiguous() for b in biases],
