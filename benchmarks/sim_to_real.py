@@ -42,6 +42,7 @@ PAIR_BEV = 0.5           # a labelled Car and its predicted Car of highest BEV I
 TIGHT = 0.7              # the Car threshold of the metric
 SIDE_MARGIN = 1.0        # metres: the sensor this far outside a Car's side plane sees its side (length slope)
 SIDE_RANGE = 25.0        # metres: ... and the Car nearer than this
+END_RANGE = 30.0         # metres: the near / far end errors count the Cars nearer than this
 SYNTH_FRAMES = 40        # synthetic frames beside the real split in the zoo report's box errors
 SYNTH_SEED = 7           # their data seed: the zoo trained and chose nothing on it (it trained on seed 0)
 
@@ -171,6 +172,9 @@ def box_error_row(result, pair_iou=PAIR_BEV, tight=TIGHT):
     length for every car, which a median error near 0 can hide; None below 3 pairs or without spread) and
     ``length_slope_side`` over the ``side_pairs`` pairs whose car shows its side to the sensor (which alone shows
     the length) within ``SIDE_RANGE``;
+    ``near_end_cm`` / ``far_end_cm``: over the ``end_pairs`` pairs within ``END_RANGE`` whose sensor lies beyond one
+    end of the labelled box, medians of how far the predicted box reaches beyond the label's end nearer the sensor
+    and beyond its far end (cm, along the label's length axis, positive outward; None without such pairs);
     ``tight_bev`` pairs at BEV IoU >= ``tight`` and ``loose_3d`` of them below ``tight`` in 3D; confident false
     positives per frame, of all classes, per class (``fp_per_frame_by_class``) and the Cars among them whose image
     box the moderate metric counts (``car_fp_moderate_per_frame``)."""
@@ -197,6 +201,18 @@ def box_error_row(result, pair_iou=PAIR_BEV, tight=TIGHT):
     # the car shows a side, whose extent gives its length (a car seen end-on shows none)
     lateral = np.abs(g[:, 0] * np.sin(g[:, 6]) - g[:, 1] * np.cos(g[:, 6])) - g[:, 4] / 2
     side = (lateral > SIDE_MARGIN) & (np.hypot(g[:, 0], g[:, 1]) < SIDE_RANGE)
+    # the ends along the label's length axis u: the sensor's coordinate on it (from the box centre) beyond half the
+    # length puts one end nearer the sensor. A detector that sees only that end must guess where the far one is,
+    # so the two tell a misplaced visible end from a guessed length. The prediction's ends are the midpoints of its
+    # two faces that face along u (its end faces, or its sides if it is turned by more than 45 degrees), so that a
+    # heading error does not count as length the way its corners would.
+    u = np.stack([np.cos(g[:, 6]), np.sin(g[:, 6])], axis=1)
+    sensor = -np.sum(g[:, :2] * u, axis=1)
+    toward = np.sum((d[:, :2] - g[:, :2]) * u, axis=1) * np.sign(sensor)   # prediction's shift toward the sensor
+    cos, sin = np.abs(np.cos(d[:, 6] - g[:, 6])), np.abs(np.sin(d[:, 6] - g[:, 6]))
+    reach = np.where(cos >= sin, cos * d[:, 3], sin * d[:, 4]) / 2
+    ends = (np.abs(sensor) > g[:, 3] / 2) & (np.hypot(g[:, 0], g[:, 1]) < END_RANGE)
+    near, far = (reach + toward - g[:, 3] / 2)[ends], (reach - toward - g[:, 3] / 2)[ends]
     tight_bev = np.array([p['iou_bev'] >= tight for p in pairs])
     loose = np.array([p['iou3d'] < tight for p in pairs])
     row.update({'bottom_cm': float(np.median(bottom) * 100), 'dl_cm': float(np.median(d[:, 3] - g[:, 3]) * 100),
@@ -204,7 +220,9 @@ def box_error_row(result, pair_iou=PAIR_BEV, tight=TIGHT):
                 'heading_deg': float(np.degrees(np.median(head))), 'tight_bev': int(tight_bev.sum()),
                 'loose_3d': int((tight_bev & loose).sum()),
                 'length_slope': length_slope(g, d),
-                'length_slope_side': length_slope(g[side], d[side]), 'side_pairs': int(side.sum())})
+                'length_slope_side': length_slope(g[side], d[side]), 'side_pairs': int(side.sum()),
+                'near_end_cm': float(np.median(near) * 100) if ends.any() else None,
+                'far_end_cm': float(np.median(far) * 100) if ends.any() else None, 'end_pairs': int(ends.sum())})
     return row
 
 
@@ -272,7 +290,10 @@ def zoo_lines(rows, title):
               f'slope of the predicted on the labelled length over the pairs (1: the boxes follow the cars\' '
               f'lengths; 0: one length for all), over all pairs and over the pairs whose car shows a side to the '
               f'sensor (the sensor more than {SIDE_MARGIN:g} m outside its side plane), which alone shows the '
-              f'length.', '',
+              f'length; near / far end: over the pairs within {END_RANGE:g} m whose sensor lies beyond one end of '
+              f'the labelled box, how far the predicted box reaches beyond the label\'s end nearer the sensor and '
+              f'beyond its far end (cm, along the car\'s length, positive outward; a detector that sees one end only '
+              f'must guess the other).', '',
           *error_table(rows, 'errors')]
     if 'synthetic_errors' in rows[0]:
         L += ['', f'The same box errors on {rows[0]["synthetic_frames"]} synthetic val frames of this tree\'s '
@@ -288,9 +309,9 @@ def error_table(rows, key):
     def fmt(v):
         return '–' if v is None else f'{round(v, 2) + 0.0:.2f}'   # + 0.0: no -0.00
     L = ['| model | pairs / Cars | bottom (cm) | length (cm) | length slope | length slope, side in view '
-         f'(< {SIDE_RANGE:g} m) | width (cm) | height (cm) | heading (deg) | BEV-tight, 3D-loose | confident FPs '
-         'per frame: all (Car / Ped. / Cyc.) | confident Car FPs the moderate metric counts, per frame |',
-         '|---|---|---|---|---|---|---|---|---|---|---|---|']
+         f'(< {SIDE_RANGE:g} m) | near / far end (cm) | width (cm) | height (cm) | heading (deg) | BEV-tight, '
+         '3D-loose | confident FPs per frame: all (Car / Ped. / Cyc.) | confident Car FPs the moderate metric counts, '
+         'per frame |', '|---|---|---|---|---|---|---|---|---|---|---|---|---|']
     for r in rows:
         e = r[key]
         fp = f"{e['fp_per_frame']:.1f}"
@@ -301,8 +322,10 @@ def error_table(rows, key):
             L.append(f"| {r['model']} | 0 / {e['cars']} |" + ' – |' * 9 + f" {fp} |")
             continue
         side = '–' if 'side_pairs' not in e else f"{fmt(e['length_slope_side'])} ({e['side_pairs']} pairs)"
+        end = ('–' if e.get('near_end_cm') is None else
+               f"{e['near_end_cm']:+.1f} / {e['far_end_cm']:+.1f} ({e['end_pairs']} pairs)")
         L.append(f"| {r['model']} | {e['pairs']} / {e['cars']} | {e['bottom_cm']:+.1f} | {e['dl_cm']:+.1f} | "
-                 f"{fmt(e.get('length_slope'))} | {side} | {e['dw_cm']:+.1f} | {e['dh_cm']:+.1f} | "
+                 f"{fmt(e.get('length_slope'))} | {side} | {end} | {e['dw_cm']:+.1f} | {e['dh_cm']:+.1f} | "
                  f"{e['heading_deg']:.1f} | {e['loose_3d']} of {e['tight_bev']} | {fp} |")
     return L
 

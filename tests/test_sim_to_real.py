@@ -182,14 +182,43 @@ def test_box_error_row_and_its_table_line():
           'ap_ceiling': 10.0}
     lines = s2r.zoo_lines([{'model': 'M', 'frames': ['000001'], 'ap': ap, 'errors': row},
                            {'model': 'N', 'frames': ['000001'], 'ap': ap, 'errors': few}], 'title')
-    assert ('| M | 4 / 5 | +0.0 | +5.0 | 0.00 | – (0 pairs) | +0.0 | +4.0 | 7.5 | 4 of 4 | 1.5 (0.5 / 0.0 / 1.0) | '
-            '0.5 |') in lines
+    assert row['end_pairs'] == 4 and row['near_end_cm'] == pytest.approx(row['far_end_cm'])   # centred boxes
+    assert (f"| M | 4 / 5 | +0.0 | +5.0 | 0.00 | – (0 pairs) | {row['near_end_cm']:+.1f} / {row['far_end_cm']:+.1f} "
+            "(4 pairs) | +0.0 | +4.0 | 7.5 | 4 of 4 | 1.5 (0.5 / 0.0 / 1.0) | 0.5 |") in lines
     assert any(line.startswith('| N | 2 / 2 |') and '| – |' in line for line in lines)
+    empty = s2r.error_table([{'model': 'E', 'errors': {'cars': 3, 'pairs': 0, 'fp_per_frame': 0.5}}], 'errors')
+    assert empty[2].startswith('| E | 0 / 3 | – |') and empty[2].count('|') == empty[0].count('|')
     assert not any('synthetic val frames' in line for line in lines)
     both = s2r.zoo_lines([{'model': 'M', 'frames': ['000001'], 'ap': ap, 'errors': row, 'synthetic_errors': row2,
                            'synthetic_frames': 40, 'generator_version': 5}], 'title')
     i = next(k for k, line in enumerate(both) if '40 synthetic val frames of this tree\'s generator (version 5' in line)
     assert both[i + 4].startswith('| M | 4 / 4 | +0.0 | +10.0 | 1.00 | – (0 pairs) |')   # the synthetic table's row
+
+
+def test_near_and_far_end_errors():
+    """The ends along the label's length axis: a box shifted away from the sensor falls short of the near end and
+    reaches beyond the far one, whichever way the label or the prediction points; cars beside the sensor or beyond
+    END_RANGE do not count."""
+    def ends(pairs):
+        row = s2r.box_error_row({'per_frame': [{'objects': [{'name': 'Car', 'pair': p} for p in pairs]}],
+                                 'confident_false_positives': {}})
+        return row['end_pairs'], row['near_end_cm'], row['far_end_cm']
+    ahead = [10.0, 0.0, -1.0, 3.5, 1.6, 1.5, 0.0]
+    away = (0.3, 0.0, 0.0)                                           # 30 cm further from the sensor
+    assert ends([_pair(ahead, away)]) == (1, pytest.approx(-30.0), pytest.approx(30.0))
+    assert ends([_pair(ahead[:6] + [np.pi], away)]) == (1, pytest.approx(-30.0), pytest.approx(30.0))
+    assert ends([_pair(ahead, away, dyaw=np.pi)]) == (1, pytest.approx(-30.0), pytest.approx(30.0))
+    turned = _pair(ahead, away, dyaw=np.pi / 2)
+    turned['pred_box'][3:5] = [1.6, 3.5]                             # the same box, length and width swapped
+    assert ends([turned]) == (1, pytest.approx(-30.0), pytest.approx(30.0))
+    # a heading error is not length: the midpoints of the turned box's end faces, not its corners, are its ends
+    tilted = 100 * (np.cos(np.radians(10.0)) - 1) * 3.5 / 2
+    assert ends([_pair(ahead, dyaw=np.radians(10.0))]) == (1, pytest.approx(tilted), pytest.approx(tilted))
+    longer = _pair([-12.0, 3.0, -1.0, 3.5, 1.6, 1.5, 0.2], dl=0.4)   # behind the sensor, 40 cm longer, centred
+    assert ends([longer]) == (1, pytest.approx(20.0), pytest.approx(20.0))
+    beside = _pair([0.5, 5.0, -1.0, 3.5, 1.6, 1.5, 0.0], away)     # the sensor within the car's length span
+    far_away = _pair([40.0, 0.0, -1.0, 3.5, 1.6, 1.5, 0.0], away)
+    assert ends([beside, far_away]) == (0, None, None)
 
 
 def test_compare_puts_checkpoints_side_by_side_on_the_same_frames(monkeypatch, tmp_path, capsys):
