@@ -30,7 +30,9 @@ BIN = os.path.join(REPO, 'tests', 'data', 'kitti', 'training', 'velodyne', '0000
 ZOO = os.path.join(REPO, 'model_zoo')
 # (config, weights): the zoo's trained checkpoints with their own configs, and random weights of a shipped config
 CASES = [('ia_ssd_cpu', 'zoo'), ('pdm_ssd_aux_cpu', 'zoo'), ('pdm_ssd_cpu', 'zoo'), ('ia_ssd_cpu', 'random')]
-PACKAGED = [('ia_ssd_cpu', 'zoo'), ('pdm_ssd_cpu', 'zoo')]            # also compiled (about a minute each)
+# also compiled (about a minute): PDM-SSD(J) holds IA-SSD's backbone and head ops and the neck's besides (every zoo
+# model's exported program is checked above)
+PACKAGED = [('pdm_ssd_cpu', 'zoo')]
 NO_SAMPLING = ['DATA_CONFIG.DATA_PROCESSOR.1.NUM_POINTS.test', '-1']   # every point in range reaches the model
 FILTER_Z = ['DATA_CONFIG.DATA_PROCESSOR.0.FILTER_Z', 'True']
 BOX_TOL = 1e-4

@@ -288,8 +288,9 @@ EXPECTED = {'train': {'furthest_point_sample', 'topk_indices', 'ball_query', 'ga
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize('name, mode', [('ia_ssd_cpu', 'train'), ('ia_ssd_cpu', 'train_channels_first'),
-                                        ('ia_ssd_cpu', 'eval'), ('pdm_ssd_cpu', 'train'), ('pdm_ssd_cpu', 'eval')])
+# PDM-SSD(J) runs every op of IA-SSD's backbone and head and the neck's besides; the channels-first layout is IA-SSD's
+@pytest.mark.parametrize('name, mode', [('ia_ssd_cpu', 'train_channels_first'), ('pdm_ssd_cpu', 'train'),
+                                        ('pdm_ssd_cpu', 'eval')])
 def test_model_forward_has_no_graph_break_at_our_ops(name, mode):
     """The whole forward of the CPU-sized configs (train: with targets and losses, on the default rows layout and
     on channels first; eval: with NMS and the recall record) traced by dynamo: breaks remain in model code
