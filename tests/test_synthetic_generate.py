@@ -127,7 +127,7 @@ def test_labels_over_many_frames_look_like_kitti():
         occ.append(a['occluded'][m])
     names, dims, depth, occ = np.array(names), np.concatenate(dims), np.concatenate(depth), np.concatenate(occ)
     assert {'Car', 'Pedestrian', 'Cyclist'} <= set(names)
-    assert (names == 'Car').sum() >= 36        # 3.8-4.3 labelled Cars per frame over 100 frames (versions 5, 6)
+    assert (names == 'Car').sum() >= 40
     car = dims[names == 'Car']           # l, h, w
     assert 3.5 < np.median(car[:, 0]) < 4.3 and 1.35 < np.median(car[:, 1]) < 1.7
     ped = dims[names == 'Pedestrian']

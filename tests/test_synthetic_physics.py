@@ -303,70 +303,13 @@ def test_scenes_carry_street_long_clutter():
     assert far_facade >= 10 and hedge >= 10 and furniture >= 20 and poles >= 40
 
 
-def _scan_one(local, size, xy=(12.0, 0.0), seed=0):
-    """Points of a flat road with one unlabelled object, lying along x at ``xy``, seen from the side."""
-    scene = Scene(ground=flat_ground(H))
-    scene.add(None, local, xy, math.pi / 2, size)
-    return LidarModel().scan(scene, np.random.default_rng(seed), az_offset=0.0).points
-
-
-def _first(builder, want):
-    """The first of seeds 0, 1, ... whose ``builder(rng)`` is of the wanted kind (``want(prims)``)."""
-    for seed in range(50):
-        prims = builder(np.random.default_rng(seed))
-        if want(prims):
-            return prims
-    raise AssertionError('no seed of 50 gave the wanted kind')
-
-
-def test_railings_are_see_through_combs_and_board_fences_closed():
-    """A fence 12 m ahead, across the view: a railing's posts and bars give returns above the road, fewer than a
-    closed board fence's (the gaps between its bars hold none), and the LiDAR sees the road beyond it through the
-    gaps; a closed board fence hides the road behind it."""
-    L, h = 8.0, 1.2
-    railing = _first(lambda r: shapes.make_fence(L, h, r), lambda p: len(p) > 10)
-    board = _first(lambda r: shapes.make_fence(L, h, r), lambda p: len(p) == 1)
-    on, behind = {}, {}
-    for name, prims in (('railing', railing), ('board', board)):
-        pts = _scan_one(prims, (L, 0.06, h))
-        across = np.abs(pts[:, 1]) < L / 2 - 0.5
-        # between the rails, where only bars (or the board) stand
-        on[name] = (across & (np.abs(pts[:, 0] - 12.0) < 0.1) & (pts[:, 2] > -H + 0.3)
-                    & (pts[:, 2] < -H + h - 0.2)).sum()
-        # the road beyond the fence, low enough that a beam over the fence's top cannot reach it
-        behind[name] = (across & (pts[:, 0] > 12.5) & (pts[:, 0] < 14.0) & (np.abs(pts[:, 2] + H) < 0.05)).sum()
-    # the board loses a share of its returns (its material's dropout); the railing's bars none
-    assert railing.drop[0] == 0 and on['railing'] > 50 and on['railing'] < 0.8 * on['board'] / (1 - board.drop[0]), on
-    assert behind['railing'] > 50 and behind['board'] == 0, behind
-
-
-def test_hedges_scatter_their_returns_through_a_leaf_layer():
-    """A hedge's returns spread over decimetres in depth (leaf clusters in front of a set-back core); a garden
-    wall's lie on one plane."""
-    L, d, h = 8.0, 0.8, 1.5
-    hedge = _first(lambda r: shapes.make_hedge(L, d, h, r), lambda p: len(p) > 1)
-    wall = _first(lambda r: shapes.make_hedge(L, d, h, r), lambda p: len(p) == 1)
-    spread = {}
-    for name, prims in (('hedge', hedge), ('wall', wall)):
-        pts = _scan_one(prims, (L, d, h))
-        face = pts[(np.abs(pts[:, 1]) < L / 2 - 0.5) & (np.abs(pts[:, 0] - 12.0) < d / 2 + 0.2)
-                   & (pts[:, 2] > -H + 0.2) & (pts[:, 2] < -H + 1.0)]          # the faces, below any top
-        assert len(face) > 100
-        spread[name] = np.percentile(face[:, 0], 90) - np.percentile(face[:, 0], 10)
-    assert spread['wall'] < 0.07 and spread['hedge'] > 2 * spread['wall'], spread   # wall: the range noise
-    assert len(hedge) <= shapes.HEDGE_CLUSTERS_MAX + 1
-    big = shapes.make_hedge(60.0, 12.0, 15.0, np.random.default_rng(next(
-        k for k in range(50) if len(shapes.make_hedge(1.0, 1.0, 1.0, np.random.default_rng(k))) > 1)))
-    assert len(big) <= shapes.HEDGE_CLUSTERS_MAX + 1          # a street-end backdrop stays affordable
-
-
 # ------------------------------------------------------------------------------------------------ version
 def test_generated_folder_is_stamped_and_accepted(tmp_path):
     out = tmp_path / 'synth'
     generate_dataset(str(out), 1, 0, seed=3)
     stamp = json.loads((out / STAMP_FILE).read_text())
-    assert stamp['generator_version'] == GENERATOR_VERSION == 6 and stamp['seed'] == 3
-    assert dataset_generator_version(str(out)) == 6 and stale_reason(str(out)) is None
+    assert stamp['generator_version'] == GENERATOR_VERSION == 5 and stamp['seed'] == 3
+    assert dataset_generator_version(str(out)) == 5 and stale_reason(str(out)) is None
     check_generator_version(str(out))
 
 

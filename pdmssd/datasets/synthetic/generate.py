@@ -27,7 +27,7 @@ from .sensor import NUM_COLUMNS, LidarModel
 from .writer import frame_id, write_frame, write_image_sets
 
 SPLIT_CODES = {'training': 0, 'testing': 1}
-GENERATOR_VERSION = 6
+GENERATOR_VERSION = 5
 STAMP_FILE = 'synthetic_generator.json'
 
 

@@ -309,32 +309,9 @@ def make_wall(length, depth, height, rng):
     return pr
 
 
-# see-through fences: metal railings (bars of 1.5-3 cm) and wooden picket fences (pickets up to 8 cm), with posts
-# where their sections (commonly 2.0 or 2.5 m wide) meet
-FENCE_SECTION = (2.0, 2.5)   # metres between posts
-FENCE_BAR = (0.015, 0.08)    # metres: width of a bar or picket
-FENCE_GAP = (0.04, 0.12)     # metres: the gap between two bars or pickets
-P_CLOSED_FENCE = 1 / 3       # share of closed board fences (one panel; returns lost on half of its rays)
-
-
 def make_fence(length, height, rng):
-    """A fence along x, 6 cm deep, from 0.5 m below the road (so it meets a sloped ground) to ``height``: one time in
-    ``P_CLOSED_FENCE`` a closed board fence; otherwise a railing or picket fence, whose posts, top and bottom rails
-    and vertical bars the LiDAR resolves (a comb of thin vertical point columns, through which it sees what stands
-    behind) where a closed panel gives a plane."""
     pr = Primitives()
-    if rng.random() < P_CLOSED_FENCE:
-        pr.box((-length / 2, -0.03, -0.5), (length / 2, 0.03, height), (float(rng.uniform(0.2, 0.5)), 0.5))
-        return pr
-    mat = (float(rng.uniform(0.1, 0.5)), 0.0)     # painted metal or wood, dark to light
-    posts = np.linspace(-length / 2, length / 2, max(2, int(round(length / float(rng.uniform(*FENCE_SECTION)))) + 1))
-    for x in posts:
-        pr.box((x - 0.03, -0.03, -0.5), (x + 0.03, 0.03, height + 0.05), mat)
-    for z in (0.08, height - 0.06):
-        pr.box((-length / 2, -0.015, z), (length / 2, 0.015, z + 0.04), mat)
-    bar, gap = float(rng.uniform(*FENCE_BAR)), float(rng.uniform(*FENCE_GAP))
-    for x in np.arange(-length / 2 + gap, length / 2 - bar, bar + gap):
-        pr.box((x, -0.01, 0.0), (x + bar, 0.01, height - 0.02), mat)
+    pr.box((-length / 2, -0.03, -0.5), (length / 2, 0.03, height), (float(rng.uniform(0.2, 0.5)), 0.5))
     return pr
 
 
@@ -357,43 +334,18 @@ def make_blob(radius, height, n, rng, trunk=False):
     return pr
 
 
-HEDGE_LEAF_LAYER = (0.1, 0.3)   # metres: how deep the foliage of a hedge's faces lets the LiDAR in
-HEDGE_CLUSTER = (0.12, 0.3)     # metres: semi-axes of a hedge's leaf clusters
-HEDGE_CLUSTERS_MAX = 800        # leaf clusters per hedge at most (larger hedges get larger clusters)
-
-
 def make_hedge(length, depth, height, rng):
-    """A hedge along x or, one time in three, a low garden wall (one box). A hedge is a dense core set back by its
-    leaf layer (``HEDGE_LEAF_LAYER``) and leaf clusters (ellipsoids) scattered through that layer on its two long
-    faces and its uneven top, so that its returns spread over the outer decimetres as those of foliage do rather
-    than lying on one plane."""
+    """Hedge (vegetation: a few boxes of uneven height) or, one time in three, a low garden wall."""
     pr = Primitives()
     if rng.random() < 1 / 3:
         pr.box((-length / 2, -depth / 2, -0.3), (length / 2, depth / 2, min(height, 1.2)),
                (float(rng.uniform(0.2, 0.5)), 0.0))
         return pr
     leaf = (float(rng.uniform(0.12, 0.3)), 0.3)
-    layer = min(float(rng.uniform(*HEDGE_LEAF_LAYER)), depth / 2 - 0.05)
-    core_top = height - layer
-    pr.box((-length / 2 + layer, -depth / 2 + layer, -0.3), (length / 2 - layer, depth / 2 - layer, core_top), leaf)
-    faces = np.array([length * height, length * height, length * depth])   # the two long faces and the top
-    area = float(faces.sum())
-    mean_semi = float(np.mean(HEDGE_CLUSTER))
-    n = int(min(area / (2 * mean_semi) ** 2, HEDGE_CLUSTERS_MAX))
-    grow = math.sqrt(area / max(n, 1)) / (2 * mean_semi)                  # > 1 only where n was capped
-    face = rng.choice(3, size=n, p=faces / area)
-    inward = rng.uniform(0.0, layer, size=n)
-    x = rng.uniform(-length / 2, length / 2, size=n)
-    across = rng.uniform(-depth / 2, depth / 2, size=n)
-    up = rng.uniform(0.0, height, size=n)
-    semi = rng.uniform(*HEDGE_CLUSTER, size=(n, 3)) * grow
-    side = np.where(face == 0, -1.0, 1.0)
-    # a cluster sticks out of the hedge's nominal face by at most half its size (leaves that protrude)
-    y = np.where(face < 2, side * (depth / 2 - inward - semi[:, 1] / 2), across)
-    z = np.where(face < 2, up, height - inward - semi[:, 2] / 2)
-    yaw = rng.uniform(0.0, math.pi, size=n)
-    for k in range(n):
-        pr.ellipsoid((x[k], y[k], z[k]), semi[k], leaf, yaw=float(yaw[k]))
+    n = max(1, int(length // 2))
+    edges = np.linspace(-length / 2, length / 2, n + 1)
+    for a, b in zip(edges[:-1], edges[1:]):
+        pr.box((a, -depth / 2, -0.3), (b, depth / 2, height * float(rng.uniform(0.8, 1.0))), leaf)
     return pr
 
 
