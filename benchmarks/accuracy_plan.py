@@ -139,6 +139,11 @@ def all_specs(scale, models=None):
     return specs
 
 
+def run_seeds(scale, spec):
+    """Training seeds of ``spec``: all for the main models, the first ``ablation_seeds`` for an ablation."""
+    return scale.seeds if spec.group == 'main' else scale.seeds[:max(1, scale.ablation_seeds)]
+
+
 # ------------------------------------------------------------------------------------------------ context
 @dataclass
 class Ctx:
@@ -177,8 +182,7 @@ class Ctx:
         return (self.deadline - time.time()) / 60.0
 
     def seeds(self, spec):
-        """Training seeds of ``spec``: all for the main models, the first ``ablation_seeds`` for an ablation."""
-        return self.scale.seeds if spec.group == 'main' else self.scale.seeds[:max(1, self.scale.ablation_seeds)]
+        return run_seeds(self.scale, spec)
 
     def run_id(self, spec, seed):
         return f'{spec.name}_seed{seed}'

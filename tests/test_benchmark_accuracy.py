@@ -288,3 +288,48 @@ def test_quick_run_stops_resumes_and_skips_finished_work(tmp_path):
     assert '7/7 runs done' in text and ' step ' not in text and 'evaluated' not in text
     assert seconds < 90
     assert stamps == {p: p.stat().st_mtime for p in stamps}
+
+
+def test_budget_rule_names_the_largest_budget_that_fits(tmp_path, monkeypatch, capsys):
+    """benchmarks/budget_rule.py on hand-made records: IA-SSD 0.3 s and PDM 0.45 s per step (the step times the
+    budget was first chosen with), one minute of evaluation per run. Summed over the 9 main runs and 8 ablation
+    runs at B and the convergence run at 2B: B * (3 * 0.3 + 16 * 0.45) s of training, over two jobs."""
+    import budget_rule
+
+    def record(work, run, name, data):
+        os.makedirs(work / 'results' / run, exist_ok=True)
+        (work / 'results' / run / name).write_text(json.dumps(data))
+
+    steps, evals = tmp_path / 'steps', tmp_path / 'evals'
+    record(steps, 'ia_ssd_seed0', 'train.json', {'segments': [{'it': 3200, 'minutes': 99.0},
+                                                              {'it': 6400, 'minutes': 16.0}]})   # 0.3 s / step
+    record(steps, 'pdm_j_seed0', 'train.json', {'segments': [{'it': 1600, 'minutes': 12.0}]})  # 0.45 s / step
+    for run in ('ia_ssd_seed0', 'pdm_a_seed0', 'pdm_j_seed0'):
+        record(evals, run, 'final.json', {'seconds': 45.0})
+        record(evals, run, 'curve_1600.json', {'seconds': 15.0})
+        record(evals, run, 'train.json', {'segments': [], 'seconds': 1e6})       # training, not evaluation
+    doc = tmp_path / 'doc.md'
+    doc.write_text(f'intro\n{budget_rule.DOC_BEGIN}\nold\n{budget_rule.DOC_END}\nend\n')
+    argv = ['budget_rule.py', '--steps-from', str(steps), '--segment', 'ia_ssd_seed0=6400', 'pdm_j_seed0=1600',
+            '--eval-from', str(evals), '--doc', str(doc)]
+    monkeypatch.setattr(sys, 'argv', argv)
+    budget_rule.main()
+    out = capsys.readouterr().out
+    rows = {int(r[0]): r[1:] for r in (line.strip('|').split(' | ') for line in out.splitlines())
+            if r[0].strip().isdigit()}
+    assert sorted(rows) == [2400 * k for k in range(1, 7)]      # up to the first that does not fit
+    for b, (runs, train_h, eval_h, wall_h, fits) in rows.items():
+        wall = (b * (3 * 0.3 + 16 * 0.45) + 18 * 60.0) / 3600 / 2
+        assert runs == '18' and float(eval_h) == pytest.approx(0.3, abs=0.05)
+        assert float(train_h) == pytest.approx(b * 8.1 / 3600, abs=0.051)
+        assert float(wall_h) == pytest.approx(wall, abs=0.051) and fits.strip() == ('yes' if wall <= 15 else 'no')
+    assert 'B = 12000 steps' in out                 # 13.7 h; 14400 steps would take 16.4 h
+    text = doc.read_text()
+    assert text.startswith('intro\n') and text.endswith('end\n') and 'old' not in text and 'B = 12000' in text
+
+    monkeypatch.setattr(sys, 'argv', argv[:4] + ['pdm_j_seed0=3200'] + argv[6:])
+    with pytest.raises(SystemExit, match='pdm_j_seed0/train.json: no training segment ends at step 3200'):
+        budget_rule.main()
+    monkeypatch.setattr(sys, 'argv', argv[:4] + ['pdm_j_seed0=1600'] + argv[6:])
+    with pytest.raises(SystemExit, match="no step time measured for \\['ia_ssd_cpu'\\]"):
+        budget_rule.main()
