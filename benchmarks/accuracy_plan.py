@@ -54,10 +54,10 @@ class Scale:
     data_seed: int = 0
 
 
-# The converged benchmark's budget (docs/benchmark.md, "Budget"): 9600 steps = 16 epochs, chosen before its runs as
-# the largest budget at which 3 seeds of the main models, 2 of the ablations and the 2x convergence run fit in about
-# 15 hours of the 2-core machine.
-FULL = Scale('full', train_frames=1200, val_frames=300, curve_val_frames=100, steps=9600, seeds=(0, 1, 2),
+# The converged benchmark's budget (docs/benchmark.md, "Budget"): 21600 steps = 36 epochs, the largest multiple of
+# 2400 at which 3 seeds of the main models, 2 of the ablations and the 2x convergence run fit in about 15 hours of
+# the 2-core machine at today's measured step times (benchmarks/budget_rule.py; 9600 with those of 2026-12-21).
+FULL = Scale('full', train_frames=1200, val_frames=300, curve_val_frames=100, steps=21600, seeds=(0, 1, 2),
              ablation_seeds=2, curve_points=6, lidar_columns=NUM_COLUMNS, ablation_values=None, latency_frames=5,
              latency_repeats=5)
 QUICK = Scale('quick', train_frames=6, val_frames=3, curve_val_frames=3, steps=4, seeds=(0,), ablation_seeds=1,

@@ -57,15 +57,15 @@ def test_every_variant_has_the_same_recipe():
 def test_step_plan_and_curve_steps():
     args = acc.parse_args(['--out', '/tmp/unused'])
     ctx = plan.make_ctx(args)
-    assert ctx.steps_per_epoch == 600 and ctx.total_steps == 9600 and ctx.report.endswith('docs/results.md')
-    assert ctx.curve_steps(plan.MAIN[0]) == [1600, 3200, 4800, 6400, 8000, 9600]
-    assert ctx.curve_steps(plan.all_specs(plan.FULL)[-1]) == [9600]          # ablations: final checkpoint only
+    assert ctx.steps_per_epoch == 600 and ctx.total_steps == 21600 and ctx.report.endswith('docs/results.md')
+    assert ctx.curve_steps(plan.MAIN[0]) == [3600, 7200, 10800, 14400, 18000, 21600]
+    assert ctx.curve_steps(plan.all_specs(plan.FULL)[-1]) == [21600]         # ablations: final checkpoint only
     quick = plan.make_ctx(acc.parse_args(['--quick', '--out', '/tmp/unused']))
     assert quick.total_steps == 6 and not quick.report.startswith(os.path.join(REPO_ROOT, 'docs'))
     # the convergence run: twice the steps, first seed, in the folder a --steps 2N run uses, same data
     conv = plan.convergence_ctx(ctx)
-    assert conv.total_steps == 19200 and conv.scale.seeds == (0,) and conv.data_dir == ctx.data_dir
-    assert conv.work == plan.make_ctx(acc.parse_args(['--out', '/tmp/unused', '--steps', '19200'])).work
+    assert conv.total_steps == 43200 and conv.scale.seeds == (0,) and conv.data_dir == ctx.data_dir
+    assert conv.work == plan.make_ctx(acc.parse_args(['--out', '/tmp/unused', '--steps', '43200'])).work
     assert plan.convergence_ctx(quick).total_steps == 12
 
 
@@ -110,10 +110,10 @@ def test_statistics_format():
 def test_work_order_main_models_first_and_ablation_seeds():
     ctx = plan.make_ctx(acc.parse_args(['--out', '/tmp/unused']))
     order = [(c.total_steps, c.run_id(s, k)) for c, s, k in acc.work_order(ctx, plan.all_specs(ctx.scale))]
-    main = [(9600, f'{m}_seed{k}') for k in (0, 1, 2) for m in ('ia_ssd', 'pdm_a', 'pdm_j')]
-    abl = [(9600, f'pdm_j_{a}_seed{k}') for k in (0, 1) for a in ('sh_degree_2', 'sh_degree_4', 'fusion_straight',
+    main = [(21600, f'{m}_seed{k}') for k in (0, 1, 2) for m in ('ia_ssd', 'pdm_a', 'pdm_j')]
+    abl = [(21600, f'pdm_j_{a}_seed{k}') for k in (0, 1) for a in ('sh_degree_2', 'sh_degree_4', 'fusion_straight',
                                                                  'loss_fixed')]
-    assert order == main + [(19200, 'pdm_j_seed0')] + abl        # the convergence run after the main runs
+    assert order == main + [(43200, 'pdm_j_seed0')] + abl        # the convergence run after the main runs
     one = plan.make_ctx(acc.parse_args(['--out', '/tmp/unused', '--ablation-seeds', '1']))
     assert len(acc.work_order(one, plan.all_specs(one.scale))) == 9 + 1 + 4
     assert one.work == ctx.work          # the number of ablation seeds does not change the folder
@@ -188,7 +188,7 @@ def test_an_invocation_record_is_written_once_then_only_its_minutes_change(tmp_p
 def test_budget_table_collects_every_step_budget(tmp_path):
     """The training-budget table lists the final results of the same models from every work folder of the data
     scale (one per --steps), in model, seed, step order; with a single budget it is left out."""
-    ctx = plan.make_ctx(acc.parse_args(['--out', str(tmp_path)]))
+    ctx = plan.make_ctx(acc.parse_args(['--out', str(tmp_path), '--steps', '9600']))
     def put(steps, run, car, minutes):
         d = tmp_path / f'full_1200f_{steps}steps' / 'results' / run
         d.mkdir(parents=True)
