@@ -85,6 +85,20 @@ def estimate(budget, step_s, eval_s, jobs):
     return train_h, sum(per_run) - train_h, max(sum(per_run) / jobs, max(per_run)), len(runs)
 
 
+def choose(step_s, eval_s, args):
+    """(the largest candidate budget that fits or None, the table rows up to the first candidate that does not)."""
+    rows, chosen = [], None
+    for k in range(1, 1000):       # wall time grows with B: stop at the first candidate that does not fit
+        b = k * args.unit
+        train_h, eval_h, wall_h, n = estimate(b, step_s, eval_s, args.jobs)
+        fits = wall_h <= args.hours
+        chosen = b if fits else chosen
+        rows.append(f'| {b} | {n} | {train_h:.1f} | {eval_h:.1f} | {wall_h:.1f} | {"yes" if fits else "no"} |')
+        if not fits:
+            break
+    return chosen, rows
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--steps-from', required=True, help='benchmark work folder with the timed segments')
@@ -115,19 +129,15 @@ def main():
     lines += [f'- evaluation of one run, {cfg}: {s / 60:.1f} min (mean of {len(evals[cfg])} runs)'
               for cfg, s in sorted(eval_s.items())]
 
-    rows, chosen = [], None
-    for k in range(1, 1000):       # up to the first candidate that does not fit (wall time grows with B)
-        b = k * args.unit
-        train_h, eval_h, wall_h, n = estimate(b, step_s, eval_s, args.jobs)
-        fits = wall_h <= args.hours
-        chosen = b if fits else chosen
-        rows.append(f'| {b} | {n} | {train_h:.1f} | {eval_h:.1f} | {wall_h:.1f} | {"yes" if fits else "no"} |')
-        if not fits:
-            break
+    chosen, rows = choose(step_s, eval_s, args)
     table = ['| B (steps) | runs | training h (summed) | evaluation h (summed) | wall h '
              f'({args.jobs} jobs) | fits {args.hours:g} h |', '|---|---|---|---|---|---|'] + rows
     verdict = (f'B = {chosen} steps: the largest multiple of {args.unit} whose estimated wall time is at most '
                f'{args.hours:g} h.' if chosen else f'No multiple of {args.unit} fits {args.hours:g} h.')
+    if any(len(v) > 1 for v in steps.values()):
+        fast, slow = (choose({c: f(v) for c, v in steps.items()}, eval_s, args)[0] for f in (min, max))
+        verdict += (f' With the fastest / the slowest timed segment of each config instead of their mean: '
+                    f'B = {fast} / {slow}.')
     out = lines + [''] + table + ['', verdict]
     print('\n'.join(out))
     if args.doc:

@@ -327,6 +327,16 @@ def test_budget_rule_names_the_largest_budget_that_fits(tmp_path, monkeypatch, c
     text = doc.read_text()
     assert text.startswith('intro\n') and text.endswith('end\n') and 'old' not in text and 'B = 12000' in text
 
+    assert 'fastest' not in out                      # one segment per config: no spread to show
+
+    # a second PDM segment, 0.55 s: the mean 0.5 s still allows 12000 (14.98 h); the slower alone 9600
+    record(steps, 'pdm_a_seed0', 'train.json', {'segments': [{'it': 800, 'minutes': 800 * 0.55 / 60}]})
+    monkeypatch.setattr(sys, 'argv', argv[:6] + ['pdm_a_seed0=800'] + argv[6:])
+    budget_rule.main()
+    out = capsys.readouterr().out
+    assert 'B = 12000 steps' in out and 'the slowest timed segment of each config instead of their mean: ' \
+        'B = 12000 / 9600.' in out
+
     monkeypatch.setattr(sys, 'argv', argv[:4] + ['pdm_j_seed0=3200'] + argv[6:])
     with pytest.raises(SystemExit, match='pdm_j_seed0/train.json: no training segment ends at step 3200'):
         budget_rule.main()
