@@ -19,7 +19,6 @@ Inputs, all measured by the benchmark itself:
 """
 import argparse
 import glob
-import json
 import os
 import statistics
 import sys
@@ -51,12 +50,8 @@ def eval_seconds(work, run):
              if os.path.basename(f) != 'train.json']
     if not files:
         raise SystemExit(f'{os.path.join(work, "results", run)}: no evaluation records')
-    total = 0.0
-    for f in files:
-        with open(f) as fh:
-            d = json.load(fh)
-        total += d.get('seconds', 0.0) if isinstance(d, dict) else 0.0
-    return total
+    records = [read_json(f) for f in files]
+    return sum(d.get('seconds', 0.0) for d in records if isinstance(d, dict))
 
 
 def spec_of_run(run):
@@ -71,29 +66,31 @@ def per_cfg(values):
     return {cfg: statistics.fmean(v) for cfg, v in values.items()}
 
 
-def estimate(budget, step_s, eval_s, jobs):
-    """(training hours, evaluation hours, wall hours) of the benchmark at ``budget`` steps."""
-    runs = []   # (cfg, steps) of every run
-    for spec in all_specs(FULL):
-        runs += [(spec.cfg, budget)] * len(run_seeds(FULL, spec))
-    runs.append((CONVERGENCE.cfg, 2 * budget))
-    missing = sorted({cfg for cfg, _ in runs} - set(step_s))
-    if missing:
-        raise SystemExit(f'no step time measured for {missing}: name a segment of a run of each')
-    per_run = [(step_s[cfg] * steps + eval_s[cfg]) / 3600.0 for cfg, steps in runs]
-    train_h = sum(step_s[cfg] * steps for cfg, steps in runs) / 3600.0
-    return train_h, sum(per_run) - train_h, max(sum(per_run) / jobs, max(per_run)), len(runs)
+def benchmark_runs():
+    """[(cfg, steps in units of B)] of every run of the full benchmark: accuracy_plan's main and ablation runs at B,
+    the convergence run at 2B."""
+    runs = [(spec.cfg, 1) for spec in all_specs(FULL) for _ in run_seeds(FULL, spec)]
+    return runs + [(CONVERGENCE.cfg, 2)]
 
 
-def choose(step_s, eval_s, args):
+def estimate(budget, runs, step_s, eval_s, jobs):
+    """(training hours, evaluation hours, wall hours) of ``runs`` (:func:`benchmark_runs`) at ``budget`` steps."""
+    train = [step_s[cfg] * k * budget for cfg, k in runs]
+    evals = [eval_s[cfg] for cfg, _ in runs]
+    per_run = [t + e for t, e in zip(train, evals)]
+    return sum(train) / 3600.0, sum(evals) / 3600.0, max(sum(per_run) / jobs, max(per_run)) / 3600.0
+
+
+def choose(runs, step_s, eval_s, args):
     """(the largest candidate budget that fits or None, the table rows up to the first candidate that does not)."""
     rows, chosen = [], None
     for k in range(1, 1000):       # wall time grows with B: stop at the first candidate that does not fit
         b = k * args.unit
-        train_h, eval_h, wall_h, n = estimate(b, step_s, eval_s, args.jobs)
+        train_h, eval_h, wall_h = estimate(b, runs, step_s, eval_s, args.jobs)
         fits = wall_h <= args.hours
         chosen = b if fits else chosen
-        rows.append(f'| {b} | {n} | {train_h:.1f} | {eval_h:.1f} | {wall_h:.1f} | {"yes" if fits else "no"} |')
+        rows.append(f'| {b} | {len(runs)} | {train_h:.1f} | {eval_h:.1f} | {wall_h:.1f} | '
+                    f'{"yes" if fits else "no"} |')
         if not fits:
             break
     return chosen, rows
@@ -129,13 +126,19 @@ def main():
     lines += [f'- evaluation of one run, {cfg}: {s / 60:.1f} min (mean of {len(evals[cfg])} runs)'
               for cfg, s in sorted(eval_s.items())]
 
-    chosen, rows = choose(step_s, eval_s, args)
+    runs = benchmark_runs()
+    cfgs = {cfg for cfg, _ in runs}
+    for what, have, fix in (('step time measured', step_s, 'name a segment of a run of each'),
+                            ('evaluation recorded', eval_s, f'--eval-from {args.eval_from} needs a run of each')):
+        if cfgs - set(have):
+            raise SystemExit(f'no {what} for {sorted(cfgs - set(have))}: {fix}')
+    chosen, rows = choose(runs, step_s, eval_s, args)
     table = ['| B (steps) | runs | training h (summed) | evaluation h (summed) | wall h '
              f'({args.jobs} jobs) | fits {args.hours:g} h |', '|---|---|---|---|---|---|'] + rows
     verdict = (f'B = {chosen} steps: the largest multiple of {args.unit} whose estimated wall time is at most '
                f'{args.hours:g} h.' if chosen else f'No multiple of {args.unit} fits {args.hours:g} h.')
     if any(len(v) > 1 for v in steps.values()):
-        fast, slow = (choose({c: f(v) for c, v in steps.items()}, eval_s, args)[0] for f in (min, max))
+        fast, slow = (choose(runs, {c: f(v) for c, v in steps.items()}, eval_s, args)[0] for f in (min, max))
         verdict += (f' With the fastest / the slowest timed segment of each config instead of their mean: '
                     f'B = {fast} / {slow}.')
     out = lines + [''] + table + ['', verdict]
